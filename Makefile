@@ -1,0 +1,54 @@
+# pongexp: `make grid` runs the study, `make test` checks everything.
+# TORCH_SPEC picks the torch build: the default is the CPU wheel; e.g.
+#   make setup TORCH_SPEC="torch==2.13.0 --index-url https://download.pytorch.org/whl/cu128"
+PY ?= python3
+VENV ?= .venv
+BIN := $(VENV)/bin
+TORCH_SPEC ?= torch==2.13.0
+STUDY ?= studies/paper.toml
+WORKERS ?= 1
+TRACKING_URI ?= sqlite:///mlflow.db
+export MLFLOW_TRACKING_URI ?= $(TRACKING_URI)
+
+.PHONY: setup grid demo tune report ui dashboard bench test lint clean
+
+setup: $(VENV)/.done
+
+$(VENV)/.done: pyproject.toml
+	$(PY) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+	$(BIN)/pip install -q $(TORCH_SPEC)
+	$(BIN)/pip install -q -e ".[test,dashboard]"
+	touch $@
+
+grid: setup
+	$(BIN)/pongexp grid $(STUDY) --workers $(WORKERS)
+
+demo: setup
+	$(BIN)/pongexp grid studies/demo.toml --workers 2
+	$(BIN)/pongexp report studies/demo.toml
+
+tune: setup
+	$(BIN)/pongexp tune $(STUDY)
+
+report: setup
+	$(BIN)/pongexp report $(STUDY)
+
+ui: setup
+	$(BIN)/mlflow ui --backend-store-uri $(TRACKING_URI) --host 127.0.0.1 --port 5000
+
+dashboard: setup
+	$(BIN)/optuna-dashboard $$($(BIN)/pongexp storage-url $(STUDY)) --host 127.0.0.1 --port 8080
+
+bench: setup
+	$(BIN)/pongexp bench --study $(STUDY)
+
+lint: setup
+	$(BIN)/ruff check pongexp tests
+	$(BIN)/ruff format --check pongexp tests
+
+test: lint
+	$(BIN)/pytest -q
+
+clean:
+	rm -rf $(VENV) .pytest_cache .ruff_cache

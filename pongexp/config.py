@@ -1,0 +1,237 @@
+"""Run and study configuration: frozen dataclasses, TOML loading, validation.
+
+A study file (TOML) has three tables:
+
+    [study]  name = "paper"            # the MLflow experiment name
+    [run]    lr = 1e-4 ...             # base RunConfig values (paper defaults otherwise)
+    [grid]   algorithm = ["dqn", ...]  # axes: any RunConfig field given as a list
+
+Every error is a ``ConfigError`` whose message is one line naming the key.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import itertools
+import json
+import tomllib
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+
+class ConfigError(ValueError):
+    """A bad configuration value; the message is one line naming the key."""
+
+
+def _choice(*options: str) -> dict[str, Any]:
+    return {"choices": options}
+
+
+def _range(lo: float | None = None, hi: float | None = None, *, lo_open: bool = False):
+    return {"lo": lo, "hi": hi, "lo_open": lo_open}
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """Every knob of one training run. Defaults are the paper's settings (DESIGN.md)."""
+
+    # identity of the cell
+    study: str = "paper"
+    algorithm: str = field(default="dqn", metadata=_choice("dqn", "sarsa"))
+    memory: str = field(default="none", metadata=_choice("none", "lstm"))
+    seed: int = field(default=0, metadata=_range(0))
+
+    # environment (ALE v5 protocol by default)
+    game: str = "pong"
+    num_envs: int = field(default=1, metadata=_range(1, 256))
+    frame_skip: int = field(default=4, metadata=_range(1, 16))
+    repeat_action_probability: float = field(default=0.25, metadata=_range(0.0, 1.0))
+    max_episode_frames: int = field(default=108_000, metadata=_range(1))
+    noop_max: int = field(default=0, metadata=_range(0))
+    frame_stack: int = field(default=4, metadata=_range(1, 16))
+
+    # budget: stop at whichever comes first; 0 disables a limit
+    episodes: int = field(default=400, metadata=_range(0))
+    total_steps: int = field(default=0, metadata=_range(0))
+
+    # learning
+    gamma: float = field(default=0.99, metadata=_range(0.0, 1.0))
+    lr: float = field(default=1e-4, metadata=_range(0.0, 1.0, lo_open=True))
+    loss: str = field(default="mse", metadata=_choice("mse", "huber"))
+    batch_size: int = field(default=128, metadata=_range(1))
+    replay_size: int = field(default=10_000, metadata=_range(16))
+    learning_starts: int = field(default=128, metadata=_range(0))
+    train_every: int = field(default=1, metadata=_range(1))
+    target_update: int = field(default=0, metadata=_range(0))
+    sarsa_next_action: str = field(
+        default="epsilon_greedy", metadata=_choice("epsilon_greedy", "stored")
+    )
+    grad_clip: float = field(default=0.0, metadata=_range(0.0))
+
+    # exploration: linear schedule over agent steps
+    eps_start: float = field(default=1.0, metadata=_range(0.0, 1.0))
+    eps_end: float = field(default=0.02, metadata=_range(0.0, 1.0))
+    eps_decay_steps: int = field(default=200_000, metadata=_range(1))
+
+    # recurrent replay (memory = "lstm")
+    seq_len: int = field(default=8, metadata=_range(1))
+    burn_in: int = field(default=4, metadata=_range(0))
+
+    # compute
+    device: str = field(default="auto", metadata=_choice("auto", "cpu", "cuda"))
+    precision: str = field(default="fp32", metadata=_choice("fp32", "bf16"))
+    torch_threads: int = field(default=0, metadata=_range(0))
+
+    # bookkeeping
+    checkpoint_every: int = field(default=10, metadata=_range(1))
+    log_every: int = field(default=1000, metadata=_range(1))
+    register_model: bool = True
+
+    # --- derived -------------------------------------------------------------------------
+    @property
+    def run_name(self) -> str:
+        """MLflow run name, ``{algorithm}-{memory}-s{seed}``."""
+        return f"{self.algorithm}-{self.memory}-s{self.seed}"
+
+    @property
+    def config_hash(self) -> str:
+        """Stable hash of every field that changes what is learned (not bookkeeping)."""
+        skip = {"device", "torch_threads", "checkpoint_every", "log_every", "register_model"}
+        d = {k: v for k, v in dataclasses.asdict(self).items() if k not in skip}
+        return hashlib.sha1(json.dumps(d, sort_keys=True).encode()).hexdigest()[:12]
+
+    @property
+    def cell_key(self) -> str:
+        """Stable key of the cell: run name plus config hash."""
+        return f"{self.run_name}-{self.config_hash}"
+
+    @property
+    def registered_model_name(self) -> str:
+        """Name of the model in the MLflow registry, ``pong-{algorithm}-{memory}``."""
+        return f"pong-{self.algorithm}-{self.memory}"
+
+    def to_params(self) -> dict[str, str]:
+        """Every field as an MLflow param."""
+        return {k: str(v) for k, v in dataclasses.asdict(self).items()}
+
+    def replace(self, **changes: Any) -> RunConfig:
+        """A validated copy with ``changes`` applied."""
+        return make_config({**dataclasses.asdict(self), **changes})
+
+
+FIELDS = {f.name: f for f in fields(RunConfig)}
+
+
+def _check_value(key: str, value: Any) -> Any:
+    f = FIELDS[key]
+    want = type(f.default)
+    if want is float and isinstance(value, int) and not isinstance(value, bool):
+        value = float(value)
+    if want is bool and not isinstance(value, bool):
+        raise ConfigError(f"{key}: expected true or false, got {value!r}")
+    if want is not bool and (isinstance(value, bool) or not isinstance(value, want)):
+        raise ConfigError(f"{key}: expected {want.__name__}, got {value!r}")
+    meta = f.metadata
+    if "choices" in meta and value not in meta["choices"]:
+        raise ConfigError(f"{key}: {value!r} is not one of {', '.join(meta['choices'])}")
+    lo, hi = meta.get("lo"), meta.get("hi")
+    if lo is not None and (value < lo or (meta.get("lo_open") and value == lo)):
+        bound = f"> {lo}" if meta.get("lo_open") else f">= {lo}"
+        raise ConfigError(f"{key}: {value!r} is out of range (must be {bound})")
+    if hi is not None and value > hi:
+        raise ConfigError(f"{key}: {value!r} is out of range (must be <= {hi})")
+    return value
+
+
+def make_config(values: dict[str, Any]) -> RunConfig:
+    """Build a validated RunConfig from a dict; unknown keys and bad values raise ConfigError."""
+    clean = {}
+    for key, value in values.items():
+        if key not in FIELDS:
+            raise ConfigError(f"unknown config key {key!r}")
+        clean[key] = _check_value(key, value)
+    cfg = RunConfig(**clean)
+    if cfg.eps_end > cfg.eps_start:
+        raise ConfigError(f"eps_end: {cfg.eps_end} is above eps_start {cfg.eps_start}")
+    if cfg.episodes == 0 and cfg.total_steps == 0:
+        raise ConfigError("episodes: set episodes or total_steps (both are 0, no budget)")
+    if cfg.memory == "lstm" and cfg.burn_in + cfg.seq_len + 1 > cfg.replay_size // cfg.num_envs:
+        raise ConfigError("seq_len: burn_in + seq_len does not fit in replay_size per game")
+    return cfg
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """Parse ``key=value`` from the command line; the value is read as TOML, else as a string."""
+    if "=" not in text:
+        raise ConfigError(f"--set {text!r}: expected key=value")
+    key, raw = (s.strip() for s in text.split("=", 1))
+    if key not in FIELDS:
+        raise ConfigError(f"unknown config key {key!r}")
+    try:
+        value = tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw
+    return key, value
+
+
+@dataclass(frozen=True)
+class StudyConfig:
+    """A study: a name, the base run values and the grid axes."""
+
+    name: str
+    base: dict[str, Any]
+    axes: dict[str, list[Any]]
+    tune: dict[str, Any] = field(default_factory=dict)
+    path: str = ""
+
+    def cells(self, overrides: dict[str, Any] | None = None) -> list[RunConfig]:
+        """Every cell of the grid (the cartesian product of the axes), validated.
+
+        ``overrides`` fix a field for every cell; a fixed axis collapses to that value.
+        """
+        overrides = overrides or {}
+        axes = {k: v for k, v in self.axes.items() if k not in overrides}
+        keys = list(axes)
+        out = []
+        for combo in itertools.product(*(axes[k] for k in keys)):
+            values = {**self.base, **dict(zip(keys, combo, strict=True)), **overrides}
+            out.append(make_config({**values, "study": self.name}))
+        return out
+
+    def run_config(self, overrides: dict[str, Any] | None = None) -> RunConfig:
+        """One run: the base values, the first value of each axis, then ``overrides``."""
+        first = {k: v[0] for k, v in self.axes.items()}
+        return make_config({**self.base, **first, **(overrides or {}), "study": self.name})
+
+
+def load_study(path: str | Path) -> StudyConfig:
+    """Load and validate a study TOML file."""
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"study file {str(p)!r} not found")
+    try:
+        data = tomllib.loads(p.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"study file {str(p)!r} is not valid TOML: {e}") from None
+    unknown = set(data) - {"study", "run", "grid", "tune"}
+    if unknown:
+        raise ConfigError(f"study file {str(p)!r}: unknown table {sorted(unknown)[0]!r}")
+    name = data.get("study", {}).get("name", p.stem)
+    if not isinstance(name, str) or not name:
+        raise ConfigError("study.name: expected a non-empty string")
+    base = dict(data.get("run", {}))
+    axes: dict[str, list[Any]] = {}
+    for key, values in data.get("grid", {}).items():
+        if key not in FIELDS:
+            raise ConfigError(f"grid: unknown config key {key!r}")
+        if not isinstance(values, list):
+            values = [values]
+        if not values:
+            raise ConfigError(f"grid.{key}: empty axis")
+        axes[key] = values
+    study = StudyConfig(name, base, axes, dict(data.get("tune", {})), str(p))
+    make_config({**base, "study": name})  # base values alone must be valid
+    study.cells()  # and so must every cell
+    return study

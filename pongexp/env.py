@@ -1,0 +1,95 @@
+"""Vectorised Atari Pong with the paper's preprocessing.
+
+The training loop talks to any object with this interface (tests use small synthetic ones):
+
+    num_envs: int                       number of games stepped together
+    frame_shape: tuple[int, int]        (H, W) of one preprocessed uint8 frame
+    n_actions: int
+    reset(seed) -> frames               (num_envs, H, W) uint8, the newest frame of each game
+    step(actions) -> (frames, rewards, terminated, truncated)
+
+Autoreset is "next step": after a game ends, the next ``step`` ignores that game's action and
+returns the first frame of a new game with reward 0. Frame stacking is done by the caller
+(``FrameStacker``) so that replay can store each frame once.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pongexp.config import RunConfig
+
+# The ALE renders 210x160. We ask it for 105x64 (a 2x / 2.5x area resize in C++) and crop
+# rows 17:97, the playing field between the score bar and the bottom wall: 80x64.
+_RAW_H, _RAW_W = 105, 64
+_CROP = slice(17, 97)
+
+
+class PongVecEnv:
+    """``num_envs`` Pong games in ale-py's C++ vector env, grayscale, cropped, 80x64."""
+
+    frame_shape = (80, 64)
+
+    def __init__(self, cfg: RunConfig, num_envs: int | None = None, num_threads: int = 0):
+        from ale_py.vector_env import AtariVectorEnv
+
+        self.num_envs = num_envs or cfg.num_envs
+        self._env = AtariVectorEnv(
+            cfg.game,
+            self.num_envs,
+            num_threads=num_threads,
+            img_height=_RAW_H,
+            img_width=_RAW_W,
+            stack_num=1,
+            grayscale=True,
+            frameskip=cfg.frame_skip,
+            repeat_action_probability=cfg.repeat_action_probability,
+            max_num_frames_per_episode=cfg.max_episode_frames,
+            noop_max=cfg.noop_max,
+            reward_clipping=False,  # true score: agent points - opponent points
+            episodic_life=False,
+            autoreset_mode="NextStep",
+        )
+        self.n_actions = int(self._env.single_action_space.n)
+
+    def reset(self, seed: int) -> np.ndarray:
+        """Start every game; game i is seeded with ``seed + i``."""
+        obs, _ = self._env.reset(seed=np.arange(self.num_envs) + seed)
+        return np.ascontiguousarray(obs[:, 0, _CROP])
+
+    def step(self, actions: np.ndarray):
+        """Step every game once; see the module docstring for the autoreset rule."""
+        obs, rew, term, trunc, _ = self._env.step(actions)
+        return (
+            np.ascontiguousarray(obs[:, 0, _CROP]),
+            rew.astype(np.float32),
+            term.astype(bool),
+            trunc.astype(bool),
+        )
+
+    def close(self) -> None:
+        self._env.close()
+
+
+class FrameStacker:
+    """The last ``k`` frames of each game; at a game's first frame the stack is that frame k times.
+
+    This is the same rule the replay uses when it rebuilds a stack (indices clamped to the
+    episode's first frame), so acting and learning see identical observations.
+    """
+
+    def __init__(self, num_envs: int, k: int, frame_shape: tuple[int, int]):
+        self.stack = np.zeros((num_envs, k, *frame_shape), dtype=np.uint8)
+
+    def push(self, frames: np.ndarray, first: np.ndarray) -> np.ndarray:
+        """Add the newest frames; ``first`` marks games whose frame starts an episode."""
+        self.stack[:, :-1] = self.stack[:, 1:]
+        self.stack[:, -1] = frames
+        if first.any():
+            self.stack[first] = frames[first, None]
+        return self.stack
+
+
+def make_env(cfg: RunConfig):
+    """The environment a RunConfig asks for."""
+    return PongVecEnv(cfg)

@@ -1,0 +1,162 @@
+"""TD targets, loss and optimisation: one learner for all four methods.
+
+``algorithm`` changes only the bootstrap action a' (``next_actions``); ``memory`` changes only
+how a batch is unrolled (``_q_transitions`` vs ``_q_sequences``).
+"""
+
+from __future__ import annotations
+
+import contextlib
+
+import torch
+import torch.nn.functional as F
+
+from pongexp.config import RunConfig
+from pongexp.nets import QNetwork
+from pongexp.replay import Batch, SequenceBatch
+
+
+def epsilon_at(step: int, cfg: RunConfig) -> float:
+    """Linear ε schedule from ``eps_start`` to ``eps_end`` over ``eps_decay_steps`` agent steps."""
+    frac = min(1.0, step / cfg.eps_decay_steps)
+    return cfg.eps_start + frac * (cfg.eps_end - cfg.eps_start)
+
+
+def next_actions(
+    q_next: torch.Tensor,
+    algorithm: str,
+    epsilon: float,
+    generator: torch.Generator | None = None,
+    stored: torch.Tensor | None = None,
+    stored_valid: torch.Tensor | None = None,
+    sarsa_next_action: str = "epsilon_greedy",
+) -> torch.Tensor:
+    """The bootstrap action a' for each row of ``q_next`` ([..., A]).
+
+    dqn: argmax. sarsa / epsilon_greedy: ε-greedy over ``q_next`` at update time (the paper's
+    Algorithm 2). sarsa / stored: the action actually taken in s' (greedy where none was).
+    """
+    greedy = q_next.argmax(-1)
+    if algorithm == "dqn":
+        return greedy
+    if sarsa_next_action == "stored":
+        return torch.where(stored_valid, stored, greedy)
+    shape, n = greedy.shape, q_next.shape[-1]
+    explore = torch.rand(shape, generator=generator) < epsilon
+    random = torch.randint(0, n, shape, generator=generator)
+    return torch.where(explore.to(greedy.device), random.to(greedy.device), greedy)
+
+
+def td_targets(
+    q_next: torch.Tensor,
+    a_next: torch.Tensor,
+    rewards: torch.Tensor,
+    terminated: torch.Tensor,
+    gamma: float,
+) -> torch.Tensor:
+    """y = r + γ (1 - terminal) Q(s', a')."""
+    v = q_next.gather(-1, a_next.unsqueeze(-1)).squeeze(-1)
+    return rewards + gamma * (~terminated).float() * v
+
+
+def td_loss(q_sa: torch.Tensor, y: torch.Tensor, mask: torch.Tensor | None, kind: str):
+    """Mean squared (paper) or Huber error over the unmasked elements."""
+    fn = F.mse_loss if kind == "mse" else F.smooth_l1_loss
+    err = fn(q_sa, y, reduction="none")
+    if mask is None:
+        return err.mean()
+    m = mask.float()
+    return (err * m).sum() / m.sum().clamp_min(1.0)
+
+
+class Learner:
+    """Online and target nets, Adam, and one update step from a replay batch."""
+
+    def __init__(self, cfg: RunConfig, net: QNetwork, target: QNetwork, device: torch.device):
+        self.cfg = cfg
+        self.net, self.target = net, target
+        self.device = device
+        self.opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
+        self.gen = torch.Generator().manual_seed(cfg.seed + 1)
+        self.updates = 0
+        self.sync_target()
+
+    def sync_target(self) -> None:
+        """θ⁻ ← θ."""
+        self.target.load_state_dict(self.net.state_dict())
+
+    def _autocast(self):
+        if self.cfg.precision == "bf16":
+            return torch.autocast(device_type=self.device.type, dtype=torch.bfloat16)
+        return contextlib.nullcontext()
+
+    def _bootstrap(self, q_next, b, epsilon):
+        a = next_actions(
+            q_next.float(),
+            self.cfg.algorithm,
+            epsilon,
+            self.gen,
+            b.next_actions,
+            b.next_valid,
+            self.cfg.sarsa_next_action,
+        )
+        return td_targets(q_next.float(), a, b.rewards, b.terminated, self.cfg.gamma)
+
+    def _q_transitions(self, b: Batch, epsilon: float):
+        with self._autocast():
+            q = self.net(b.obs)
+            with torch.no_grad():
+                q_next = self.target(b.next_obs)
+        q_sa = q.float().gather(1, b.actions.unsqueeze(1)).squeeze(1)
+        return q_sa, self._bootstrap(q_next, b, epsilon), None
+
+    def _q_sequences(self, b: SequenceBatch, epsilon: float):
+        k = self.cfg.burn_in
+        length = b.actions.shape[0]
+        with self._autocast():
+            with torch.no_grad():
+                q_t, _ = self.target(b.obs, b.state)  # [L+1,B,A]
+                state = b.state
+                if k:
+                    _, state = self.net(b.obs[:k], state)
+            q, _ = self.net(b.obs[k:length], state)  # [L-k,B,A]
+        q_sa = q.float().gather(-1, b.actions[k:].unsqueeze(-1)).squeeze(-1)
+        tail = SequenceBatch(
+            obs=b.obs,
+            actions=b.actions[k:],
+            rewards=b.rewards[k:],
+            terminated=b.terminated[k:],
+            mask=b.mask[k:],
+            next_actions=b.next_actions[k:],
+            next_valid=b.next_valid[k:],
+            state=b.state,
+        )
+        return q_sa, self._bootstrap(q_t[k + 1 :], tail, epsilon), tail.mask
+
+    def update(self, batch: Batch | SequenceBatch, epsilon: float) -> tuple[float, float]:
+        """One gradient step; returns (loss, mean Q of the taken actions)."""
+        batch = _to_device(batch, self.device)
+        if isinstance(batch, SequenceBatch):
+            q_sa, y, mask = self._q_sequences(batch, epsilon)
+        else:
+            q_sa, y, mask = self._q_transitions(batch, epsilon)
+        loss = td_loss(q_sa, y, mask, self.cfg.loss)
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        if self.cfg.grad_clip > 0:
+            torch.nn.utils.clip_grad_norm_(self.net.parameters(), self.cfg.grad_clip)
+        self.opt.step()
+        self.updates += 1
+        return loss.item(), q_sa.detach().mean().item()
+
+
+def _to_device(b, device: torch.device):
+    if device.type == "cpu":
+        return b
+    out = {}
+    for k, v in vars(b).items():
+        if isinstance(v, tuple):
+            out[k] = tuple(x.to(device, non_blocking=True) for x in v)
+        else:
+            out[k] = v.to(device, non_blocking=True)
+    return type(b)(**out)

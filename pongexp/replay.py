@@ -1,0 +1,204 @@
+"""Replay memory of uint8 frames, each frame stored once.
+
+Every environment step writes one *entry* per game, in lockstep: entry ``t`` of game ``e``
+holds the newest frame of observation s_t, the action a_t taken from it, the reward r_t and
+whether s_{t+1} is terminal. The last observation of an episode is an entry of its own with
+``has_action = False`` (the vector env's next-step autoreset gives it a step of its own).
+Stacked observations are rebuilt at sampling time from the last ``stack`` frames, indices
+clamped to the first frame of the entry's episode, the same rule as ``FrameStacker``.
+
+``sample`` draws transitions (memory = "none"); ``sample_sequences`` draws R2D2-style
+sequences with the recurrent state stored at acting time (memory = "lstm"). Steps of a
+sequence past the end of its first episode are masked out.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+
+@dataclass
+class Batch:
+    """Transitions: obs/next_obs [B,K,H,W] uint8; actions, rewards, terminated, next_actions
+    and next_valid (whether next_actions is an action actually taken) [B]."""
+
+    obs: torch.Tensor
+    actions: torch.Tensor
+    rewards: torch.Tensor
+    terminated: torch.Tensor
+    next_obs: torch.Tensor
+    next_actions: torch.Tensor
+    next_valid: torch.Tensor
+
+
+@dataclass
+class SequenceBatch:
+    """Sequences, time-major: obs [L+1,B,K,H,W] (the last is the final step's next obs);
+    actions, rewards, terminated, mask, next_actions, next_valid [L,B]; state = (h, c)
+    stored at acting time for the first step, each [1,B,hidden]."""
+
+    obs: torch.Tensor
+    actions: torch.Tensor
+    rewards: torch.Tensor
+    terminated: torch.Tensor
+    mask: torch.Tensor
+    next_actions: torch.Tensor
+    next_valid: torch.Tensor
+    state: tuple[torch.Tensor, torch.Tensor]
+
+
+class ReplayBuffer:
+    """Per-game ring buffers of ``capacity // num_envs`` entries each."""
+
+    def __init__(
+        self,
+        num_envs: int,
+        capacity: int,
+        frame_shape: tuple[int, int],
+        stack: int,
+        hidden_size: int = 0,
+        seed: int = 0,
+    ):
+        self.num_envs = num_envs
+        self.cap = max(capacity // num_envs, stack + 2)
+        self.stack = stack
+        self.hidden_size = hidden_size
+        e, c = num_envs, self.cap
+        self.frames = np.zeros((e, c, *frame_shape), dtype=np.uint8)
+        self.actions = np.zeros((e, c), dtype=np.int64)
+        self.rewards = np.zeros((e, c), dtype=np.float32)
+        self.terminated = np.zeros((e, c), dtype=bool)
+        self.has_action = np.zeros((e, c), dtype=bool)
+        self.ep_start = np.zeros((e, c), dtype=np.int64)
+        if hidden_size:
+            self.h = np.zeros((e, c, hidden_size), dtype=np.float32)
+            self.c = np.zeros((e, c, hidden_size), dtype=np.float32)
+        self.t = 0  # entries written per game (absolute index of the next entry)
+        self._cur_start = np.zeros(e, dtype=np.int64)
+        self.rng = np.random.default_rng(seed)
+
+    def __len__(self) -> int:
+        """Entries held, all games together."""
+        return min(self.t, self.cap) * self.num_envs
+
+    def add(
+        self,
+        frames: np.ndarray,
+        first: np.ndarray,
+        actions: np.ndarray,
+        rewards: np.ndarray,
+        terminated: np.ndarray,
+        has_action: np.ndarray,
+        state: tuple[np.ndarray, np.ndarray] | None = None,
+    ) -> None:
+        """Write one entry per game. ``first`` marks frames that start an episode; ``state``
+        is the recurrent state the actor used *entering* this step ([B,hidden] each)."""
+        i = self.t % self.cap
+        self._cur_start[first] = self.t
+        self.frames[:, i] = frames
+        self.actions[:, i] = actions
+        self.rewards[:, i] = rewards
+        self.terminated[:, i] = terminated
+        self.has_action[:, i] = has_action
+        self.ep_start[:, i] = self._cur_start
+        if self.hidden_size and state is not None:
+            self.h[:, i], self.c[:, i] = state
+        self.t += 1
+
+    # --- sampling ----------------------------------------------------------------------
+    def _draw_starts(self, n: int, length: int) -> tuple[np.ndarray, np.ndarray]:
+        """``n`` (game, absolute index) pairs whose first transition is valid and whose
+        ``length`` steps plus one next entry are all still held."""
+        lo = max(0, self.t - self.cap + self.stack - 1)
+        hi = self.t - 1 - length  # last start whose final next-entry is written
+        if hi < lo:
+            raise ValueError("replay holds too few entries to sample from")
+        envs, ts = [], []
+        got = 0
+        for _ in range(100):
+            e = self.rng.integers(0, self.num_envs, 2 * n + 8)
+            t = self.rng.integers(lo, hi + 1, 2 * n + 8)
+            s, s1 = t % self.cap, (t + 1) % self.cap
+            ok = self.has_action[e, s] & (self.ep_start[e, s1] == self.ep_start[e, s])
+            envs.append(e[ok])
+            ts.append(t[ok])
+            got += int(ok.sum())
+            if got >= n:
+                break
+        else:
+            raise ValueError("replay holds no valid transition to sample")
+        return np.concatenate(envs)[:n], np.concatenate(ts)[:n]
+
+    def _stacks(self, e: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """Stacked frames for entries (e, t) of any matching shape -> [..., K, H, W]."""
+        offs = np.arange(-(self.stack - 1), 1)
+        idx = t[..., None] + offs
+        start = self.ep_start[e, t % self.cap][..., None]
+        idx = np.maximum(idx, start) % self.cap
+        return self.frames[e[..., None], idx]
+
+    def sample(self, batch_size: int) -> Batch:
+        """``batch_size`` transitions (s, a, r, terminal, s', a') drawn uniformly."""
+        e, t = self._draw_starts(batch_size, 1)
+        s, s1 = t % self.cap, (t + 1) % self.cap
+        obs = self._stacks(e, t)
+        nxt = self._stacks(e, t + 1)
+        return Batch(
+            obs=torch.from_numpy(obs),
+            actions=torch.from_numpy(self.actions[e, s]),
+            rewards=torch.from_numpy(self.rewards[e, s]),
+            terminated=torch.from_numpy(self.terminated[e, s]),
+            next_obs=torch.from_numpy(nxt),
+            next_actions=torch.from_numpy(self.actions[e, s1]),
+            next_valid=torch.from_numpy(self.has_action[e, s1]),
+        )
+
+    def sample_sequences(self, n_seq: int, length: int) -> SequenceBatch:
+        """``n_seq`` sequences of ``length`` steps starting at a valid transition."""
+        e, t0 = self._draw_starts(n_seq, length)
+        tt = t0[None, :] + np.arange(length + 1)[:, None]  # [L+1, B] absolute indices
+        ee = np.broadcast_to(e[None, :], tt.shape)
+        slot = tt % self.cap
+        same_ep = self.ep_start[ee, slot] == self.ep_start[e, t0 % self.cap][None, :]
+        step_slot, next_slot = slot[:-1], slot[1:]
+        e_l = ee[:-1]
+        mask = self.has_action[e_l, step_slot] & same_ep[:-1] & same_ep[1:]
+        s0 = t0 % self.cap
+        h = torch.from_numpy(self.h[e, s0]).unsqueeze(0)
+        c = torch.from_numpy(self.c[e, s0]).unsqueeze(0)
+        return SequenceBatch(
+            obs=torch.from_numpy(self._stacks(ee, tt)),
+            actions=torch.from_numpy(self.actions[e_l, step_slot]),
+            rewards=torch.from_numpy(self.rewards[e_l, step_slot]),
+            terminated=torch.from_numpy(self.terminated[e_l, step_slot]),
+            mask=torch.from_numpy(mask),
+            next_actions=torch.from_numpy(self.actions[e_l, next_slot]),
+            next_valid=torch.from_numpy(self.has_action[e_l, next_slot]),
+            state=(h, c),
+        )
+
+    # --- checkpointing -----------------------------------------------------------------
+    _ARRAYS = ("frames", "actions", "rewards", "terminated", "has_action", "ep_start")
+
+    def state_dict(self) -> dict:
+        """Tensors and plain values only, so ``torch.load(weights_only=True)`` reads it."""
+        names = self._ARRAYS + (("h", "c") if self.hidden_size else ())
+        out = {n: torch.from_numpy(getattr(self, n).copy()) for n in names}
+        out["t"] = self.t
+        out["rng"] = json.dumps(self.rng.bit_generator.state)
+        return out
+
+    def load_state_dict(self, d: dict) -> None:
+        names = self._ARRAYS + (("h", "c") if self.hidden_size else ())
+        for n in names:
+            arr = getattr(self, n)
+            src = d[n].numpy()
+            if src.shape != arr.shape:
+                raise ValueError(f"replay {n}: shape {src.shape} does not match {arr.shape}")
+            arr[...] = src
+        self.t = int(d["t"])
+        self.rng.bit_generator.state = json.loads(d["rng"])

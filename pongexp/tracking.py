@@ -1,0 +1,257 @@
+"""MLflow glue: find-or-create a run by cell key, batched metrics, checkpoints, registry.
+
+All calls go through ``MlflowClient`` with explicit run ids, so several runs can be tracked
+from one process and nothing depends on mlflow's global "active run".
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import subprocess
+import tempfile
+import time
+import warnings
+from pathlib import Path
+from typing import Any
+
+from pongexp.config import RunConfig
+
+DEFAULT_TRACKING_URI = "sqlite:///mlflow.db"
+CKPT_DIR = "checkpoints"
+TAG = "pongexp."
+
+log = logging.getLogger(__name__)
+
+
+class TrackingError(RuntimeError):
+    """The tracking store cannot be used; the message is one line."""
+
+
+def _quiet() -> None:
+    os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
+    os.environ.setdefault("GIT_PYTHON_REFRESH", "quiet")
+    for name in ("mlflow", "alembic", "urllib3"):
+        logging.getLogger(name).setLevel(logging.WARNING)
+    warnings.filterwarnings("ignore", module="mlflow")
+
+
+def resolve_uri(uri: str | None) -> str:
+    """The tracking URI to use: the argument, else $MLFLOW_TRACKING_URI, else ./mlflow.db."""
+    return uri or os.environ.get("MLFLOW_TRACKING_URI") or DEFAULT_TRACKING_URI
+
+
+def client(uri: str | None = None):
+    """An MlflowClient on ``uri`` (tracking and registry on the same store)."""
+    _quiet()
+    from mlflow.tracking import MlflowClient
+
+    uri = resolve_uri(uri)
+    return MlflowClient(tracking_uri=uri, registry_uri=uri)
+
+
+def init_store(uri: str | None = None) -> str:
+    """Create and migrate the store once (before any worker starts) and check it answers."""
+    uri = resolve_uri(uri)
+    if uri.startswith("file:") or "://" not in uri:
+        raise TrackingError(f"tracking URI {uri!r}: use sqlite:///PATH, postgresql://... or http://")
+    try:
+        client(uri).search_experiments(max_results=1)
+    except Exception as e:  # noqa: BLE001 - any failure here means "store unusable"
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise TrackingError(f"tracking store {uri!r} is not reachable: {first[:200]}") from None
+    return uri
+
+
+def _artifact_root(uri: str, study: str) -> str | None:
+    if uri.startswith("sqlite:///"):
+        db = Path(uri[len("sqlite:///") :]).resolve()
+        return (db.parent / "mlartifacts" / study).as_uri()
+    return None  # a tracking server chooses (artifact proxying)
+
+
+def experiment_id(c, study: str, uri: str) -> str:
+    """Id of the experiment named ``study``, created if needed (safe under races)."""
+    exp = c.get_experiment_by_name(study)
+    if exp is not None:
+        return exp.experiment_id
+    try:
+        return c.create_experiment(study, artifact_location=_artifact_root(uri, study))
+    except Exception:  # noqa: BLE001 - another worker created it first
+        exp = c.get_experiment_by_name(study)
+        if exp is None:
+            raise
+        return exp.experiment_id
+
+
+def find_run(c, exp_id: str, cell_key: str):
+    """The newest run of ``cell_key`` in the experiment, or None."""
+    runs = c.search_runs(
+        [exp_id], filter_string=f"tags.`{TAG}cell` = '{cell_key}'", max_results=5,
+        order_by=["attributes.start_time DESC"],
+    )
+    return runs[0] if runs else None
+
+
+def _git_commit() -> str | None:
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5,
+            cwd=Path(__file__).resolve().parent,
+        )
+        return out.stdout.strip() or None
+    except (OSError, subprocess.SubprocessError):
+        return None
+
+
+class RunTracker:
+    """One cell's MLflow run: open (new or resumed), metrics, checkpoints, finish."""
+
+    def __init__(self, cfg: RunConfig, uri: str | None = None, extra_tags: dict | None = None):
+        self.cfg = cfg
+        self.uri = init_store(uri)
+        self.c = client(self.uri)
+        self.exp_id = experiment_id(self.c, cfg.study, self.uri)
+        self.extra_tags = extra_tags or {}
+        self.run_id: str = ""
+        self.status = "new"
+        self._last_step: dict[str, int] = {}
+
+    def open(self) -> str:
+        """Find or create the cell's run. Returns "new", "resume" or "finished"."""
+        run = find_run(self.c, self.exp_id, self.cfg.cell_key)
+        if run is not None and run.info.status == "FINISHED":
+            self.run_id, self.status = run.info.run_id, "finished"
+            return self.status
+        if run is not None:
+            self.run_id, self.status = run.info.run_id, "resume"
+            self.c.update_run(self.run_id, status="RUNNING")
+            return self.status
+        cfg = self.cfg
+        tags = {
+            f"{TAG}study": cfg.study,
+            f"{TAG}algorithm": cfg.algorithm,
+            f"{TAG}memory": cfg.memory,
+            f"{TAG}seed": str(cfg.seed),
+            f"{TAG}cell": cfg.cell_key,
+            f"{TAG}config_hash": cfg.config_hash,
+            "mlflow.runName": cfg.run_name,
+            **{k: str(v) for k, v in self.extra_tags.items()},
+        }
+        commit = _git_commit()
+        if commit:
+            tags["mlflow.source.git.commit"] = commit
+        run = self.c.create_run(self.exp_id, tags=tags, run_name=cfg.run_name)
+        self.run_id = run.info.run_id
+        from mlflow.entities import Param
+
+        params = [Param(k, v) for k, v in cfg.to_params().items()]
+        for i in range(0, len(params), 100):
+            self.c.log_batch(self.run_id, params=params[i : i + 100])
+        self.status = "new"
+        return self.status
+
+    # --- metrics -----------------------------------------------------------------------
+    def _logged_until(self, key: str) -> int:
+        if key not in self._last_step:
+            hist = self.c.get_metric_history(self.run_id, key)
+            self._last_step[key] = max((m.step for m in hist), default=-1)
+        return self._last_step[key]
+
+    def log_records(self, records: list[tuple[str, float, int, int]]) -> None:
+        """Log (key, value, step, timestamp_ms) records in batches; a record whose step is not
+        past what the run already holds for that key is skipped, so re-logging after a crash
+        never duplicates a step."""
+        from mlflow.entities import Metric
+
+        fresh = [r for r in records if r[2] > self._logged_until(r[0])]
+        metrics = [Metric(k, float(v), int(ts), int(s)) for k, v, s, ts in fresh]
+        for i in range(0, len(metrics), 1000):
+            self.c.log_batch(self.run_id, metrics=metrics[i : i + 1000])
+        for k, _, s, _ in fresh:
+            self._last_step[k] = max(self._last_step.get(k, -1), s)
+
+    def set_tags(self, tags: dict[str, Any]) -> None:
+        from mlflow.entities import RunTag
+
+        self.c.log_batch(self.run_id, tags=[RunTag(k, str(v)) for k, v in tags.items()])
+
+    # --- checkpoints -------------------------------------------------------------------
+    def save_checkpoint(self, payload: dict, episodes: int) -> None:
+        """Write ``payload`` atomically as ``checkpoints/ckpt-EPISODES.pt`` of the run, then
+        point ``checkpoints/latest.json`` at it. A kill during the copy leaves the pointer on
+        the previous complete checkpoint."""
+        import torch
+
+        name = f"ckpt-{episodes:06d}.pt"
+        with tempfile.TemporaryDirectory() as tmp:
+            path = Path(tmp) / name
+            torch.save(payload, path.with_suffix(".part"))
+            os.replace(path.with_suffix(".part"), path)
+            digest = hashlib.sha256(path.read_bytes()).hexdigest()
+            self.c.log_artifact(self.run_id, str(path), CKPT_DIR)
+            pointer = Path(tmp) / "latest.json"
+            pointer.write_text(json.dumps({"file": name, "sha256": digest, "episodes": episodes}))
+            self.c.log_artifact(self.run_id, str(pointer), CKPT_DIR)
+        self._prune_checkpoints(keep=name)
+
+    def _prune_checkpoints(self, keep: str) -> None:
+        """Delete older checkpoint files where the artifact store allows it."""
+        try:
+            from mlflow.artifacts import get_artifact_repository  # type: ignore[attr-defined]
+        except ImportError:
+            from mlflow.store.artifact.artifact_repository_registry import (
+                get_artifact_repository,
+            )
+        try:
+            root = self.c.get_run(self.run_id).info.artifact_uri
+            repo = get_artifact_repository(root)
+            for f in repo.list_artifacts(CKPT_DIR):
+                base = f.path.rsplit("/", 1)[-1]
+                if base.startswith("ckpt-") and base != keep:
+                    repo.delete_artifacts(f.path)
+        except Exception as e:  # noqa: BLE001 - pruning is best effort
+            log.debug("could not prune checkpoints: %s", e)
+
+    def load_checkpoint(self) -> dict | None:
+        """The run's latest checkpoint, or None if it has none. Raises CheckpointError if the
+        file is corrupted."""
+        from pongexp.checkpoint import read_checkpoint
+
+        with tempfile.TemporaryDirectory() as tmp:
+            try:
+                pointer = self.c.download_artifacts(self.run_id, f"{CKPT_DIR}/latest.json", tmp)
+            except Exception:  # noqa: BLE001 - no checkpoint logged yet
+                return None
+            meta = json.loads(Path(pointer).read_text())
+            path = self.c.download_artifacts(self.run_id, f"{CKPT_DIR}/{meta['file']}", tmp)
+            return read_checkpoint(path, meta.get("sha256"))
+
+    # --- end ---------------------------------------------------------------------------
+    def finish(self, totals: dict[str, float], net, model_meta: dict[str, Any]) -> str | None:
+        """Final metrics, the model (registered when asked), status FINISHED.
+        Returns the registered model version, if any."""
+        now = int(time.time() * 1000)
+        self.log_records([(k, v, 0, now) for k, v in totals.items()])
+        version = None
+        if self.cfg.register_model:
+            version = self._register(net, model_meta)
+        self.c.set_terminated(self.run_id, status="FINISHED")
+        return version
+
+    def fail(self, reason: str, status: str = "FAILED") -> None:
+        """Mark the run FAILED (or KILLED) with the reason as a tag."""
+        if self.run_id:
+            self.set_tags({f"{TAG}failure": reason[:4000]})
+            self.c.set_terminated(self.run_id, status=status)
+
+    def _register(self, net, meta: dict[str, Any]) -> str:
+        from pongexp.model_io import log_policy
+
+        name = self.cfg.registered_model_name
+        for mv in self.c.search_model_versions(f"name = '{name}'"):
+            if mv.run_id == self.run_id:
+                return mv.version  # registered before a crash: do not register twice
+        return log_policy(self, net, meta)

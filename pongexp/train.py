@@ -1,0 +1,385 @@
+"""The training loop shared by all four methods: act, store, learn, log, checkpoint, resume."""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from pongexp.checkpoint import CheckpointError
+from pongexp.config import RunConfig
+from pongexp.env import FrameStacker, make_env
+from pongexp.learner import Learner, epsilon_at
+from pongexp.nets import HIDDEN, QNetwork
+from pongexp.replay import ReplayBuffer
+
+CKPT_VERSION = 1
+
+
+class TrainingDiverged(RuntimeError):
+    """The loss became NaN or infinite."""
+
+
+@dataclass
+class TrainResult:
+    """What a call to ``train`` did."""
+
+    status: str  # "finished", or "skipped" when the cell's run had already finished
+    run_id: str = ""
+    episodes: int = 0
+    steps: int = 0
+    updates: int = 0
+    wall_seconds: float = 0.0
+    rewards: list[float] = field(default_factory=list)
+    model_version: str | None = None
+    resumed_from: int | None = None
+
+
+def resolve_device(name: str) -> torch.device:
+    """``auto``: CUDA where torch sees a GPU, else the CPU."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ValueError("device: cuda requested but torch sees no GPU")
+    return torch.device(name)
+
+
+class Progress:
+    """Episodes, smoothed reward and steps/s: a live bar on a terminal, else a line every 30 s."""
+
+    def __init__(self, total: int, label: str, enabled: bool = True):
+        self.enabled, self.total, self.label = enabled, total, label
+        self.bar = None
+        self._last = 0.0
+        if enabled and sys.stderr.isatty():
+            from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn
+            from rich.progress import Progress as RichProgress
+
+            self.bar = RichProgress(
+                TextColumn("[bold]{task.description}"),
+                BarColumn(),
+                MofNCompleteColumn(),
+                TextColumn("{task.fields[info]}"),
+                TimeElapsedColumn(),
+                transient=False,
+            )
+            self.task = self.bar.add_task(label, total=total or None, info="")
+            self.bar.start()
+
+    def update(self, episodes: int, smooth: float, steps: int, sps: float) -> None:
+        if not self.enabled:
+            return
+        info = f"reward(ewma) {smooth:+6.2f}  steps {steps:,}  {sps:,.0f} steps/s"
+        if self.bar is not None:
+            self.bar.update(self.task, completed=episodes, info=info)
+        elif time.monotonic() - self._last > 30:
+            self._last = time.monotonic()
+            tot = f"/{self.total}" if self.total else ""
+            print(f"{self.label}: episode {episodes}{tot}  {info}", file=sys.stderr, flush=True)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.stop()
+
+
+class Trainer:
+    """One run of one cell. ``env`` defaults to Pong; ``tracker`` (a RunTracker) may be None
+    to train without MLflow. ``on_episode(index, rewards)`` is called after each episode
+    (the tuner's pruning hook); an exception there stops the run."""
+
+    def __init__(
+        self,
+        cfg: RunConfig,
+        env=None,
+        tracker=None,
+        progress: bool = True,
+        on_episode: Callable[[int, list[float]], None] | None = None,
+    ):
+        self.cfg = cfg
+        self.env = env if env is not None else make_env(cfg)
+        self.tracker = tracker
+        self.progress_enabled = progress
+        self.on_episode = on_episode
+        self.device = resolve_device(cfg.device)
+        if cfg.torch_threads:
+            torch.set_num_threads(cfg.torch_threads)
+        torch.manual_seed(cfg.seed)
+        obs_shape = (cfg.frame_stack, *self.env.frame_shape)
+        self.net = QNetwork(obs_shape, self.env.n_actions, cfg.memory).to(self.device)
+        self.target = QNetwork(obs_shape, self.env.n_actions, cfg.memory).to(self.device)
+        self.learner = Learner(cfg, self.net, self.target, self.device)
+        self.buffer = ReplayBuffer(
+            self.env.num_envs,
+            cfg.replay_size,
+            self.env.frame_shape,
+            cfg.frame_stack,
+            HIDDEN if self.net.recurrent else 0,
+            seed=cfg.seed,
+        )
+        self.rng = np.random.default_rng(cfg.seed)
+        # counters that a checkpoint carries
+        self.steps = 0
+        self.episodes = 0
+        self.wall_before = 0.0
+        self.update_credit = 0.0
+        self.next_sync = cfg.target_update
+        self.rewards: list[float] = []
+        self.pending: list[list] = []  # metric records not yet confirmed in MLflow
+        self._loss_acc: list[float] = []
+        self._q_acc: list[float] = []
+
+    # --- checkpoint --------------------------------------------------------------------
+    def _payload(self, wall: float) -> dict:
+        return {
+            "version": CKPT_VERSION,
+            "config_hash": self.cfg.config_hash,
+            "net": self.net.state_dict(),
+            "target": self.target.state_dict(),
+            "opt": self.learner.opt.state_dict(),
+            "counters": {
+                "steps": self.steps,
+                "episodes": self.episodes,
+                "updates": self.learner.updates,
+                "wall_seconds": wall,
+                "update_credit": self.update_credit,
+                "next_sync": self.next_sync,
+            },
+            "rng": {
+                "numpy": json.dumps(self.rng.bit_generator.state),
+                "torch": torch.get_rng_state(),
+                "learner": self.learner.gen.get_state(),
+            },
+            "replay": self.buffer.state_dict(),
+            "rewards": list(self.rewards),
+            "pending": list(self.pending),
+        }
+
+    def _restore(self, ck: dict) -> None:
+        if ck.get("version") != CKPT_VERSION or ck.get("config_hash") != self.cfg.config_hash:
+            raise CheckpointError("checkpoint was written by another config or version")
+        self.net.load_state_dict(ck["net"])
+        self.target.load_state_dict(ck["target"])
+        self.learner.opt.load_state_dict(ck["opt"])
+        c = ck["counters"]
+        self.steps, self.episodes = int(c["steps"]), int(c["episodes"])
+        self.learner.updates = int(c["updates"])
+        self.wall_before = float(c["wall_seconds"])
+        self.update_credit = float(c["update_credit"])
+        self.next_sync = int(c["next_sync"])
+        self.rng.bit_generator.state = json.loads(ck["rng"]["numpy"])
+        torch.set_rng_state(ck["rng"]["torch"])
+        self.learner.gen.set_state(ck["rng"]["learner"])
+        self.buffer.load_state_dict(ck["replay"])
+        self.rewards = [float(r) for r in ck["rewards"]]
+        self.pending = [list(r) for r in ck["pending"]]
+
+    def _checkpoint(self, wall: float) -> None:
+        if self.tracker is None:
+            return
+        self.tracker.save_checkpoint(self._payload(wall), self.episodes)
+        self.tracker.log_records([tuple(r) for r in self.pending])
+        self.pending = []
+        smooth = _ewma(self.rewards)
+        self.tracker.set_tags(
+            {"pongexp.progress": f"episode {self.episodes}, reward(ewma) {smooth:+.2f}"}
+        )
+
+    # --- acting ------------------------------------------------------------------------
+    def _act(self, stack: np.ndarray, state, eps: float):
+        obs = torch.from_numpy(stack).to(self.device)
+        with torch.no_grad(), self.learner._autocast():
+            if self.net.recurrent:
+                q, state = self.net(obs.unsqueeze(0), state)
+                q = q[0]
+            else:
+                q = self.net(obs)
+        actions = q.argmax(1).cpu().numpy()
+        explore = self.rng.random(len(actions)) < eps
+        if explore.any():
+            actions[explore] = self.rng.integers(0, self.env.n_actions, int(explore.sum()))
+        return actions, state
+
+    def _learn(self, n_new: int, eps: float) -> None:
+        cfg = self.cfg
+        if self.steps < cfg.learning_starts or len(self.buffer) < cfg.batch_size + cfg.seq_len:
+            return
+        self.update_credit += n_new / cfg.train_every
+        while self.update_credit >= 1.0:
+            self.update_credit -= 1.0
+            if self.net.recurrent:
+                n_seq = max(1, cfg.batch_size // cfg.seq_len)
+                batch = self.buffer.sample_sequences(n_seq, cfg.burn_in + cfg.seq_len)
+            else:
+                batch = self.buffer.sample(cfg.batch_size)
+            loss, q = self.learner.update(batch, eps)
+            if not math.isfinite(loss):
+                raise TrainingDiverged(f"loss became {loss} at step {self.steps}")
+            self._loss_acc.append(loss)
+            self._q_acc.append(q)
+
+    # --- the loop ----------------------------------------------------------------------
+    def run(self) -> TrainResult:
+        """Train until the budget is spent; resume first if the cell's run has a checkpoint."""
+        cfg = self.cfg
+        result = TrainResult(status="finished")
+        if self.tracker is not None:
+            status = self.tracker.open()
+            result.run_id = self.tracker.run_id
+            if status == "finished":
+                result.status = "skipped"
+                return result
+            if status == "resume":
+                ck = self.tracker.load_checkpoint()
+                if ck is not None:
+                    self._restore(ck)
+                    result.resumed_from = self.episodes
+        try:
+            self._loop(result)
+        except KeyboardInterrupt:
+            if self.tracker is not None:
+                self.tracker.fail("interrupted", status="KILLED")
+            raise
+        except Exception as e:
+            if self.tracker is not None:
+                self.tracker.fail(f"{type(e).__name__}: {e}")
+            raise
+        return result
+
+    def _budget_left(self) -> bool:
+        cfg = self.cfg
+        if cfg.episodes and self.episodes >= cfg.episodes:
+            return False
+        return not (cfg.total_steps and self.steps >= cfg.total_steps)
+
+    def _loop(self, result: TrainResult) -> None:
+        cfg, env, buf = self.cfg, self.env, self.buffer
+        n = env.num_envs
+        t_start = time.monotonic()
+        ts_ms = lambda: int(time.time() * 1000)  # noqa: E731
+        # Each (re)start begins fresh games, seeded by how many episodes are already done.
+        frames = env.reset(seed=cfg.seed * 100_003 + self.episodes * 101)
+        first = np.ones(n, dtype=bool)
+        has_action = np.ones(n, dtype=bool)
+        stacker = FrameStacker(n, cfg.frame_stack, env.frame_shape)
+        state = self.net.initial_state(n, self.device) if self.net.recurrent else None
+        ep_ret = np.zeros(n, dtype=np.float64)
+        ep_len = np.zeros(n, dtype=np.int64)
+        progress = Progress(cfg.episodes, cfg.run_name, self.progress_enabled)
+        next_log = (self.steps // cfg.log_every + 1) * cfg.log_every
+        sps_t, sps_steps = time.monotonic(), self.steps
+        try:
+            while self._budget_left():
+                eps = epsilon_at(self.steps, cfg)
+                stack = stacker.push(frames, first)
+                state_in = None
+                if state is not None:
+                    keep = torch.from_numpy(~first).to(self.device).float().view(1, n, 1)
+                    state = (state[0] * keep, state[1] * keep)
+                    state_in = (state[0][0].cpu().numpy(), state[1][0].cpu().numpy())
+                actions, state = self._act(stack, state, eps)
+                next_frames, rew, term, trunc = env.step(actions)
+                buf.add(frames, first, actions, rew, term & has_action, has_action, state_in)
+                n_new = int(has_action.sum())
+                self.steps += n_new
+                ep_ret += rew * has_action
+                ep_len += has_action
+                done = (term | trunc) & has_action
+                self._learn(n_new, eps)
+                if cfg.target_update and self.steps >= self.next_sync:
+                    self.learner.sync_target()
+                    self.next_sync = self.steps + cfg.target_update
+                for e in np.flatnonzero(done):
+                    self._end_episode(float(ep_ret[e]), int(ep_len[e]), t_start, ts_ms())
+                    ep_ret[e], ep_len[e] = 0.0, 0
+                    if not self._budget_left():
+                        break
+                if done.any() and not cfg.target_update:
+                    self.learner.sync_target()  # the paper: θ⁻ ← θ at each episode start
+                if self.steps >= next_log:
+                    now = time.monotonic()
+                    sps = (self.steps - sps_steps) / max(now - sps_t, 1e-9)
+                    sps_t, sps_steps = now, self.steps
+                    self._log_interval(eps, sps, ts_ms())
+                    next_log = (self.steps // cfg.log_every + 1) * cfg.log_every
+                    progress.update(self.episodes, _ewma(self.rewards), self.steps, sps)
+                frames = next_frames
+                first = ~has_action  # a frame after an episode's last one starts a new one
+                has_action = ~done
+        finally:
+            progress.close()
+        wall = self.wall_before + time.monotonic() - t_start
+        if self.tracker is not None:
+            self._checkpoint(wall)
+            totals = {
+                "total_steps": self.steps,
+                "total_episodes": self.episodes,
+                "wall_seconds": wall,
+                "total_updates": self.learner.updates,
+            }
+            meta = {
+                "algorithm": cfg.algorithm,
+                "memory": cfg.memory,
+                "obs_shape": [cfg.frame_stack, *env.frame_shape],
+                "n_actions": env.n_actions,
+                "game": cfg.game,
+                "frame_skip": cfg.frame_skip,
+                "repeat_action_probability": cfg.repeat_action_probability,
+                "max_episode_frames": cfg.max_episode_frames,
+                "study": cfg.study,
+                "seed": cfg.seed,
+            }
+            result.model_version = self.tracker.finish(totals, self.net, meta)
+        result.episodes, result.steps = self.episodes, self.steps
+        result.updates, result.wall_seconds = self.learner.updates, wall
+        result.rewards = list(self.rewards)
+
+    def _end_episode(self, reward: float, length: int, t_start: float, ts: int) -> None:
+        i = self.episodes
+        self.episodes += 1
+        self.rewards.append(reward)
+        wall = self.wall_before + time.monotonic() - t_start
+        self.pending += [
+            ["episode_reward", reward, i, ts],
+            ["episode_length", length, i, ts],
+            ["episode_steps", self.steps, i, ts],
+            ["episode_wall_seconds", wall, i, ts],
+        ]
+        if self.on_episode is not None:
+            self.on_episode(i, self.rewards)
+        if self.episodes % self.cfg.checkpoint_every == 0 and self._budget_left():
+            self._checkpoint(wall)
+
+    def _log_interval(self, eps: float, sps: float, ts: int) -> None:
+        s = self.steps
+        recs = [["epsilon", eps, s, ts], ["steps_per_second", sps, s, ts]]
+        if self._loss_acc:
+            recs += [
+                ["loss", float(np.mean(self._loss_acc)), s, ts],
+                ["q_mean", float(np.mean(self._q_acc)), s, ts],
+                ["updates", self.learner.updates, s, ts],
+            ]
+            self._loss_acc, self._q_acc = [], []
+        self.pending += recs
+
+
+def _ewma(x: list[float], alpha: float = 0.1) -> float:
+    if not x:
+        return float("nan")
+    m = x[0]
+    for v in x[1:]:
+        m = alpha * v + (1 - alpha) * m
+    return m
+
+
+def train(cfg: RunConfig, tracking_uri: str | None = None, progress: bool = True, **kw):
+    """Train one cell with MLflow tracking; see ``Trainer``."""
+    from pongexp.tracking import RunTracker
+
+    tracker = RunTracker(cfg, tracking_uri)
+    return Trainer(cfg, tracker=tracker, progress=progress, **kw).run()
