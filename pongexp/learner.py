@@ -111,27 +111,13 @@ class Learner:
         return q_sa, self._bootstrap(q_next, b, epsilon), None
 
     def _q_sequences(self, b: SequenceBatch, epsilon: float):
-        k = self.cfg.burn_in
         length = b.actions.shape[0]
         with self._autocast():
             with torch.no_grad():
                 q_t, _ = self.target(b.obs, b.state)  # [L+1,B,A]
-                state = b.state
-                if k:
-                    _, state = self.net(b.obs[:k], state)
-            q, _ = self.net(b.obs[k:length], state)  # [L-k,B,A]
-        q_sa = q.float().gather(-1, b.actions[k:].unsqueeze(-1)).squeeze(-1)
-        tail = SequenceBatch(
-            obs=b.obs,
-            actions=b.actions[k:],
-            rewards=b.rewards[k:],
-            terminated=b.terminated[k:],
-            mask=b.mask[k:],
-            next_actions=b.next_actions[k:],
-            next_valid=b.next_valid[k:],
-            state=b.state,
-        )
-        return q_sa, self._bootstrap(q_t[k + 1 :], tail, epsilon), tail.mask
+            q, _ = self.net(b.obs[:length], b.state)  # burn-in steps are masked in the loss
+        q_sa = q.float().gather(-1, b.actions.unsqueeze(-1)).squeeze(-1)
+        return q_sa, self._bootstrap(q_t[1:], b, epsilon), b.mask
 
     def update(self, batch: Batch | SequenceBatch, epsilon: float) -> tuple[float, float]:
         """One gradient step; returns (loss, mean Q of the taken actions)."""

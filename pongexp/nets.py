@@ -6,6 +6,7 @@ import torch
 from torch import nn
 
 HIDDEN = 256
+CHANNELS_LAST = False  # measured by `pongexp bench`; see README "Speed"
 
 State = tuple[torch.Tensor, torch.Tensor]
 
@@ -28,7 +29,8 @@ class QNetwork(nn.Module):
 
     ``memory="none"``: ``forward(obs[B,C,H,W]) -> q[B,A]``.
     ``memory="lstm"``: ``forward(obs[T,B,C,H,W], state) -> (q[T,B,A], state)``; ``state`` is
-    ``(h, c)``, each ``[1,B,256]``, and ``None`` means zeros.
+    ``(h, c)``, each ``[1,B,256]``, and ``None`` means zeros. The caller zeroes the state of a
+    game whose episode starts (acting), and replay never lets a sequence cross an episode.
     """
 
     def __init__(self, obs_shape: tuple[int, int, int], n_actions: int, memory: str = "none"):
@@ -52,7 +54,7 @@ class QNetwork(nn.Module):
     def features(self, obs: torch.Tensor) -> torch.Tensor:
         """Torso features of uint8 frames [N,C,H,W]."""
         x = obs.float().div_(255.0)
-        if obs.device.type == "cpu":
+        if CHANNELS_LAST:
             x = x.contiguous(memory_format=torch.channels_last)
         return self.torso(x)
 

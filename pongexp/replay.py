@@ -8,8 +8,11 @@ Stacked observations are rebuilt at sampling time from the last ``stack`` frames
 clamped to the first frame of the entry's episode, the same rule as ``FrameStacker``.
 
 ``sample`` draws transitions (memory = "none"); ``sample_sequences`` draws R2D2-style
-sequences with the recurrent state stored at acting time (memory = "lstm"). Steps of a
-sequence past the end of its first episode are masked out.
+sequences (memory = "lstm"): an anchor transition t is drawn uniformly, the sequence starts
+``burn_in`` steps earlier from the recurrent state the actor stored there, and those burn-in
+steps carry no loss. If the episode began less than ``burn_in`` steps before t, the sequence
+starts at the episode's first step from the zero state instead (exact, so no burn-in). Steps
+past the end of the episode are masked, so no sequence crosses an episode boundary.
 """
 
 from __future__ import annotations
@@ -38,8 +41,8 @@ class Batch:
 @dataclass
 class SequenceBatch:
     """Sequences, time-major: obs [L+1,B,K,H,W] (the last is the final step's next obs);
-    actions, rewards, terminated, mask, next_actions, next_valid [L,B]; state = (h, c)
-    stored at acting time for the first step, each [1,B,hidden]."""
+    actions, rewards, terminated, mask (loss-bearing steps), next_actions, next_valid [L,B];
+    state = (h, c) stored at acting time for the first step, each [1,B,hidden]."""
 
     obs: torch.Tensor
     actions: torch.Tensor
@@ -110,11 +113,11 @@ class ReplayBuffer:
         self.t += 1
 
     # --- sampling ----------------------------------------------------------------------
-    def _draw_starts(self, n: int, length: int) -> tuple[np.ndarray, np.ndarray]:
-        """``n`` (game, absolute index) pairs whose first transition is valid and whose
-        ``length`` steps plus one next entry are all still held."""
-        lo = max(0, self.t - self.cap + self.stack - 1)
-        hi = self.t - 1 - length  # last start whose final next-entry is written
+    def _draw(self, n: int, lo_extra: int = 0, ahead: int = 1) -> tuple[np.ndarray, np.ndarray]:
+        """``n`` (game, absolute index) pairs of valid transitions t whose entries from
+        ``t - lo_extra`` (less the frame stack) to ``t + ahead`` are all still held."""
+        lo = max(0, self.t - self.cap + self.stack - 1) + lo_extra
+        hi = self.t - 1 - ahead
         if hi < lo:
             raise ValueError("replay holds too few entries to sample from")
         envs, ts = [], []
@@ -143,7 +146,7 @@ class ReplayBuffer:
 
     def sample(self, batch_size: int) -> Batch:
         """``batch_size`` transitions (s, a, r, terminal, s', a') drawn uniformly."""
-        e, t = self._draw_starts(batch_size, 1)
+        e, t = self._draw(batch_size)
         s, s1 = t % self.cap, (t + 1) % self.cap
         obs = self._stacks(e, t)
         nxt = self._stacks(e, t + 1)
@@ -157,16 +160,19 @@ class ReplayBuffer:
             next_valid=torch.from_numpy(self.has_action[e, s1]),
         )
 
-    def sample_sequences(self, n_seq: int, length: int) -> SequenceBatch:
-        """``n_seq`` sequences of ``length`` steps starting at a valid transition."""
-        e, t0 = self._draw_starts(n_seq, length)
+    def sample_sequences(self, n_seq: int, burn_in: int, seq_len: int) -> SequenceBatch:
+        """``n_seq`` sequences of ``burn_in + seq_len`` steps (see the module docstring)."""
+        length = burn_in + seq_len
+        e, anchor = self._draw(n_seq, lo_extra=burn_in, ahead=length)
+        ep0 = self.ep_start[e, anchor % self.cap]
+        t0 = np.maximum(anchor - burn_in, ep0)
         tt = t0[None, :] + np.arange(length + 1)[:, None]  # [L+1, B] absolute indices
         ee = np.broadcast_to(e[None, :], tt.shape)
         slot = tt % self.cap
-        same_ep = self.ep_start[ee, slot] == self.ep_start[e, t0 % self.cap][None, :]
-        step_slot, next_slot = slot[:-1], slot[1:]
-        e_l = ee[:-1]
-        mask = self.has_action[e_l, step_slot] & same_ep[:-1] & same_ep[1:]
+        same = self.ep_start[ee, slot] == self.ep_start[e, t0 % self.cap][None, :]
+        step_slot, e_l = slot[:-1], ee[:-1]
+        past_burn_in = (tt[:-1] >= anchor[None, :]) | (t0 == ep0)[None, :]
+        mask = self.has_action[e_l, step_slot] & same[:-1] & same[1:] & past_burn_in
         s0 = t0 % self.cap
         h = torch.from_numpy(self.h[e, s0]).unsqueeze(0)
         c = torch.from_numpy(self.c[e, s0]).unsqueeze(0)
@@ -176,8 +182,8 @@ class ReplayBuffer:
             rewards=torch.from_numpy(self.rewards[e_l, step_slot]),
             terminated=torch.from_numpy(self.terminated[e_l, step_slot]),
             mask=torch.from_numpy(mask),
-            next_actions=torch.from_numpy(self.actions[e_l, next_slot]),
-            next_valid=torch.from_numpy(self.has_action[e_l, next_slot]),
+            next_actions=torch.from_numpy(self.actions[e_l, slot[1:]]),
+            next_valid=torch.from_numpy(self.has_action[e_l, slot[1:]]),
             state=(h, c),
         )
 

@@ -214,7 +214,7 @@ class Trainer:
             self.update_credit -= 1.0
             if self.net.recurrent:
                 n_seq = max(1, cfg.batch_size // cfg.seq_len)
-                batch = self.buffer.sample_sequences(n_seq, cfg.burn_in + cfg.seq_len)
+                batch = self.buffer.sample_sequences(n_seq, cfg.burn_in, cfg.seq_len)
             else:
                 batch = self.buffer.sample(cfg.batch_size)
             loss, q = self.learner.update(batch, eps)

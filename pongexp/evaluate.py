@@ -1,0 +1,60 @@
+"""Test games: a greedy policy plays N games over a vector env, seeded and reproducible."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from pongexp.env import FrameStacker
+from pongexp.nets import HIDDEN
+
+
+def play(
+    policy,
+    env,
+    games: int,
+    seed: int,
+    frame_stack: int = 4,
+    epsilon: float = 0.0,
+    record: bool = False,
+) -> tuple[np.ndarray, list[np.ndarray]]:
+    """Play ``games`` games; returns (rewards in game order, frames of game 0 if ``record``).
+
+    ``policy(obs[B,K,H,W] uint8, h, c) -> (q, h, c)`` is an ``ExportedPolicy`` or the
+    TorchScript loaded from the registry. Game ``g`` is played by env ``g % num_envs``, so
+    which games are kept does not depend on how long they last (no bias to short games).
+    """
+    n = env.num_envs
+    quota = np.array([len(range(e, games, n)) for e in range(n)])
+    results: list[list[float]] = [[] for _ in range(n)]
+    rng = np.random.default_rng(seed)
+    frames = env.reset(seed=seed)
+    first = np.ones(n, dtype=bool)
+    has_action = np.ones(n, dtype=bool)
+    stacker = FrameStacker(n, frame_stack, env.frame_shape)
+    h = torch.zeros(1, n, HIDDEN)
+    c = torch.zeros(1, n, HIDDEN)
+    ret = np.zeros(n)
+    movie: list[np.ndarray] = []
+    with torch.inference_mode():
+        while any(len(r) < q for r, q in zip(results, quota, strict=True)):
+            stack = stacker.push(frames, first)
+            if record and not results[0]:
+                movie.append(frames[0].copy())
+            keep = torch.from_numpy(~first).float().view(1, n, 1)
+            q, h, c = policy(torch.from_numpy(stack), h * keep, c * keep)
+            actions = q.argmax(1).numpy()
+            if epsilon > 0:
+                explore = rng.random(n) < epsilon
+                actions[explore] = rng.integers(0, q.shape[1], int(explore.sum()))
+            frames, rew, term, trunc = env.step(actions)
+            ret += rew * has_action
+            done = (term | trunc) & has_action
+            for e in np.flatnonzero(done):
+                if len(results[e]) < quota[e]:
+                    results[e].append(float(ret[e]))
+                ret[e] = 0.0
+            first = ~has_action
+            has_action = ~done
+    ordered = [results[g % n][g // n] for g in range(games)]
+    return np.array(ordered), movie

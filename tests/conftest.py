@@ -1,0 +1,40 @@
+"""Shared fixtures: a temporary MLflow store per test, small configs."""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+sys.path.insert(0, str(Path(__file__).parent))
+torch.set_num_threads(1)
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture
+def store(tmp_path, monkeypatch):
+    """A fresh SQLite MLflow store in a temporary directory; the test runs inside it."""
+    monkeypatch.chdir(tmp_path)
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
+    from pongexp.tracking import init_store
+
+    init_store(uri)
+    return uri
+
+
+def pongexp_cmd() -> list[str]:
+    """The installed console script next to this interpreter."""
+    exe = Path(sys.executable).with_name("pongexp")
+    return [str(exe)] if exe.exists() else [sys.executable, "-m", "pongexp.cli"]
+
+
+@pytest.fixture
+def cli_env(store):
+    env = dict(os.environ)
+    env["MLFLOW_TRACKING_URI"] = store
+    return env

@@ -1,0 +1,77 @@
+import dataclasses
+
+import pytest
+
+from pongexp.config import ConfigError, RunConfig, load_study, make_config, parse_override
+
+
+def test_defaults_are_the_papers_settings():
+    c = RunConfig()
+    assert (c.lr, c.loss, c.gamma, c.batch_size, c.replay_size) == (1e-4, "mse", 0.99, 128, 10_000)
+    assert (c.eps_start, c.eps_end, c.eps_decay_steps) == (1.0, 0.02, 200_000)
+    assert (c.episodes, c.train_every, c.target_update) == (400, 1, 0)
+    assert (c.frame_skip, c.repeat_action_probability, c.max_episode_frames) == (4, 0.25, 108_000)
+
+
+@pytest.mark.parametrize(
+    "values, needle",
+    [
+        ({"algorithm": "ppo"}, "algorithm"),
+        ({"lr": -1.0}, "lr"),
+        ({"lr": 0.0}, "lr"),
+        ({"batch_size": "32"}, "batch_size"),
+        ({"batch_size": 2.5}, "batch_size"),
+        ({"eps_end": 1.5}, "eps_end"),
+        ({"no_such_knob": 1}, "no_such_knob"),
+        ({"register_model": 1}, "register_model"),
+    ],
+)
+def test_bad_values_name_the_key(values, needle):
+    with pytest.raises(ConfigError) as e:
+        make_config(values)
+    msg = str(e.value)
+    assert needle in msg and "\n" not in msg
+
+
+def test_int_is_accepted_for_float_fields():
+    assert make_config({"lr": 1}).lr == 1.0
+
+
+def test_override_parsing():
+    assert parse_override("lr=3e-4") == ("lr", 3e-4)
+    assert parse_override("algorithm=sarsa") == ("algorithm", "sarsa")
+    assert parse_override("precision = \"bf16\"") == ("precision", "bf16")
+    with pytest.raises(ConfigError):
+        parse_override("bogus=1")
+
+
+def test_paper_study_has_the_grid(tmp_path):
+    from conftest import REPO
+
+    study = load_study(REPO / "studies" / "paper.toml")
+    cells = study.cells()
+    assert study.name == "paper" and len(cells) == 4 * 5
+    assert {(c.algorithm, c.memory) for c in cells} == {
+        (a, m) for a in ("dqn", "sarsa") for m in ("none", "lstm")
+    }
+    assert len({c.cell_key for c in cells}) == 20
+    one = study.run_config({"algorithm": "sarsa", "memory": "lstm", "seed": 3})
+    assert (one.algorithm, one.memory, one.seed, one.study) == ("sarsa", "lstm", 3, "paper")
+
+
+def test_study_errors(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[study]\nname="x"\n[grid]\nseed = []\n')
+    with pytest.raises(ConfigError, match="empty axis"):
+        load_study(bad)
+    bad.write_text('[run]\nlearning_rate = 1e-3\n')
+    with pytest.raises(ConfigError, match="learning_rate"):
+        load_study(bad)
+    with pytest.raises(ConfigError, match="not found"):
+        load_study(tmp_path / "missing.toml")
+
+
+def test_config_hash_ignores_bookkeeping_only():
+    a = RunConfig()
+    assert dataclasses.replace(a, log_every=7).config_hash == a.config_hash
+    assert dataclasses.replace(a, lr=3e-4).config_hash != a.config_hash

@@ -1,0 +1,62 @@
+"""TD targets and loss against hand-computed values."""
+
+import pytest
+import torch
+
+from pongexp.config import make_config
+from pongexp.learner import epsilon_at, next_actions, td_loss, td_targets
+
+Q_NEXT = torch.tensor([[1.0, 3.0, 2.0], [0.5, -1.0, 4.0], [2.0, 2.5, -3.0]])
+R = torch.tensor([1.0, 0.0, -1.0])
+TERM = torch.tensor([False, True, False])
+
+
+def test_dqn_target_uses_max_and_stops_at_terminal():
+    a = next_actions(Q_NEXT, "dqn", epsilon=1.0)
+    y = td_targets(Q_NEXT, a, R, TERM, gamma=0.9)
+    # 1 + .9*3 ; terminal -> r only ; -1 + .9*2.5
+    assert torch.allclose(y, torch.tensor([3.7, 0.0, 1.25]))
+
+
+def test_sarsa_epsilon_greedy_at_zero_is_greedy():
+    a = next_actions(Q_NEXT, "sarsa", epsilon=0.0, generator=torch.Generator().manual_seed(0))
+    assert a.tolist() == [1, 2, 1]
+
+
+def test_sarsa_epsilon_greedy_at_one_is_uniform():
+    g = torch.Generator().manual_seed(0)
+    q = torch.zeros(30000, 3)
+    q[:, 0] = 1.0
+    a = next_actions(q, "sarsa", epsilon=1.0, generator=g)
+    freq = torch.bincount(a, minlength=3).float() / len(a)
+    assert torch.allclose(freq, torch.full((3,), 1 / 3), atol=0.02)
+    a_half = next_actions(q, "sarsa", epsilon=0.5, generator=g)
+    # greedy half + a third of the random half
+    assert (a_half == 0).float().mean().item() == pytest.approx(0.5 + 0.5 / 3, abs=0.02)
+
+
+def test_sarsa_stored_action_target():
+    stored = torch.tensor([2, 0, 0])
+    valid = torch.tensor([True, True, False])  # third: no stored action -> greedy
+    a = next_actions(Q_NEXT, "sarsa", 0.3, None, stored, valid, "stored")
+    assert a.tolist() == [2, 0, 1]
+    y = td_targets(Q_NEXT, a, R, TERM, gamma=0.5)
+    assert torch.allclose(y, torch.tensor([1 + 0.5 * 2.0, 0.0, -1 + 0.5 * 2.5]))
+
+
+def test_losses_and_mask():
+    q = torch.tensor([1.0, 2.0, 5.0])
+    y = torch.tensor([0.0, 0.0, 0.0])
+    assert td_loss(q, y, None, "mse").item() == pytest.approx((1 + 4 + 25) / 3)
+    mask = torch.tensor([True, True, False])
+    assert td_loss(q, y, mask, "mse").item() == pytest.approx(2.5)
+    # huber: 0.5 x^2 below 1, |x| - 0.5 above
+    assert td_loss(q, y, None, "huber").item() == pytest.approx((0.5 + 1.5 + 4.5) / 3)
+
+
+def test_epsilon_schedule_is_linear_then_flat():
+    cfg = make_config({"eps_start": 1.0, "eps_end": 0.02, "eps_decay_steps": 200_000})
+    assert epsilon_at(0, cfg) == 1.0
+    assert epsilon_at(100_000, cfg) == pytest.approx(0.51)
+    assert epsilon_at(200_000, cfg) == pytest.approx(0.02)
+    assert epsilon_at(10**7, cfg) == pytest.approx(0.02)

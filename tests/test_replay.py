@@ -1,0 +1,133 @@
+"""Replay: stored frames come back, stacks and sequences respect episode boundaries."""
+
+import numpy as np
+import pytest
+import torch
+
+from pongexp.env import FrameStacker
+from pongexp.replay import ReplayBuffer
+
+K = 4
+
+
+def frame(env, ep, step):
+    """A 2x2 frame that names its game, episode and step."""
+    return np.array([[env, ep % 256], [step % 256, 7]], dtype=np.uint8)
+
+
+def fill(buf, lengths, hidden=0):
+    """Write episodes into ``buf`` the way the trainer does (next-step autoreset).
+
+    ``lengths[e]`` is the list of episode lengths of game e; every game writes one entry per
+    vector step. The hidden state stored at an entry encodes (episode, step)."""
+    n = buf.num_envs
+    plans = []
+    for e in range(n):
+        seq = []
+        for ep, length in enumerate(lengths[e]):
+            seq += [(ep, s, True) for s in range(length)] + [(ep, length, False)]
+        plans.append(seq)
+    steps = min(len(p) for p in plans)
+    for i in range(steps):
+        frames = np.stack([frame(e, *plans[e][i][:2]) for e in range(n)])
+        first = np.array([plans[e][i][1] == 0 for e in range(n)])
+        has = np.array([plans[e][i][2] for e in range(n)])
+        ep = np.array([plans[e][i][0] for e in range(n)])
+        st = np.array([plans[e][i][1] for e in range(n)])
+        actions = (ep + st) % 6
+        rewards = st.astype(np.float32)
+        last = np.array([plans[e][i][1] == lengths[e][plans[e][i][0]] - 1 for e in range(n)])
+        state = None
+        if hidden:
+            code = (ep * 1000 + st).astype(np.float32)
+            h = np.repeat(code[:, None], hidden, 1) * (~first)[:, None]
+            state = (h, -h)
+        buf.add(frames, first, actions, rewards, last & has, has, state)
+    return steps
+
+
+def decode(stack):
+    """(game, episode, step) of each frame of a stacked obs [..., K, 2, 2]."""
+    return stack[..., 0, 0], stack[..., 0, 1], stack[..., 1, 0]
+
+
+def test_transitions_come_back_as_stored_and_never_mix_episodes():
+    buf = ReplayBuffer(2, 10_000, (2, 2), K, seed=0)
+    fill(buf, [[3, 9, 2, 12, 5], [1, 7, 6, 1, 10]])
+    b = buf.sample(4000)
+    g, ep, st = decode(b.obs.numpy())
+    g2, ep2, st2 = decode(b.next_obs.numpy())
+    assert (ep == ep[:, -1:]).all() and (ep2 == ep[:, -1:]).all()  # one episode per stack
+    assert (g == g[:, -1:]).all() and (g2 == g[:, -1:]).all()
+    cur = st[:, -1].astype(int)
+    # the stack is steps t-3..t clamped at the episode's first frame
+    want = np.maximum(cur[:, None] + np.arange(-3, 1), 0)
+    assert (st == want).all()
+    assert (st2[:, -1] == cur + 1).all()
+    assert (b.actions.numpy() == (ep[:, -1] + cur) % 6).all()
+    assert (b.rewards.numpy() == cur).all()
+    lengths = {(0, i): n for i, n in enumerate([3, 9, 2, 12, 5])}
+    lengths |= {(1, i): n for i, n in enumerate([1, 7, 6, 1, 10])}
+    ends = np.array([cur[i] == lengths[(int(g[i, -1]), int(ep[i, -1]))] - 1 for i in range(len(cur))])
+    assert (b.terminated.numpy() == ends).all() and ends.any()
+    # the next obs of a terminal step is the episode's last observation, which has no action
+    assert not b.next_valid.numpy()[ends].any()
+    assert b.next_valid.numpy()[~ends].all()
+
+
+def test_wraparound_keeps_only_whole_stacks():
+    buf = ReplayBuffer(1, 50, (2, 2), K, seed=1)
+    fill(buf, [[40, 30, 25]])
+    b = buf.sample(2000)
+    g, ep, st = decode(b.obs.numpy())
+    assert (ep == ep[:, -1:]).all()
+    held = set(range(buf.t - buf.cap, buf.t))
+    assert ep.min() >= 1  # the first episode is overwritten except its tail
+
+
+def test_frame_stacker_matches_replay_rule():
+    fs = FrameStacker(1, K, (2, 2))
+    out = [fs.push(frame(0, 0, 0)[None], np.array([True])).copy()]
+    for s in range(1, 3):
+        out.append(fs.push(frame(0, 0, s)[None], np.array([False])).copy())
+    out.append(fs.push(frame(0, 1, 0)[None], np.array([True])).copy())
+    steps = [decode(o[0])[2].tolist() for o in out]
+    assert steps == [[0, 0, 0, 0], [0, 0, 0, 1], [0, 0, 1, 2], [0, 0, 0, 0]]
+    assert decode(out[-1][0])[1].tolist() == [1, 1, 1, 1]
+
+
+@pytest.mark.parametrize("burn_in", [0, 3])
+def test_sequences_respect_episodes_and_use_the_stored_state(burn_in):
+    seq_len = 5
+    buf = ReplayBuffer(2, 10_000, (2, 2), K, hidden_size=3, seed=2)
+    fill(buf, [[3, 9, 2, 12, 5, 8], [1, 7, 6, 1, 10, 4]], hidden=3)
+    b = buf.sample_sequences(3000, burn_in, seq_len)
+    L = burn_in + seq_len
+    assert b.obs.shape[:2] == (L + 1, 3000) and b.mask.shape == (L, 3000)
+    g, ep, st = decode(b.obs.numpy()[..., -1, :, :][:, :, None])  # newest frame per step
+    ep, st = ep[..., 0], st[..., 0]
+    mask = b.mask.numpy()
+    first_ep, first_st = ep[0], st[0]
+    # every loss-bearing step and its next obs lie in the sequence's first episode
+    assert ((ep[:-1] == first_ep) | ~mask).all()
+    assert ((ep[1:] == first_ep) | ~mask).all()
+    # the state handed to the learner is the one stored at acting time for the first step
+    h = b.state[0].numpy()[0]
+    assert np.allclose(h[:, 0], (first_ep.astype(int) * 1000 + first_st) * (first_st != 0))
+    assert np.allclose(b.state[1].numpy()[0], -h)
+    # burn-in: the first steps carry no loss, unless the sequence starts its episode
+    mid = first_st > 0
+    if burn_in:
+        assert not mask[:burn_in, mid].any()
+        assert mask[0, ~mid].all()  # started at the episode start from the zero state
+    assert mask.any(axis=0).all()  # every sequence trains on at least its anchor
+
+
+def test_state_dict_round_trip_reproduces_samples():
+    buf = ReplayBuffer(2, 500, (2, 2), K, hidden_size=3, seed=3)
+    fill(buf, [[30, 50, 20], [40, 40, 40]], hidden=3)
+    saved = {k: (v.clone() if isinstance(v, torch.Tensor) else v) for k, v in buf.state_dict().items()}
+    other = ReplayBuffer(2, 500, (2, 2), K, hidden_size=3, seed=99)
+    other.load_state_dict(saved)
+    a, b = buf.sample(64), other.sample(64)
+    assert torch.equal(a.obs, b.obs) and torch.equal(a.actions, b.actions)
