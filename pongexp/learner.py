@@ -76,7 +76,7 @@ class Learner:
         self.cfg = cfg
         self.net, self.target = net, target
         self.device = device
-        self.opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
+        self.opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, fused=True)
         self.gen = torch.Generator().manual_seed(cfg.seed + 1)
         self.updates = 0
         self.sync_target()

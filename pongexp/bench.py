@@ -1,0 +1,150 @@
+"""``pongexp bench``: throughput of each hot loop on this machine, printed as a table.
+
+1. raw ale-py vector env (random actions, no Python preprocessing)
+2. acting path: env + crop + frame stack + network forward + ε-greedy, same number of games
+3. updates/s at the study's batch size, both memories, fp32 and bf16
+4. end-to-end training steps/s for the study's profile (no MLflow)
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import torch
+
+from pongexp.config import StudyConfig
+from pongexp.env import FrameStacker, PongVecEnv
+from pongexp.learner import Learner
+from pongexp.nets import HIDDEN, QNetwork
+from pongexp.replay import ReplayBuffer
+
+
+def _timed(fn, seconds: float) -> float:
+    """Calls of ``fn`` per second over about ``seconds`` (after one warm-up call)."""
+    fn()
+    n, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        fn()
+        n += 1
+    return n / (time.perf_counter() - t0)
+
+
+def bench_env_raw(cfg, num_envs: int, seconds: float) -> float:
+    from ale_py.vector_env import AtariVectorEnv
+
+    env = AtariVectorEnv(
+        cfg.game, num_envs, img_height=80, img_width=64, stack_num=cfg.frame_stack,
+        frameskip=cfg.frame_skip, repeat_action_probability=cfg.repeat_action_probability,
+        noop_max=cfg.noop_max, reward_clipping=False,
+    )
+    env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    rate = _timed(lambda: env.step(rng.integers(0, 6, num_envs)), seconds) * num_envs
+    env.close()
+    return rate
+
+
+def bench_acting(cfg, num_envs: int, seconds: float) -> float:
+    env = PongVecEnv(cfg, num_envs)
+    net = QNetwork((cfg.frame_stack, *env.frame_shape), env.n_actions, cfg.memory)
+    stacker = FrameStacker(num_envs, cfg.frame_stack, env.frame_shape)
+    frames = env.reset(seed=0)
+    first = np.ones(num_envs, dtype=bool)
+    rng = np.random.default_rng(0)
+    state = net.initial_state(num_envs) if net.recurrent else None
+    learner = Learner(cfg, net, QNetwork(net.obs_shape, env.n_actions, cfg.memory), torch.device("cpu"))
+
+    def step():
+        nonlocal frames, first, state
+        obs = torch.from_numpy(stacker.push(frames, first))
+        with torch.no_grad(), learner._autocast():
+            if state is not None:
+                q, state = net(obs.unsqueeze(0), state)
+                q = q[0]
+            else:
+                q = net(obs)
+        a = q.argmax(1).numpy()
+        explore = rng.random(num_envs) < 0.1
+        a[explore] = rng.integers(0, env.n_actions, int(explore.sum()))
+        frames, _, term, trunc = env.step(a)
+        first = term | trunc
+
+    rate = _timed(step, seconds) * num_envs
+    env.close()
+    return rate
+
+
+def bench_updates(cfg, memory: str, precision: str, seconds: float) -> float:
+    cfg = cfg.replace(memory=memory, precision=precision)
+    shape = (cfg.frame_stack, 80, 64)
+    net, tgt = QNetwork(shape, 6, memory), QNetwork(shape, 6, memory)
+    learner = Learner(cfg, net, tgt, torch.device("cpu"))
+    n = 4
+    buf = ReplayBuffer(n, 4000, (80, 64), cfg.frame_stack, HIDDEN if net.recurrent else 0)
+    rng = np.random.default_rng(0)
+    for i in range(4000 // n):
+        frames = rng.integers(0, 255, (n, 80, 64), dtype=np.uint8)
+        first = np.full(n, i % 500 == 0)
+        st = (np.zeros((n, HIDDEN), np.float32),) * 2 if net.recurrent else None
+        buf.add(frames, first, rng.integers(0, 6, n), np.zeros(n), np.zeros(n, bool),
+                np.ones(n, bool), st)
+
+    def upd():
+        if net.recurrent:
+            b = buf.sample_sequences(max(1, cfg.batch_size // cfg.seq_len), cfg.burn_in, cfg.seq_len)
+        else:
+            b = buf.sample(cfg.batch_size)
+        learner.update(b, 0.1)
+
+    return _timed(upd, seconds)
+
+
+def bench_train(cfg, steps: int) -> tuple[float, int]:
+    from pongexp.train import Trainer
+
+    cfg = cfg.replace(total_steps=steps, episodes=0, learning_starts=min(cfg.learning_starts, 2000))
+    t = Trainer(cfg, progress=False)
+    res = t.run()
+    return res.steps / res.wall_seconds, res.updates
+
+
+def run_bench(study: StudyConfig, overrides: dict, num_envs: int, seconds: float) -> None:
+    """Print every figure; the study's run values set batch size, precision and profile."""
+    from rich.console import Console
+    from rich.table import Table
+
+    cfg = study.run_config(overrides)
+    con = Console()
+    con.print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; study {study.name}: "
+              f"batch {cfg.batch_size}, train_every {cfg.train_every}, num_envs {cfg.num_envs}")
+    tab = Table("measure", "figure", "note")
+    raw = bench_env_raw(cfg, num_envs, seconds)
+    tab.add_row(f"ale-py vector env, {num_envs} games", f"{raw:,.0f} steps/s", "random actions")
+    for mem in ("none", "lstm"):
+        act = bench_acting(cfg.replace(memory=mem), num_envs, seconds)
+        tab.add_row(f"acting path ({mem}), {num_envs} games", f"{act:,.0f} steps/s",
+                    f"{act / raw:.0%} of raw")
+    ups = {}
+    for mem in ("none", "lstm"):
+        for prec in ("fp32", "bf16"):
+            ups[mem, prec] = bench_updates(cfg, mem, prec, seconds)
+            tab.add_row(f"updates ({mem}, {prec}), batch {cfg.batch_size}",
+                        f"{ups[mem, prec]:,.1f} updates/s", f"{1000 / ups[mem, prec]:.1f} ms each")
+    con.print(tab)
+    tab = Table("end-to-end profile", "steps/s", "bound", "of bound")
+    for label, c in (("study profile", cfg), ("paper profile", cfg.replace(
+            num_envs=1, batch_size=128, train_every=1, precision="fp32"))):
+        act = bench_acting(c, c.num_envs, seconds / 2)
+        upd = ups.get((c.memory, c.precision)) or bench_updates(c, c.memory, c.precision, seconds)
+        if c.batch_size != cfg.batch_size:
+            upd = bench_updates(c, c.memory, c.precision, seconds)
+        bound = min(act, upd * c.train_every)
+        serial = 1.0 / (1.0 / act + 1.0 / (upd * c.train_every))
+        sps, _ = bench_train(c, steps=max(3000, int(serial * seconds * 2)))
+        tab.add_row(f"{label} ({c.memory}, {c.precision}, {c.num_envs} games, "
+                    f"1 update / {c.train_every} steps)", f"{sps:,.0f}",
+                    f"{bound:,.0f} (serial {serial:,.0f})", f"{sps / bound:.0%}")
+    con.print(tab)
+    con.print("bound = min(acting, updates/s × train_every); serial = both times added, the "
+              "ceiling when acting and learning alternate.")
