@@ -34,9 +34,15 @@ def bench_env_raw(cfg, num_envs: int, seconds: float) -> float:
     from ale_py.vector_env import AtariVectorEnv
 
     env = AtariVectorEnv(
-        cfg.game, num_envs, img_height=80, img_width=64, stack_num=cfg.frame_stack,
-        frameskip=cfg.frame_skip, repeat_action_probability=cfg.repeat_action_probability,
-        noop_max=cfg.noop_max, reward_clipping=False,
+        cfg.game,
+        num_envs,
+        img_height=80,
+        img_width=64,
+        stack_num=cfg.frame_stack,
+        frameskip=cfg.frame_skip,
+        repeat_action_probability=cfg.repeat_action_probability,
+        noop_max=cfg.noop_max,
+        reward_clipping=False,
     )
     env.reset(seed=0)
     rng = np.random.default_rng(0)
@@ -53,7 +59,9 @@ def bench_acting(cfg, num_envs: int, seconds: float) -> float:
     first = np.ones(num_envs, dtype=bool)
     rng = np.random.default_rng(0)
     state = net.initial_state(num_envs) if net.recurrent else None
-    learner = Learner(cfg, net, QNetwork(net.obs_shape, env.n_actions, cfg.memory), torch.device("cpu"))
+    learner = Learner(
+        cfg, net, QNetwork(net.obs_shape, env.n_actions, cfg.memory), torch.device("cpu")
+    )
 
     def step():
         nonlocal frames, first, state
@@ -87,12 +95,21 @@ def bench_updates(cfg, memory: str, precision: str, seconds: float) -> float:
         frames = rng.integers(0, 255, (n, 80, 64), dtype=np.uint8)
         first = np.full(n, i % 500 == 0)
         st = (np.zeros((n, HIDDEN), np.float32),) * 2 if net.recurrent else None
-        buf.add(frames, first, rng.integers(0, 6, n), np.zeros(n), np.zeros(n, bool),
-                np.ones(n, bool), st)
+        buf.add(
+            frames,
+            first,
+            rng.integers(0, 6, n),
+            np.zeros(n),
+            np.zeros(n, bool),
+            np.ones(n, bool),
+            st,
+        )
 
     def upd():
         if net.recurrent:
-            b = buf.sample_sequences(max(1, cfg.batch_size // cfg.seq_len), cfg.burn_in, cfg.seq_len)
+            b = buf.sample_sequences(
+                max(1, cfg.batch_size // cfg.seq_len), cfg.burn_in, cfg.seq_len
+            )
         else:
             b = buf.sample(cfg.batch_size)
         learner.update(b, 0.1)
@@ -116,25 +133,35 @@ def run_bench(study: StudyConfig, overrides: dict, num_envs: int, seconds: float
 
     cfg = study.run_config(overrides)
     con = Console()
-    con.print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; study {study.name}: "
-              f"batch {cfg.batch_size}, train_every {cfg.train_every}, num_envs {cfg.num_envs}")
+    con.print(
+        f"torch {torch.__version__}, {torch.get_num_threads()} threads; study {study.name}: "
+        f"batch {cfg.batch_size}, train_every {cfg.train_every}, num_envs {cfg.num_envs}"
+    )
     tab = Table("measure", "figure", "note")
     raw = bench_env_raw(cfg, num_envs, seconds)
     tab.add_row(f"ale-py vector env, {num_envs} games", f"{raw:,.0f} steps/s", "random actions")
     for mem in ("none", "lstm"):
         act = bench_acting(cfg.replace(memory=mem), num_envs, seconds)
-        tab.add_row(f"acting path ({mem}), {num_envs} games", f"{act:,.0f} steps/s",
-                    f"{act / raw:.0%} of raw")
+        tab.add_row(
+            f"acting path ({mem}), {num_envs} games",
+            f"{act:,.0f} steps/s",
+            f"{act / raw:.0%} of raw",
+        )
     ups = {}
     for mem in ("none", "lstm"):
         for prec in ("fp32", "bf16"):
             ups[mem, prec] = bench_updates(cfg, mem, prec, seconds)
-            tab.add_row(f"updates ({mem}, {prec}), batch {cfg.batch_size}",
-                        f"{ups[mem, prec]:,.1f} updates/s", f"{1000 / ups[mem, prec]:.1f} ms each")
+            tab.add_row(
+                f"updates ({mem}, {prec}), batch {cfg.batch_size}",
+                f"{ups[mem, prec]:,.1f} updates/s",
+                f"{1000 / ups[mem, prec]:.1f} ms each",
+            )
     con.print(tab)
     tab = Table("end-to-end profile", "steps/s", "bound", "of bound")
-    for label, c in (("study profile", cfg), ("paper profile", cfg.replace(
-            num_envs=1, batch_size=128, train_every=1, precision="fp32"))):
+    for label, c in (
+        ("study profile", cfg),
+        ("paper profile", cfg.replace(num_envs=1, batch_size=128, train_every=1, precision="fp32")),
+    ):
         act = bench_acting(c, c.num_envs, seconds / 2)
         upd = ups.get((c.memory, c.precision)) or bench_updates(c, c.memory, c.precision, seconds)
         if c.batch_size != cfg.batch_size:
@@ -142,9 +169,15 @@ def run_bench(study: StudyConfig, overrides: dict, num_envs: int, seconds: float
         bound = min(act, upd * c.train_every)
         serial = 1.0 / (1.0 / act + 1.0 / (upd * c.train_every))
         sps, _ = bench_train(c, steps=max(3000, int(serial * seconds * 2)))
-        tab.add_row(f"{label} ({c.memory}, {c.precision}, {c.num_envs} games, "
-                    f"1 update / {c.train_every} steps)", f"{sps:,.0f}",
-                    f"{bound:,.0f} (serial {serial:,.0f})", f"{sps / bound:.0%}")
+        tab.add_row(
+            f"{label} ({c.memory}, {c.precision}, {c.num_envs} games, "
+            f"1 update / {c.train_every} steps)",
+            f"{sps:,.0f}",
+            f"{bound:,.0f} (serial {serial:,.0f})",
+            f"{sps / bound:.0%}",
+        )
     con.print(tab)
-    con.print("bound = min(acting, updates/s × train_every); serial = both times added, the "
-              "ceiling when acting and learning alternate.")
+    con.print(
+        "bound = min(acting, updates/s × train_every); serial = both times added, the "
+        "ceiling when acting and learning alternate."
+    )

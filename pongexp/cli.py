@@ -56,8 +56,10 @@ SetOpt = Annotated[
 ]
 UriOpt = Annotated[
     str | None,
-    typer.Option("--tracking-uri", help="MLflow tracking URI (default $MLFLOW_TRACKING_URI "
-                 "or sqlite:///mlflow.db)"),
+    typer.Option(
+        "--tracking-uri",
+        help="MLflow tracking URI (default $MLFLOW_TRACKING_URI or sqlite:///mlflow.db)",
+    ),
 ]
 
 

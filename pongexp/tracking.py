@@ -56,7 +56,9 @@ def init_store(uri: str | None = None) -> str:
     """Create and migrate the store once (before any worker starts) and check it answers."""
     uri = resolve_uri(uri)
     if uri.startswith("file:") or "://" not in uri:
-        raise TrackingError(f"tracking URI {uri!r}: use sqlite:///PATH, postgresql://... or http://")
+        raise TrackingError(
+            f"tracking URI {uri!r}: use sqlite:///PATH, postgresql://... or http://"
+        )
     try:
         client(uri).search_experiments(max_results=1)
     except Exception as e:  # noqa: BLE001 - any failure here means "store unusable"
@@ -89,7 +91,9 @@ def experiment_id(c, study: str, uri: str) -> str:
 def find_run(c, exp_id: str, cell_key: str):
     """The newest run of ``cell_key`` in the experiment, or None."""
     runs = c.search_runs(
-        [exp_id], filter_string=f"tags.`{TAG}cell` = '{cell_key}'", max_results=5,
+        [exp_id],
+        filter_string=f"tags.`{TAG}cell` = '{cell_key}'",
+        max_results=5,
         order_by=["attributes.start_time DESC"],
     )
     return runs[0] if runs else None
@@ -98,7 +102,10 @@ def find_run(c, exp_id: str, cell_key: str):
 def _git_commit() -> str | None:
     try:
         out = subprocess.run(
-            ["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5,
+            ["git", "rev-parse", "HEAD"],
+            capture_output=True,
+            text=True,
+            timeout=5,
             cwd=Path(__file__).resolve().parent,
         )
         return out.stdout.strip() or None

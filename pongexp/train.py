@@ -226,7 +226,6 @@ class Trainer:
     # --- the loop ----------------------------------------------------------------------
     def run(self) -> TrainResult:
         """Train until the budget is spent; resume first if the cell's run has a checkpoint."""
-        cfg = self.cfg
         result = TrainResult(status="finished")
         if self.tracker is not None:
             status = self.tracker.open()

@@ -37,4 +37,5 @@ def pongexp_cmd() -> list[str]:
 def cli_env(store):
     env = dict(os.environ)
     env["MLFLOW_TRACKING_URI"] = store
+    env.setdefault("OMP_NUM_THREADS", "1")  # tests run side by side with their subprocesses
     return env

@@ -40,7 +40,7 @@ def test_int_is_accepted_for_float_fields():
 def test_override_parsing():
     assert parse_override("lr=3e-4") == ("lr", 3e-4)
     assert parse_override("algorithm=sarsa") == ("algorithm", "sarsa")
-    assert parse_override("precision = \"bf16\"") == ("precision", "bf16")
+    assert parse_override('precision = "bf16"') == ("precision", "bf16")
     with pytest.raises(ConfigError):
         parse_override("bogus=1")
 
@@ -64,7 +64,7 @@ def test_study_errors(tmp_path):
     bad.write_text('[study]\nname="x"\n[grid]\nseed = []\n')
     with pytest.raises(ConfigError, match="empty axis"):
         load_study(bad)
-    bad.write_text('[run]\nlearning_rate = 1e-3\n')
+    bad.write_text("[run]\nlearning_rate = 1e-3\n")
     with pytest.raises(ConfigError, match="learning_rate"):
         load_study(bad)
     with pytest.raises(ConfigError, match="not found"):

@@ -68,7 +68,9 @@ def test_transitions_come_back_as_stored_and_never_mix_episodes():
     assert (b.rewards.numpy() == cur).all()
     lengths = {(0, i): n for i, n in enumerate([3, 9, 2, 12, 5])}
     lengths |= {(1, i): n for i, n in enumerate([1, 7, 6, 1, 10])}
-    ends = np.array([cur[i] == lengths[(int(g[i, -1]), int(ep[i, -1]))] - 1 for i in range(len(cur))])
+    ends = np.array(
+        [cur[i] == lengths[(int(g[i, -1]), int(ep[i, -1]))] - 1 for i in range(len(cur))]
+    )
     assert (b.terminated.numpy() == ends).all() and ends.any()
     # the next obs of a terminal step is the episode's last observation, which has no action
     assert not b.next_valid.numpy()[ends].any()
@@ -81,8 +83,10 @@ def test_wraparound_keeps_only_whole_stacks():
     b = buf.sample(2000)
     g, ep, st = decode(b.obs.numpy())
     assert (ep == ep[:, -1:]).all()
-    held = set(range(buf.t - buf.cap, buf.t))
-    assert ep.min() >= 1  # the first episode is overwritten except its tail
+    # entries: episode 0 = 0..40, episode 1 = 41..71, episode 2 = 72..97; 50 held = 48..97,
+    # i.e. episode 1 from its step 7 on: no stack may reach back past that
+    assert ep.min() >= 1
+    assert (st[ep[:, -1] == 1] >= 7).all() and (ep[:, -1] == 1).any()
 
 
 def test_frame_stacker_matches_replay_rule():
@@ -126,7 +130,9 @@ def test_sequences_respect_episodes_and_use_the_stored_state(burn_in):
 def test_state_dict_round_trip_reproduces_samples():
     buf = ReplayBuffer(2, 500, (2, 2), K, hidden_size=3, seed=3)
     fill(buf, [[30, 50, 20], [40, 40, 40]], hidden=3)
-    saved = {k: (v.clone() if isinstance(v, torch.Tensor) else v) for k, v in buf.state_dict().items()}
+    saved = {
+        k: (v.clone() if isinstance(v, torch.Tensor) else v) for k, v in buf.state_dict().items()
+    }
     other = ReplayBuffer(2, 500, (2, 2), K, hidden_size=3, seed=99)
     other.load_state_dict(saved)
     a, b = buf.sample(64), other.sample(64)

@@ -1,0 +1,82 @@
+"""Bad input: one clear line on stderr, a non-zero exit, nothing recorded lost."""
+
+import subprocess
+
+import pytest
+import torch
+from conftest import REPO, pongexp_cmd
+
+DEMO = str(REPO / "studies" / "demo.toml")
+
+
+def run(args, env, cwd):
+    return subprocess.run(
+        [*pongexp_cmd(), *args], env=env, cwd=cwd, capture_output=True, text=True, timeout=300
+    )
+
+
+@pytest.mark.parametrize(
+    "args, needle",
+    [
+        (["train", "--study", DEMO, "--algorithm", "ppo"], "algorithm"),
+        (["train", "--study", DEMO, "--set", "lr=-1"], "lr"),
+        (["train", "--study", DEMO, "--set", "gamma=2"], "gamma"),
+        (["train", "--study", DEMO, "--set", "nonsense=2"], "nonsense"),
+        (["train", "--study", "no/such/study.toml"], "not found"),
+        (
+            ["train", "--study", DEMO, "--tracking-uri", "postgresql://nobody@127.0.0.1:1/x"],
+            "not reachable",
+        ),
+    ],
+)
+def test_bad_input_is_one_line_and_non_zero(args, needle, cli_env, tmp_path):
+    out = run(args, cli_env, tmp_path)
+    assert out.returncode != 0
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error:") and needle in lines[0], out.stderr
+
+
+def test_corrupted_checkpoint_is_a_clear_error(tmp_path):
+    from pongexp.checkpoint import CheckpointError, read_checkpoint
+
+    good = tmp_path / "ok.pt"
+    torch.save({"counters": {"steps": 1}}, good)
+    assert read_checkpoint(good)["counters"]["steps"] == 1
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(good.read_bytes()[:40])
+    with pytest.raises(CheckpointError, match="corrupted"):
+        read_checkpoint(bad)
+
+
+def test_corrupted_checkpoint_in_a_run_stops_the_resume(cli_env, tmp_path):
+    common = [
+        "train",
+        "--study",
+        DEMO,
+        "-q",
+        "--set",
+        "num_envs=1",
+        "--set",
+        "episodes=1",
+        "--set",
+        "total_steps=0",
+        "--set",
+        "learning_starts=100000",
+    ]
+    # a run that checkpointed and was then interrupted: mark it RUNNING again, corrupt its file
+    out = run(common, cli_env, tmp_path)
+    assert out.returncode == 0, out.stderr
+    from mlflow.tracking import MlflowClient
+
+    uri = cli_env["MLFLOW_TRACKING_URI"]
+    c = MlflowClient(uri, uri)
+    run_ = c.search_runs([c.get_experiment_by_name("demo").experiment_id])[0]
+    c.update_run(run_.info.run_id, status="FAILED")
+    ckpt = next(tmp_path.glob("mlartifacts/**/checkpoints/ckpt-*.pt"))
+    ckpt.write_bytes(b"not a checkpoint")
+    out = run(common, cli_env, tmp_path)
+    assert out.returncode != 0
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and "corrupted" in lines[0], out.stderr
+    # what was recorded is still there
+    assert len(c.get_metric_history(run_.info.run_id, "episode_reward")) == 1

@@ -1,0 +1,55 @@
+"""The four methods learn: small synthetic tasks whose answers are known (tests/envs.py)."""
+
+import pytest
+from envs import CueEnv, MemoryEnv
+
+from pongexp.config import make_config
+from pongexp.evaluate import play
+from pongexp.nets import ExportedPolicy
+from pongexp.train import Trainer
+
+METHODS = [("dqn", "none"), ("dqn", "lstm"), ("sarsa", "none"), ("sarsa", "lstm")]
+
+
+def fit(make_env, algorithm, memory, steps, **kw):
+    env = make_env()
+    values = dict(
+        algorithm=algorithm,
+        memory=memory,
+        num_envs=env.num_envs,
+        episodes=0,
+        total_steps=steps,
+        lr=1e-3,
+        batch_size=64,
+        replay_size=4000,
+        learning_starts=500,
+        train_every=4,
+        target_update=200,
+        eps_decay_steps=steps // 2,
+        eps_end=0.05,
+        gamma=0.9,
+        seq_len=8,
+        burn_in=4,
+        log_every=10**9,
+    )
+    cfg = make_config({**values, **kw})
+    trainer = Trainer(cfg, env=env, progress=False)
+    trainer.run()
+    rewards, _ = play(ExportedPolicy(trainer.net).eval(), make_env(), 200, seed=123)
+    return rewards.mean()
+
+
+@pytest.mark.parametrize("algorithm, memory", METHODS)
+def test_every_method_solves_a_fully_observable_task(algorithm, memory):
+    # optimum 5 per game, uniform random 5/3
+    assert fit(lambda: CueEnv(4), algorithm, memory, 4000, train_every=2) >= 4.5
+
+
+@pytest.mark.parametrize("algorithm, memory", METHODS)
+def test_only_lstm_methods_solve_a_task_that_needs_memory(algorithm, memory):
+    # the cue leaves the 4-frame stack 4 steps before the question: memoryless -> 0, perfect -> +1
+    score = fit(lambda: MemoryEnv(8, delay=6), algorithm, memory, 12000)
+    if memory == "lstm":
+        assert score >= 0.8
+    else:
+        assert abs(score) <= 0.3
