@@ -1,0 +1,251 @@
+"""Statistics for the report stage: pure functions on numpy arrays and pandas frames.
+
+The paper's comparison is a one-sided Mann-Whitney U test between each pair of methods, with
+the direction chosen by the sample means and a Bonferroni-corrected threshold (0.05 / 6 for four
+methods). Holm's step-down correction, effect sizes, smoothing (EWMA), the interquartile mean and
+a stratified bootstrap confidence interval complete the set.
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Mapping, Sequence
+from typing import Any, Literal
+
+import numpy as np
+import pandas as pd
+from scipy import stats as sps
+
+PAIRWISE_COLUMNS: list[str] = [
+    "a",
+    "b",
+    "better",
+    "worse",
+    "mean_a",
+    "mean_b",
+    "u",
+    "p",
+    "bonferroni_threshold",
+    "reject_bonferroni",
+    "reject_holm",
+    "rank_biserial",
+    "prob_improvement",
+]
+
+
+def _as_1d(x: Any, name: str = "x") -> np.ndarray:
+    """``x`` flattened to a float array; raise ValueError if it is empty."""
+    a = np.asarray(x, dtype=float).ravel()
+    if a.size == 0:
+        raise ValueError(f"{name} is empty")
+    return a
+
+
+def mann_whitney_one_sided(x: Any, y: Any) -> dict[str, Any]:
+    """One-sided Mann-Whitney U test, direction chosen by the sample means (the paper's test).
+
+    If ``mean(x) >= mean(y)`` the alternative is "x is stochastically greater than y", else
+    "y is stochastically greater than x". Uses scipy's default method ("auto": exact for small
+    samples without ties, else the normal approximation).
+
+    Returns a dict: ``better`` ("x" or "y"), ``u`` (U of the better group, as scipy returns it),
+    ``p``, ``rank_biserial`` (``2U/(n1 n2) - 1``) and ``prob_improvement`` (``U/(n1 n2)``,
+    i.e. P(better > worse) + 0.5 P(tie)).
+    """
+    xa, ya = _as_1d(x, "x"), _as_1d(y, "y")
+    if xa.mean() >= ya.mean():
+        better, hi, lo = "x", xa, ya
+    else:
+        better, hi, lo = "y", ya, xa
+    res = sps.mannwhitneyu(hi, lo, alternative="greater")
+    u = float(res.statistic)
+    prob = u / (hi.size * lo.size)
+    return {
+        "better": better,
+        "u": u,
+        "p": float(res.pvalue),
+        "rank_biserial": 2.0 * prob - 1.0,
+        "prob_improvement": prob,
+    }
+
+
+def bonferroni(pvals: Sequence[float], alpha: float = 0.05) -> tuple[float, list[bool]]:
+    """Bonferroni correction: threshold ``alpha / m``; reject where ``p < threshold`` (strict).
+
+    Strict inequality, as the paper compares each p-value against 0.05 / 6. With no p-values the
+    threshold is ``alpha`` and nothing is rejected.
+    """
+    p = np.asarray(pvals, dtype=float).ravel()
+    threshold = alpha / p.size if p.size else alpha
+    return threshold, [bool(v < threshold) for v in p]
+
+
+def holm(pvals: Sequence[float], alpha: float = 0.05) -> list[bool]:
+    """Holm-Bonferroni step-down correction; rejections in the original order.
+
+    Sort the p-values ascending; reject ``p_(i)`` while ``p_(i) <= alpha / (m - i)`` (i from 0)
+    and stop at the first one that fails: it and all larger p-values are kept.
+    """
+    p = np.asarray(pvals, dtype=float).ravel()
+    m = p.size
+    reject = [False] * m
+    for i, idx in enumerate(np.argsort(p, kind="stable")):
+        if not p[idx] <= alpha / (m - i):
+            break
+        reject[int(idx)] = True
+    return reject
+
+
+def pairwise_tests(samples: Mapping[str, Any], alpha: float = 0.05) -> pd.DataFrame:
+    """One-sided Mann-Whitney tests for every unordered pair of methods.
+
+    Pairs follow ``itertools.combinations`` over the mapping's order (4 methods give 6 rows).
+    Bonferroni and Holm corrections are over all the pairs in the frame. Columns are
+    ``PAIRWISE_COLUMNS``; fewer than two methods give an empty frame with those columns.
+    """
+    names = list(samples)
+    if len(names) < 2:
+        return pd.DataFrame({c: pd.Series(dtype=object) for c in PAIRWISE_COLUMNS})
+    rows = []
+    for a, b in itertools.combinations(names, 2):
+        xa, xb = _as_1d(samples[a], a), _as_1d(samples[b], b)
+        r = mann_whitney_one_sided(xa, xb)
+        better, worse = (a, b) if r["better"] == "x" else (b, a)
+        rows.append(
+            {
+                "a": a,
+                "b": b,
+                "better": better,
+                "worse": worse,
+                "mean_a": float(xa.mean()),
+                "mean_b": float(xb.mean()),
+                "u": r["u"],
+                "p": r["p"],
+                "rank_biserial": r["rank_biserial"],
+                "prob_improvement": r["prob_improvement"],
+            }
+        )
+    pvals = [row["p"] for row in rows]
+    threshold, rej_bonf = bonferroni(pvals, alpha)
+    rej_holm = holm(pvals, alpha)
+    for row, rb, rh in zip(rows, rej_bonf, rej_holm, strict=True):
+        row["bonferroni_threshold"] = threshold
+        row["reject_bonferroni"] = rb
+        row["reject_holm"] = rh
+    return pd.DataFrame(rows, columns=PAIRWISE_COLUMNS)
+
+
+def ewma(x: Any, alpha: float, adjust: bool = False) -> np.ndarray:
+    """Exponentially weighted moving average, equal to pandas' ``ewm(alpha=alpha).mean()``.
+
+    ``adjust=False``: ``y_0 = x_0``, ``y_t = (1 - alpha) y_{t-1} + alpha x_t``.
+    ``adjust=True`` (pandas' default): ``y_t = sum_i w_i x_{t-i} / sum_i w_i`` with
+    ``w_i = (1 - alpha)^i``. ``alpha`` must be in (0, 1]; ``x`` must be finite (no NaN handling).
+    """
+    if not 0.0 < alpha <= 1.0:
+        raise ValueError(f"alpha must be in (0, 1], got {alpha}")
+    xa = np.asarray(x, dtype=float).ravel()
+    if not np.all(np.isfinite(xa)):
+        raise ValueError("x must be finite")
+    out = np.empty_like(xa)
+    if xa.size == 0:
+        return out
+    decay = 1.0 - alpha
+    if adjust:
+        num = den = 0.0
+        for t, v in enumerate(xa):
+            num = v + decay * num
+            den = 1.0 + decay * den
+            out[t] = num / den
+    else:
+        y = xa[0]
+        for t, v in enumerate(xa):
+            y = decay * y + alpha * v
+            out[t] = y
+    return out
+
+
+def iqm(x: Any) -> float:
+    """Interquartile mean: the mean of the middle 50% (``trim_mean(x, 0.25)``, flattened)."""
+    return float(sps.trim_mean(_as_1d(x), 0.25))
+
+
+def _stat_fn(statistic: str):
+    """The vectorised statistic along ``axis``: "mean" or "iqm"."""
+    if statistic == "mean":
+        return lambda a, axis=-1: np.mean(a, axis=axis)
+    if statistic == "iqm":
+        return lambda a, axis=-1: sps.trim_mean(a, 0.25, axis=axis)
+    raise ValueError(f"statistic must be 'mean' or 'iqm', got {statistic!r}")
+
+
+def stratified_bootstrap_ci(
+    groups: Sequence[Any],
+    statistic: Literal["mean", "iqm"] = "mean",
+    n_resamples: int = 2000,
+    confidence: float = 0.95,
+    seed: int = 0,
+) -> tuple[float, float, float]:
+    """Stratified percentile-bootstrap CI of ``statistic`` over the pooled strata.
+
+    ``groups`` are the strata (e.g. one array of test-game rewards per seed). Each resample draws
+    within every stratum with replacement, keeping its size, and computes the statistic over the
+    pooled resample; ``scipy.stats.bootstrap`` given several samples does exactly that.
+    The percentile method is used because BCa fails (NaN) on degenerate or near-degenerate data.
+    Constant strata (one value, or all values equal) are held fixed, since every resample of
+    them is themselves; if all strata are constant (e.g. all values identical) the result is
+    ``(point, point, point)``.
+
+    Returns ``(point, low, high)`` where ``point`` is the statistic of the pooled data.
+    """
+    fn = _stat_fn(statistic)
+    strata = [np.asarray(g, dtype=float).ravel() for g in groups]
+    strata = [g for g in strata if g.size]
+    if not strata:
+        raise ValueError("no data in groups")
+    pooled = np.concatenate(strata)
+    point = float(fn(pooled))
+    constant = [bool(np.all(g == g[0])) for g in strata]
+    varying = [g for g, c in zip(strata, constant, strict=True) if not c]
+    fixed = np.concatenate([g for g, c in zip(strata, constant, strict=True) if c] or [np.empty(0)])
+    if not varying:
+        return point, point, point
+
+    def pooled_stat(*samples: np.ndarray, axis: int = -1) -> np.ndarray:
+        parts = [np.moveaxis(s, axis, -1) for s in samples]
+        if fixed.size:
+            parts.append(np.broadcast_to(fixed, parts[0].shape[:-1] + fixed.shape))
+        return fn(np.concatenate(parts, axis=-1), axis=-1)
+
+    res = sps.bootstrap(
+        tuple(varying),
+        pooled_stat,
+        n_resamples=n_resamples,
+        vectorized=True,
+        axis=-1,
+        confidence_level=confidence,
+        method="percentile",
+        rng=np.random.default_rng(seed),
+    )
+    ci = res.confidence_interval
+    return point, float(ci.low), float(ci.high)
+
+
+def probability_of_improvement(x: Any, y: Any) -> float:
+    """P(X > Y) + 0.5 P(X = Y) over all pairs (x_i, y_j), exact, computed from mid-ranks."""
+    xa, ya = _as_1d(x, "x"), _as_1d(y, "y")
+    ranks = sps.rankdata(np.concatenate([xa, ya]))
+    u = ranks[: xa.size].sum() - xa.size * (xa.size + 1) / 2.0
+    return float(u / (xa.size * ya.size))
+
+
+def per_seed_tests(per_seed_means: Mapping[str, Any], alpha: float = 0.05) -> pd.DataFrame:
+    """``pairwise_tests`` on per-seed mean rewards (one value per seed per method).
+
+    Needs 5 or more seeds per method to be meaningful: with 4 seeds the smallest exact one-sided
+    p-value is 1/70 = 0.014, above the Bonferroni threshold 0.05/6 for four methods. Returns an empty frame (``PAIRWISE_COLUMNS``) if any
+    method has fewer than 2 values.
+    """
+    if any(np.asarray(v).size < 2 for v in per_seed_means.values()):
+        return pairwise_tests({}, alpha)
+    return pairwise_tests(per_seed_means, alpha)
