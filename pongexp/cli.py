@@ -6,6 +6,7 @@ print one line ``error: ...`` and exit with status 2.
 
 from __future__ import annotations
 
+import os
 import sys
 from collections.abc import Callable
 from functools import wraps
@@ -29,8 +30,9 @@ USER_ERRORS: tuple[type[Exception], ...] = (ConfigError, CheckpointError)
 def _user_errors() -> tuple[type[Exception], ...]:
     from pongexp.model_io import ModelLoadError
     from pongexp.tracking import TrackingError
+    from pongexp.workqueue import StorageError
 
-    return (*USER_ERRORS, TrackingError, ModelLoadError)
+    return (*USER_ERRORS, TrackingError, ModelLoadError, StorageError)
 
 
 def one_line_errors(fn: Callable) -> Callable:
@@ -101,6 +103,52 @@ def train(
         f"{res.wall_seconds:.0f} s, mean reward (last {len(tail)}) {mean:+.2f}{resumed}; "
         f"run {res.run_id}, model version {res.model_version}"
     )
+
+
+StorageOpt = Annotated[
+    str | None,
+    typer.Option(
+        "--storage",
+        help="Optuna storage: journal:PATH (default journal:optuna.journal) or postgresql://...",
+    ),
+]
+
+
+@app.command()
+@one_line_errors
+def grid(
+    study: Annotated[str, typer.Argument(help="study TOML file")],
+    workers: Annotated[int, typer.Option(min=1, help="local worker processes")] = 1,
+    storage: StorageOpt = None,
+    tracking_uri: UriOpt = None,
+    status: Annotated[bool, typer.Option("--status", help="print where the grid stands")] = False,
+) -> None:
+    """Run every cell of a study (crash-safe: run it again to finish what is left)."""
+    from pongexp import grid as g
+
+    spec = load_study(study)
+    if status:
+        text, _ = g.status_table(g.open_queue(storage, spec.name))
+        typer.echo(text)
+        return
+    raise typer.Exit(g.launch(spec, workers, storage, tracking_uri))
+
+
+@app.command()
+@one_line_errors
+def worker(
+    study: Annotated[str, typer.Option("--study", help="study name (its queue is NAME:grid)")],
+    storage: StorageOpt = None,
+    tracking_uri: UriOpt = None,
+    threads: Annotated[int, typer.Option(help="torch threads (0 = all cores)")] = 0,
+) -> None:
+    """Join a grid from any machine: take queued cells until none is left."""
+    from pongexp.grid import run_worker
+    from pongexp.tracking import init_store
+
+    init_store(tracking_uri)
+    n = run_worker(storage, study, tracking_uri, threads)
+    typer.echo(f"worker {os.getpid()}: ran {n} cell(s); queue empty")
 
 
 @app.command()

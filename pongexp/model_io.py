@@ -6,6 +6,7 @@ torch alone. Its metadata (memory, observation shape, env settings) travels in t
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 from typing import Any
 
@@ -36,6 +37,7 @@ def log_policy(tracker, net: QNetwork, meta: dict[str, Any]) -> str:
     import mlflow.pytorch
 
     cfg = tracker.cfg
+    logging.getLogger("mlflow.pytorch").setLevel(logging.ERROR)  # TorchScript, not pickle
     mlflow.set_tracking_uri(tracker.uri)
     mlflow.set_registry_uri(tracker.uri)
     with mlflow.start_run(run_id=tracker.run_id):

@@ -243,8 +243,8 @@ def per_seed_tests(per_seed_means: Mapping[str, Any], alpha: float = 0.05) -> pd
     """``pairwise_tests`` on per-seed mean rewards (one value per seed per method).
 
     Needs 5 or more seeds per method to be meaningful: with 4 seeds the smallest exact one-sided
-    p-value is 1/70 = 0.014, above the Bonferroni threshold 0.05/6 for four methods. Returns an empty frame (``PAIRWISE_COLUMNS``) if any
-    method has fewer than 2 values.
+    p-value is 1/70 = 0.014, above the Bonferroni threshold 0.05/6 for four methods.
+    Returns an empty frame (``PAIRWISE_COLUMNS``) if any method has fewer than 2 values.
     """
     if any(np.asarray(v).size < 2 for v in per_seed_means.values()):
         return pairwise_tests({}, alpha)

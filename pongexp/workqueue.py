@@ -1,0 +1,168 @@
+"""A crash-safe work queue of cells on Optuna storage (used by the grid and the tuner).
+
+Each cell is an enqueued Optuna trial whose user attributes hold the cell key and its full
+RunConfig as JSON, so a worker needs only the storage URL and the study name. Workers take
+trials with ``Study.optimize(n_trials=1)``, which pops a waiting trial atomically, runs the
+heartbeat on RDB storages and fails stale trials. Stores:
+
+- ``journal:PATH`` (default ``journal:optuna.journal``): Optuna's journal file, safe for several
+  processes on one machine. A worker that died is found by host and pid and its cell re-queued.
+- ``postgresql://...`` (or another RDB URL): several machines; heartbeats mark a dead worker's
+  trial failed and Optuna's ``RetryFailedTrialCallback`` re-queues it.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+from dataclasses import dataclass, field
+from pathlib import Path
+
+DEFAULT_STORAGE = "journal:optuna.journal"
+HEARTBEAT_S = 20
+GRACE_S = 60
+
+
+class StorageError(RuntimeError):
+    """The Optuna storage cannot be used; one line."""
+
+
+def resolve_storage(url: str | None) -> str:
+    """The storage URL: the argument, else $PONGEXP_STORAGE, else the local journal file."""
+    return url or os.environ.get("PONGEXP_STORAGE") or DEFAULT_STORAGE
+
+
+def open_storage(url: str | None = None):
+    """An Optuna storage for ``url``; raises StorageError (one line) when it is unusable."""
+    import optuna
+    from optuna.storages import JournalStorage, RDBStorage, RetryFailedTrialCallback
+    from optuna.storages.journal import JournalFileBackend
+
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    url = resolve_storage(url)
+    try:
+        if url.startswith("journal:"):
+            path = Path(url[len("journal:") :]).expanduser()
+            if path.parent and not path.parent.is_dir():
+                raise StorageError(f"storage {url!r}: folder {str(path.parent)!r} does not exist")
+            return JournalStorage(JournalFileBackend(str(path)))
+        if "://" not in url:
+            raise StorageError(f"storage {url!r}: use journal:PATH or postgresql://...")
+        kwargs = {}
+        if not url.startswith("sqlite"):
+            kwargs = dict(
+                heartbeat_interval=HEARTBEAT_S,
+                grace_period=GRACE_S,
+                failed_trial_callback=RetryFailedTrialCallback(max_retry=3),
+            )
+        return RDBStorage(url, engine_kwargs={"pool_pre_ping": True}, **kwargs)
+    except StorageError:
+        raise
+    except Exception as e:  # noqa: BLE001 - any failure here means "storage unusable"
+        first = (str(e).strip().splitlines() or [type(e).__name__])[0]
+        raise StorageError(f"storage {url!r} is not reachable: {first[:200]}") from None
+
+
+def _proc_start(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[19]
+    except (OSError, IndexError):
+        return ""
+
+
+def worker_identity() -> dict[str, str]:
+    """Host, pid and process start time: enough to tell later whether this worker is alive."""
+    pid = os.getpid()
+    return {"host": socket.gethostname(), "pid": str(pid), "pid_start": _proc_start(pid)}
+
+
+def is_alive_here(attrs: dict) -> bool | None:
+    """Whether the worker recorded in ``attrs`` is alive; None if it ran on another host."""
+    if attrs.get("host") != socket.gethostname() or not attrs.get("pid"):
+        return None
+    pid = int(attrs["pid"])
+    return _proc_start(pid) != "" and _proc_start(pid) == attrs.get("pid_start", "")
+
+
+@dataclass
+class CellState:
+    """Where one cell stands in the queue."""
+
+    key: str
+    name: str
+    state: str  # done | running | waiting | failed
+    trial: int
+    progress: dict = field(default_factory=dict)
+    error: str = ""
+
+
+def cell_states(study) -> list[CellState]:
+    """One entry per cell, from its most telling trial (complete > running > waiting > failed)."""
+    from optuna.trial import TrialState
+
+    rank = {TrialState.COMPLETE: 3, TrialState.RUNNING: 2, TrialState.WAITING: 1}
+    best: dict[str, object] = {}
+    for t in study.get_trials(deepcopy=False):
+        key = t.user_attrs.get("cell")
+        if key is None:
+            continue
+        old = best.get(key)
+        if old is None or (rank.get(t.state, 0), t.number) > (rank.get(old.state, 0), old.number):
+            best[key] = t
+    names = {
+        TrialState.COMPLETE: "done",
+        TrialState.RUNNING: "running",
+        TrialState.WAITING: "waiting",
+    }
+    out = []
+    for key, t in best.items():
+        out.append(
+            CellState(
+                key=key,
+                name=t.user_attrs.get("name", key),
+                state=names.get(t.state, "failed"),
+                trial=t.number,
+                progress=t.user_attrs.get("progress", {}),
+                error=t.user_attrs.get("error", ""),
+            )
+        )
+    return sorted(out, key=lambda c: c.name)
+
+
+def recover_dead_local(study) -> list[str]:
+    """Re-queue cells whose RUNNING trial belongs to a dead worker on this host."""
+    from optuna.trial import TrialState
+
+    recovered = []
+    for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
+        if "cell" in t.user_attrs and is_alive_here(t.user_attrs) is False:
+            study.tell(t.number, state=TrialState.FAIL, skip_if_finished=True)
+            study.enqueue_trial({}, user_attrs=_queue_attrs(t.user_attrs))
+            recovered.append(t.user_attrs["cell"])
+    return recovered
+
+
+def _queue_attrs(attrs: dict) -> dict:
+    keep = ("cell", "name", "config")
+    return {k: attrs[k] for k in keep if k in attrs}
+
+
+def enqueue_missing(study, cells: list[tuple[str, str, dict]]) -> int:
+    """Enqueue each (key, name, config) cell that is neither done, running nor waiting."""
+    states = {c.key: c.state for c in cell_states(study)}
+    n = 0
+    for key, name, config in cells:
+        if states.get(key) in ("done", "running", "waiting"):
+            continue
+        study.enqueue_trial(
+            {}, user_attrs={"cell": key, "name": name, "config": json.dumps(config)}
+        )
+        n += 1
+    return n
+
+
+def has_waiting(study) -> bool:
+    from optuna.trial import TrialState
+
+    return bool(study.get_trials(deepcopy=False, states=(TrialState.WAITING,)))

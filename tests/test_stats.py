@@ -1,0 +1,260 @@
+"""The report-stage statistics: against scipy / pandas, brute force and hand-computed values."""
+
+import itertools
+
+import numpy as np
+import pandas as pd
+import pytest
+from scipy import stats as sps
+
+from pongexp.stats import (
+    PAIRWISE_COLUMNS,
+    bonferroni,
+    ewma,
+    holm,
+    iqm,
+    mann_whitney_one_sided,
+    pairwise_tests,
+    per_seed_tests,
+    probability_of_improvement,
+    stratified_bootstrap_ci,
+)
+
+# --- Mann-Whitney ----------------------------------------------------------------------------
+
+
+def test_mann_whitney_hand_values_both_directions():
+    x, y = [3.0, 4.0, 5.0], [1.0, 2.0]
+    r = mann_whitney_one_sided(x, y)
+    # all 6 pairs favour x: U = 6; exact one-sided p = 1 / C(5, 2) = 0.1
+    assert r["better"] == "x"
+    assert r["u"] == 6.0
+    assert r["p"] == pytest.approx(0.1)
+    assert r["rank_biserial"] == pytest.approx(1.0)
+    assert r["prob_improvement"] == pytest.approx(1.0)
+    s = mann_whitney_one_sided(y, x)
+    assert s["better"] == "y"
+    assert s["u"] == 6.0
+    assert s["p"] == pytest.approx(0.1)
+
+
+@pytest.mark.parametrize("x_better", [True, False])
+def test_mann_whitney_matches_scipy(x_better):
+    rng = np.random.default_rng(1)
+    hi, lo = rng.normal(1.0, 1.0, 30), rng.normal(0.0, 1.0, 25)
+    x, y = (hi, lo) if x_better else (lo, hi)
+    r = mann_whitney_one_sided(x, y)
+    assert r["better"] == ("x" if x_better else "y")
+    ref = sps.mannwhitneyu(hi, lo, alternative="greater")
+    assert r["u"] == pytest.approx(ref.statistic)
+    assert r["p"] == pytest.approx(ref.pvalue)
+    assert r["p"] < 0.05
+    n = hi.size * lo.size
+    assert r["prob_improvement"] == pytest.approx(ref.statistic / n)
+    assert r["rank_biserial"] == pytest.approx(2 * ref.statistic / n - 1)
+    assert r["prob_improvement"] == pytest.approx(probability_of_improvement(hi, lo))
+    assert 0.5 < r["prob_improvement"] <= 1.0
+
+
+def test_mann_whitney_equal_means_picks_x():
+    assert mann_whitney_one_sided([0.0, 2.0], [1.0, 1.0])["better"] == "x"
+    assert mann_whitney_one_sided([0.0, 1.9], [1.0, 1.0])["better"] == "y"
+
+
+def test_mann_whitney_with_ties_matches_scipy():
+    x = np.array([1, 2, 2, 3, 3, 3, 4, 5], dtype=float)
+    y = np.array([1, 1, 2, 2, 3, 4], dtype=float)
+    r = mann_whitney_one_sided(x, y)
+    ref = sps.mannwhitneyu(x, y, alternative="greater")
+    assert r["better"] == "x"
+    assert (r["u"], r["p"]) == pytest.approx((ref.statistic, ref.pvalue))
+
+
+# --- multiple-comparison corrections ---------------------------------------------------------
+
+
+def test_bonferroni_strict_threshold():
+    p = [0.001, 0.008, 0.05 / 6, 0.009, 0.2, 0.04]
+    threshold, reject = bonferroni(p)
+    assert threshold == pytest.approx(0.05 / 6)
+    assert reject == [True, True, False, False, False, False]
+    threshold, reject = bonferroni([0.02, 0.03], alpha=0.1)
+    assert threshold == pytest.approx(0.05)
+    assert reject == [True, True]
+
+
+def test_holm_known_set():
+    # sorted: 0.005 <= .0125 rej; 0.01 <= .01667 rej; 0.03 > .025 stop (0.04 <= .05 not reached)
+    assert holm([0.01, 0.04, 0.03, 0.005]) == [True, False, False, True]
+
+
+def test_holm_all_rejected():
+    # sorted: 0.001 <= .0125, 0.012 <= .01667, 0.02 <= .025, 0.045 <= .05
+    assert holm([0.045, 0.001, 0.02, 0.012]) == [True, True, True, True]
+
+
+def test_holm_none_rejected():
+    # smallest 0.02 > 0.05 / 3
+    assert holm([0.02, 0.5, 0.3]) == [False, False, False]
+
+
+def test_holm_boundary_inclusive_and_alpha():
+    assert holm([0.0125, 0.5, 0.5, 0.5]) == [True, False, False, False]
+    assert holm([0.04, 0.06], alpha=0.1) == [True, True]
+    assert holm([0.04, 0.06], alpha=0.05) == [False, False]
+
+
+# --- pairwise tables ---------------------------------------------------------------------------
+
+
+def _four_methods():
+    rng = np.random.default_rng(7)
+    return {
+        "dqn": rng.normal(0.0, 1.0, 40),
+        "sarsa": rng.normal(0.3, 1.0, 40),
+        "dqn_lstm": rng.normal(3.0, 1.0, 40),
+        "sarsa_lstm": rng.normal(-3.0, 1.0, 40),
+    }
+
+
+def test_pairwise_tests_four_methods():
+    samples = _four_methods()
+    df = pairwise_tests(samples)
+    assert list(df.columns) == PAIRWISE_COLUMNS
+    assert len(df) == 6
+    assert list(zip(df["a"], df["b"], strict=True)) == list(itertools.combinations(samples, 2))
+    for row in df.itertuples():
+        x, y = samples[row.a], samples[row.b]
+        r = mann_whitney_one_sided(x, y)
+        assert row.better == (row.a if x.mean() >= y.mean() else row.b)
+        assert {row.better, row.worse} == {row.a, row.b}
+        assert row.mean_a == pytest.approx(x.mean())
+        assert row.mean_b == pytest.approx(y.mean())
+        assert (row.u, row.p) == pytest.approx((r["u"], r["p"]))
+        assert row.prob_improvement == pytest.approx(
+            probability_of_improvement(samples[row.better], samples[row.worse])
+        )
+    assert np.allclose(df["bonferroni_threshold"], 0.05 / 6)
+    assert list(df["reject_bonferroni"]) == bonferroni(list(df["p"]))[1]
+    assert list(df["reject_holm"]) == holm(list(df["p"]))
+    top = df[(df["a"] == "dqn_lstm") & (df["b"] == "sarsa_lstm")].iloc[0]
+    assert top["better"] == "dqn_lstm" and top["reject_bonferroni"] and top["reject_holm"]
+
+
+def test_pairwise_tests_too_few_methods():
+    df = pairwise_tests({"dqn": np.arange(5.0)})
+    assert len(df) == 0
+    assert list(df.columns) == PAIRWISE_COLUMNS
+    assert len(pairwise_tests({})) == 0
+
+
+def test_per_seed_tests():
+    five = {"a": np.arange(5.0) + 10, "b": np.arange(5.0)}
+    df = per_seed_tests(five)
+    assert len(df) == 1
+    assert df["p"].iloc[0] == pytest.approx(1 / 252)  # exact, perfect separation of 5 vs 5
+    assert df["reject_bonferroni"].iloc[0]
+    four = {k: v[:4] for k, v in five.items()}
+    assert per_seed_tests(four)["p"].iloc[0] == pytest.approx(1 / 70)
+    empty = per_seed_tests({"a": np.arange(5.0), "b": np.array([1.0])})
+    assert len(empty) == 0 and list(empty.columns) == PAIRWISE_COLUMNS
+
+
+# --- smoothing and summary statistics --------------------------------------------------------
+
+
+@pytest.mark.parametrize("adjust", [False, True])
+@pytest.mark.parametrize("alpha", [0.05, 0.3, 1.0])
+def test_ewma_matches_pandas(alpha, adjust):
+    x = np.random.default_rng(3).normal(size=60).cumsum()
+    ref = pd.Series(x).ewm(alpha=alpha, adjust=adjust).mean().to_numpy()
+    np.testing.assert_allclose(ewma(x, alpha, adjust=adjust), ref, rtol=1e-12, atol=1e-12)
+
+
+def test_ewma_hand_values_and_errors():
+    np.testing.assert_allclose(ewma([0.0, 1.0], 0.5), [0.0, 0.5])
+    np.testing.assert_allclose(ewma([0.0, 1.0], 0.5, adjust=True), [0.0, 1 / 1.5])
+    assert ewma([], 0.5).size == 0
+    with pytest.raises(ValueError):
+        ewma([1.0], 0.0)
+    with pytest.raises(ValueError):
+        ewma([1.0, np.nan], 0.5)
+
+
+def test_iqm_hand_values():
+    assert iqm(np.arange(1.0, 9.0)) == pytest.approx(4.5)  # mean of 3, 4, 5, 6
+    assert iqm([[100.0, 1.0], [2.0, -50.0]]) == pytest.approx(1.5)  # flattened: mean of 1, 2
+
+
+@pytest.mark.parametrize("ties", [False, True])
+def test_probability_of_improvement_brute_force(ties):
+    rng = np.random.default_rng(5)
+    if ties:
+        x, y = rng.integers(0, 4, 23).astype(float), rng.integers(0, 4, 17).astype(float)
+    else:
+        x, y = rng.normal(0.2, 1, 23), rng.normal(0, 1, 17)
+    brute = sum((a > b) + 0.5 * (a == b) for a in x for b in y) / (x.size * y.size)
+    assert probability_of_improvement(x, y) == pytest.approx(brute, abs=1e-12)
+    u = sps.mannwhitneyu(x, y).statistic
+    assert probability_of_improvement(x, y) == pytest.approx(u / (x.size * y.size))
+    assert probability_of_improvement(x, y) + probability_of_improvement(y, x) == pytest.approx(1)
+
+
+# --- stratified bootstrap --------------------------------------------------------------------
+
+
+def test_bootstrap_covers_true_mean():
+    rng = np.random.default_rng(123)
+    groups = [rng.normal(3.0, 1.0, 30) for _ in range(6)]
+    point, low, high = stratified_bootstrap_ci(groups, n_resamples=1000, seed=0)
+    assert point == pytest.approx(np.concatenate(groups).mean())
+    assert low < 3.0 < high
+    assert low < point < high
+    assert high - low < 0.6  # sd 1, n 180: width about 4 / sqrt(180) = 0.3
+
+
+def test_bootstrap_coverage():
+    rng = np.random.default_rng(2024)
+    covered = 0
+    for i in range(40):
+        groups = [rng.normal(3.0, 1.0, 20) for _ in range(5)]
+        _, low, high = stratified_bootstrap_ci(groups, n_resamples=300, seed=i)
+        covered += low <= 3.0 <= high
+    assert 0.8 <= covered / 40 <= 1.0
+
+
+def test_bootstrap_resamples_within_strata():
+    # Stratum means are in {0, .5, 1} and {10, 10.5, 11}: every stratified resample's mean lies
+    # in [5, 6]; a pooled (unstratified) bootstrap would reach far below 5.
+    _, low, high = stratified_bootstrap_ci([[0.0, 1.0], [10.0, 11.0]], n_resamples=500)
+    assert 5.0 <= low < high <= 6.0
+    # a single-value stratum is held fixed: resample means (s + 10) / 3, s in {0, 1, 2}
+    point, low, high = stratified_bootstrap_ci([[0.0, 1.0], [10.0]], n_resamples=500)
+    assert point == pytest.approx(11 / 3)
+    assert low == pytest.approx(10 / 3) and high == pytest.approx(4.0)
+
+
+def test_bootstrap_iqm_point_and_seed():
+    rng = np.random.default_rng(9)
+    groups = [rng.normal(0.0, 1.0, n) for n in (12, 20, 15)]
+    point, low, high = stratified_bootstrap_ci(groups, statistic="iqm", n_resamples=400)
+    assert point == pytest.approx(iqm(np.concatenate(groups)))
+    assert point != pytest.approx(np.concatenate(groups).mean())
+    assert low < point < high
+    again = stratified_bootstrap_ci(groups, statistic="iqm", n_resamples=400)
+    assert again == (point, low, high)
+    other = stratified_bootstrap_ci(groups, statistic="iqm", n_resamples=400, seed=1)
+    assert other != (point, low, high)
+
+
+@pytest.mark.parametrize("statistic", ["mean", "iqm"])
+def test_bootstrap_degenerate(statistic):
+    assert stratified_bootstrap_ci([np.full(5, 2.0), np.full(3, 2.0)], statistic) == (2.0,) * 3
+    assert stratified_bootstrap_ci([[1.0], [2.0], [3.0]], statistic) == (2.0,) * 3
+
+
+def test_bootstrap_bad_input():
+    with pytest.raises(ValueError):
+        stratified_bootstrap_ci([], "mean")
+    with pytest.raises(ValueError):
+        stratified_bootstrap_ci([[1.0, 2.0]], "median")
