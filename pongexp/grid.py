@@ -37,9 +37,10 @@ def prepare(study: StudyConfig, storage: str | None, tracking_uri: str | None):
     """Check both stores, create the MLflow store and experiment once, queue missing cells.
 
     Returns (optuna study, number newly queued, cells recovered from dead workers)."""
-    uri = init_store(tracking_uri)
     from pongexp.tracking import client
 
+    queue.open_storage(storage)  # fails first if unreachable: nothing written anywhere
+    uri = init_store(tracking_uri)
     experiment_id(client(uri), study.name, uri)
     q = open_queue(storage, study.name)
     recovered = queue.recover_dead_local(q)

@@ -8,7 +8,7 @@ heartbeat on RDB storages and fails stale trials. Stores:
 - ``journal:PATH`` (default ``journal:optuna.journal``): Optuna's journal file, safe for several
   processes on one machine. A worker that died is found by host and pid and its cell re-queued.
 - ``postgresql://...`` (or another RDB URL): several machines; heartbeats mark a dead worker's
-  trial failed and Optuna's ``RetryFailedTrialCallback`` re-queues it.
+  trial failed and Optuna's ``RetryHeartbeatStaleTrialCallback`` re-queues it.
 """
 
 from __future__ import annotations
@@ -35,11 +35,14 @@ def resolve_storage(url: str | None) -> str:
 
 def open_storage(url: str | None = None):
     """An Optuna storage for ``url``; raises StorageError (one line) when it is unusable."""
+    import warnings
+
     import optuna
-    from optuna.storages import JournalStorage, RDBStorage, RetryFailedTrialCallback
+    from optuna.storages import JournalStorage, RDBStorage, RetryHeartbeatStaleTrialCallback
     from optuna.storages.journal import JournalFileBackend
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)
+    warnings.filterwarnings("ignore", category=optuna.exceptions.ExperimentalWarning)
     url = resolve_storage(url)
     try:
         if url.startswith("journal:"):
@@ -54,7 +57,7 @@ def open_storage(url: str | None = None):
             kwargs = dict(
                 heartbeat_interval=HEARTBEAT_S,
                 grace_period=GRACE_S,
-                failed_trial_callback=RetryFailedTrialCallback(max_retry=3),
+                heartbeat_stale_trial_callback=RetryHeartbeatStaleTrialCallback(max_retry=3),
             )
         return RDBStorage(url, engine_kwargs={"pool_pre_ping": True}, **kwargs)
     except StorageError:

@@ -1,0 +1,145 @@
+"""Grids on real stores: two local workers, a kill -9, a second run; local and PostgreSQL."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import time
+
+import optuna
+import pytest
+from mlflow.tracking import MlflowClient
+from optuna.trial import TrialState
+
+from backends import stores
+from conftest import pongexp_cmd
+from pongexp.workqueue import open_storage
+
+pytestmark = pytest.mark.slow
+
+STUDY = """
+[study]
+name = "tiny"
+[run]
+episodes = {episodes}
+total_steps = 0
+num_envs = 1
+learning_starts = 300
+train_every = 16
+batch_size = 16
+seq_len = 4
+burn_in = 2
+checkpoint_every = 1
+precision = "fp32"
+[grid]
+algorithm = {algorithms}
+memory = {memories}
+seed = [0]
+"""
+
+
+def write_study(tmp_path, episodes=1, algorithms='["dqn", "sarsa"]', memories='["none", "lstm"]'):
+    p = tmp_path / "tiny.toml"
+    p.write_text(STUDY.format(episodes=episodes, algorithms=algorithms, memories=memories))
+    return p
+
+
+def grid_cmd(study, s, workers=2):
+    return [*pongexp_cmd(), "grid", str(study), "--workers", str(workers),
+            "--storage", s.storage, "--tracking-uri", s.tracking_uri]
+
+
+def env():
+    return {**os.environ, "OMP_NUM_THREADS": "1"}
+
+
+def trials(s):
+    try:
+        study = optuna.load_study(study_name="tiny:grid", storage=open_storage(s.storage))
+    except KeyError:  # not created yet
+        return []
+    return [t for t in study.get_trials() if "cell" in t.user_attrs]
+
+
+def runs(s):
+    c = MlflowClient(s.tracking_uri, s.tracking_uri)
+    exp = c.get_experiment_by_name("tiny")
+    return c, c.search_runs([exp.experiment_id])
+
+
+@pytest.fixture(params=["local", "postgres"])
+def backend(request, tmp_path):
+    with stores(request.param, tmp_path) as s:
+        yield s
+
+
+def test_two_workers_run_each_cell_exactly_once(backend, tmp_path):
+    study = write_study(tmp_path)
+    out = subprocess.run(grid_cmd(study, backend), cwd=tmp_path, env=env(), capture_output=True,
+                         text=True, timeout=600)
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    c, rs = runs(backend)
+    assert len(rs) == 4 and all(r.info.status == "FINISHED" for r in rs)
+    assert len({r.data.tags["pongexp.cell"] for r in rs}) == 4
+    ts = trials(backend)
+    assert len(ts) == 4 and all(t.state == TrialState.COMPLETE for t in ts)
+    assert {t.user_attrs["run_id"] for t in ts} == {r.info.run_id for r in rs}
+    for r in rs:
+        name = f"pong-{r.data.tags['pongexp.algorithm']}-{r.data.tags['pongexp.memory']}"
+        assert [v.run_id for v in c.search_model_versions(f"name = '{name}'")] == [r.info.run_id]
+    again = subprocess.run(grid_cmd(study, backend), cwd=tmp_path, env=env(),
+                           capture_output=True, text=True, timeout=300)
+    assert again.returncode == 0 and "nothing to do" in again.stdout
+    assert len(runs(backend)[1]) == 4 and len(trials(backend)) == 4
+
+
+def test_kill_9_of_a_worker_then_grid_again_finishes(backend, tmp_path):
+    study = write_study(tmp_path, episodes=3, memories='["none"]')
+    proc = subprocess.Popen(grid_cmd(study, backend), cwd=tmp_path, env=env(),
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    victim = None
+    t0 = time.time()
+    while victim is None and time.time() - t0 < 300:
+        assert proc.poll() is None, proc.stdout.read()[-3000:]
+        for t in trials(backend):
+            if t.state == TrialState.RUNNING and "pid" in t.user_attrs:
+                c, rs = runs(backend) if _has_experiment(backend) else (None, [])
+                for r in rs:
+                    if r.data.tags["pongexp.cell"] == t.user_attrs["cell"] and \
+                            c.get_metric_history(r.info.run_id, "episode_reward"):
+                        victim = (int(t.user_attrs["pid"]), r.info.run_id, t.user_attrs["cell"])
+        time.sleep(0.3)
+    assert victim is not None, "no worker reached a checkpoint"
+    os.kill(victim[0], signal.SIGKILL)
+    first = proc.communicate(timeout=600)[0]
+    assert proc.returncode != 0, first[-2000:]  # one cell left unfinished
+    out = subprocess.run(grid_cmd(study, backend), cwd=tmp_path, env=env(), capture_output=True,
+                         text=True, timeout=600)
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    assert "re-queued 1 cell" in out.stdout
+    c, rs = runs(backend)
+    assert len(rs) == 2 and all(r.info.status == "FINISHED" for r in rs)
+    killed = [r for r in rs if r.data.tags["pongexp.cell"] == victim[2]]
+    assert [r.info.run_id for r in killed] == [victim[1]]  # resumed in the same run
+    steps = sorted(m.step for m in c.get_metric_history(victim[1], "episode_reward"))
+    assert steps == [0, 1, 2]
+    states = [t.state for t in trials(backend) if t.user_attrs["cell"] == victim[2]]
+    assert states.count(TrialState.COMPLETE) == 1 and TrialState.FAIL in states
+
+
+def _has_experiment(s):
+    c = MlflowClient(s.tracking_uri, s.tracking_uri)
+    return c.get_experiment_by_name("tiny") is not None
+
+
+def test_bad_storage_url_is_one_line_and_writes_nothing(tmp_path):
+    study = write_study(tmp_path)
+    for url in ("postgresql://nobody@127.0.0.1:1/none", f"journal:{tmp_path}/no/dir/x.journal",
+                "redis-ish"):
+        out = subprocess.run([*pongexp_cmd(), "grid", str(study), "--storage", url,
+                              "--tracking-uri", f"sqlite:///{tmp_path / 'mlflow.db'}"],
+                             cwd=tmp_path, env=env(), capture_output=True, text=True, timeout=120)
+        lines = out.stderr.strip().splitlines()
+        assert out.returncode != 0 and len(lines) == 1 and "storage" in lines[0], out.stderr
+    assert not (tmp_path / "mlflow.db").exists() and not (tmp_path / "mlartifacts").exists()
