@@ -1,4 +1,4 @@
-"""Real stores for multi-worker tests: local (journal file + SQLite) or PostgreSQL + MLflow server."""
+"""Real stores for multi-worker tests: local (journal + SQLite) or PostgreSQL + MLflow server."""
 
 from __future__ import annotations
 
@@ -51,10 +51,24 @@ def mlflow_server(backend_uri: str, artifacts: Path):
     port = free_port()
     log = open(artifacts.parent / f"mlflow-server-{port}.log", "w")
     proc = subprocess.Popen(
-        [sys.executable, "-m", "mlflow", "server", "--backend-store-uri", backend_uri,
-         "--artifacts-destination", str(artifacts), "--host", "127.0.0.1", "--port", str(port),
-         "--workers", "1"],
-        stdout=log, stderr=subprocess.STDOUT,
+        [
+            sys.executable,
+            "-m",
+            "mlflow",
+            "server",
+            "--backend-store-uri",
+            backend_uri,
+            "--artifacts-destination",
+            str(artifacts),
+            "--host",
+            "127.0.0.1",
+            "--port",
+            str(port),
+            "--workers",
+            "1",
+        ],
+        stdout=log,
+        stderr=subprocess.STDOUT,
     )
     url = f"http://127.0.0.1:{port}"
     try:
@@ -82,7 +96,8 @@ def mlflow_server(backend_uri: str, artifacts: Path):
 def stores(kind: str, tmp_path: Path):
     """The stores of one backend kind for a test."""
     if kind == "local":
-        yield Stores(f"journal:{tmp_path / 'optuna.journal'}", f"sqlite:///{tmp_path / 'mlflow.db'}")
+        journal, db = tmp_path / "optuna.journal", tmp_path / "mlflow.db"
+        yield Stores(f"journal:{journal}", f"sqlite:///{db}")
         return
     with database() as optuna_db, database() as mlflow_db:
         with mlflow_server(mlflow_db, tmp_path / "artifacts") as url:

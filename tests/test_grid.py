@@ -9,11 +9,11 @@ import time
 
 import optuna
 import pytest
+from backends import stores
+from conftest import pongexp_cmd
 from mlflow.tracking import MlflowClient
 from optuna.trial import TrialState
 
-from backends import stores
-from conftest import pongexp_cmd
 from pongexp.workqueue import open_storage
 
 pytestmark = pytest.mark.slow
@@ -46,8 +46,17 @@ def write_study(tmp_path, episodes=1, algorithms='["dqn", "sarsa"]', memories='[
 
 
 def grid_cmd(study, s, workers=2):
-    return [*pongexp_cmd(), "grid", str(study), "--workers", str(workers),
-            "--storage", s.storage, "--tracking-uri", s.tracking_uri]
+    return [
+        *pongexp_cmd(),
+        "grid",
+        str(study),
+        "--workers",
+        str(workers),
+        "--storage",
+        s.storage,
+        "--tracking-uri",
+        s.tracking_uri,
+    ]
 
 
 def env():
@@ -76,8 +85,14 @@ def backend(request, tmp_path):
 
 def test_two_workers_run_each_cell_exactly_once(backend, tmp_path):
     study = write_study(tmp_path)
-    out = subprocess.run(grid_cmd(study, backend), cwd=tmp_path, env=env(), capture_output=True,
-                         text=True, timeout=600)
+    out = subprocess.run(
+        grid_cmd(study, backend),
+        cwd=tmp_path,
+        env=env(),
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
     c, rs = runs(backend)
     assert len(rs) == 4 and all(r.info.status == "FINISHED" for r in rs)
@@ -88,16 +103,28 @@ def test_two_workers_run_each_cell_exactly_once(backend, tmp_path):
     for r in rs:
         name = f"pong-{r.data.tags['pongexp.algorithm']}-{r.data.tags['pongexp.memory']}"
         assert [v.run_id for v in c.search_model_versions(f"name = '{name}'")] == [r.info.run_id]
-    again = subprocess.run(grid_cmd(study, backend), cwd=tmp_path, env=env(),
-                           capture_output=True, text=True, timeout=300)
+    again = subprocess.run(
+        grid_cmd(study, backend),
+        cwd=tmp_path,
+        env=env(),
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert again.returncode == 0 and "nothing to do" in again.stdout
     assert len(runs(backend)[1]) == 4 and len(trials(backend)) == 4
 
 
 def test_kill_9_of_a_worker_then_grid_again_finishes(backend, tmp_path):
     study = write_study(tmp_path, episodes=3, memories='["none"]')
-    proc = subprocess.Popen(grid_cmd(study, backend), cwd=tmp_path, env=env(),
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    proc = subprocess.Popen(
+        grid_cmd(study, backend),
+        cwd=tmp_path,
+        env=env(),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     victim = None
     t0 = time.time()
     while victim is None and time.time() - t0 < 300:
@@ -106,16 +133,23 @@ def test_kill_9_of_a_worker_then_grid_again_finishes(backend, tmp_path):
             if t.state == TrialState.RUNNING and "pid" in t.user_attrs:
                 c, rs = runs(backend) if _has_experiment(backend) else (None, [])
                 for r in rs:
-                    if r.data.tags["pongexp.cell"] == t.user_attrs["cell"] and \
-                            c.get_metric_history(r.info.run_id, "episode_reward"):
+                    if r.data.tags["pongexp.cell"] == t.user_attrs["cell"] and c.get_metric_history(
+                        r.info.run_id, "episode_reward"
+                    ):
                         victim = (int(t.user_attrs["pid"]), r.info.run_id, t.user_attrs["cell"])
         time.sleep(0.3)
     assert victim is not None, "no worker reached a checkpoint"
     os.kill(victim[0], signal.SIGKILL)
     first = proc.communicate(timeout=600)[0]
     assert proc.returncode != 0, first[-2000:]  # one cell left unfinished
-    out = subprocess.run(grid_cmd(study, backend), cwd=tmp_path, env=env(), capture_output=True,
-                         text=True, timeout=600)
+    out = subprocess.run(
+        grid_cmd(study, backend),
+        cwd=tmp_path,
+        env=env(),
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
     assert "re-queued 1 cell" in out.stdout
     c, rs = runs(backend)
@@ -135,11 +169,27 @@ def _has_experiment(s):
 
 def test_bad_storage_url_is_one_line_and_writes_nothing(tmp_path):
     study = write_study(tmp_path)
-    for url in ("postgresql://nobody@127.0.0.1:1/none", f"journal:{tmp_path}/no/dir/x.journal",
-                "redis-ish"):
-        out = subprocess.run([*pongexp_cmd(), "grid", str(study), "--storage", url,
-                              "--tracking-uri", f"sqlite:///{tmp_path / 'mlflow.db'}"],
-                             cwd=tmp_path, env=env(), capture_output=True, text=True, timeout=120)
+    for url in (
+        "postgresql://nobody@127.0.0.1:1/none",
+        f"journal:{tmp_path}/no/dir/x.journal",
+        "redis-ish",
+    ):
+        out = subprocess.run(
+            [
+                *pongexp_cmd(),
+                "grid",
+                str(study),
+                "--storage",
+                url,
+                "--tracking-uri",
+                f"sqlite:///{tmp_path / 'mlflow.db'}",
+            ],
+            cwd=tmp_path,
+            env=env(),
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
         lines = out.stderr.strip().splitlines()
         assert out.returncode != 0 and len(lines) == 1 and "storage" in lines[0], out.stderr
     assert not (tmp_path / "mlflow.db").exists() and not (tmp_path / "mlartifacts").exists()
