@@ -29,10 +29,11 @@ USER_ERRORS: tuple[type[Exception], ...] = (ConfigError, CheckpointError)
 
 def _user_errors() -> tuple[type[Exception], ...]:
     from pongexp.model_io import ModelLoadError
+    from pongexp.report import ReportError
     from pongexp.tracking import TrackingError
     from pongexp.workqueue import StorageError
 
-    return (*USER_ERRORS, TrackingError, ModelLoadError, StorageError)
+    return (*USER_ERRORS, TrackingError, ModelLoadError, StorageError, ReportError)
 
 
 def one_line_errors(fn: Callable) -> Callable:
@@ -149,6 +150,58 @@ def worker(
     init_store(tracking_uri)
     n = run_worker(storage, study, tracking_uri, threads)
     typer.echo(f"worker {os.getpid()}: ran {n} cell(s); queue empty")
+
+
+@app.command()
+@one_line_errors
+def evaluate(
+    model_uri: Annotated[str, typer.Argument(help="e.g. models:/pong-sarsa-lstm/3")],
+    games: Annotated[int, typer.Option(min=1, help="test games")] = 100,
+    seed: Annotated[int, typer.Option(help="seed of the test games")] = 0,
+    gif: Annotated[str | None, typer.Option(help="write one game as an animated GIF")] = None,
+    tracking_uri: UriOpt = None,
+) -> None:
+    """Play greedy test games with one model and print the reward statistics."""
+    import time
+
+    from pongexp.evaluate import evaluate_model, save_gif
+    from pongexp.stats import iqm
+
+    t0 = time.perf_counter()
+    rewards, frames, _ = evaluate_model(model_uri, games, seed, tracking_uri, record=bool(gif))
+    dt = time.perf_counter() - t0
+    if gif:
+        save_gif(frames, gif)
+    typer.echo(
+        f"{model_uri}: {games} games in {dt:.1f} s; mean {rewards.mean():+.2f}, "
+        f"IQM {iqm(rewards):+.2f}, min {rewards.min():+.0f}, max {rewards.max():+.0f}"
+    )
+
+
+@app.command()
+@one_line_errors
+def report(
+    study: Annotated[str, typer.Argument(help="study TOML file (or a study name)")],
+    games: Annotated[int, typer.Option(min=1, help="test games per model")] = 100,
+    out: Annotated[str | None, typer.Option(help="output folder (default reports/STUDY)")] = None,
+    seed: Annotated[int, typer.Option(help="seed of the test games")] = 0,
+    ewma: Annotated[float, typer.Option(min=0.001, max=1.0, help="EWMA factor")] = 0.1,
+    replay: Annotated[bool, typer.Option(help="replay test games even if cached")] = False,
+    gif: Annotated[bool, typer.Option(help="one animated GIF per method")] = True,
+    tracking_uri: UriOpt = None,
+) -> None:
+    """Registered models -> test games -> the paper's tables, figures and better statistics."""
+    from pathlib import Path
+
+    from pongexp import report as rep
+
+    name = load_study(study).name if study.endswith(".toml") else study
+    r = rep.build(name, games, tracking_uri, seed, ewma, replay, gif)
+    folder = Path(out or f"reports/{name}")
+    rep.write(r, folder)
+    rep.print_tables(r)
+    run_id = rep.log_report_run(r, folder, tracking_uri)
+    typer.echo(f"report written to {folder}/report.html (and .md, CSVs, PNGs); run {run_id}")
 
 
 @app.command()

@@ -58,3 +58,52 @@ def play(
             has_action = ~done
     ordered = [results[g % n][g // n] for g in range(games)]
     return np.array(ordered), movie
+
+
+def env_for(meta: dict, num_envs: int):
+    """A Pong vector env with the settings a registered model was trained with."""
+    from pongexp.config import make_config
+    from pongexp.env import PongVecEnv
+
+    keys = ("game", "frame_skip", "repeat_action_probability", "max_episode_frames")
+    cfg = make_config({k: meta[k] for k in keys if k in meta})
+    return PongVecEnv(cfg, num_envs)
+
+
+def evaluate_model(
+    model_uri: str,
+    games: int = 100,
+    seed: int = 0,
+    tracking_uri: str | None = None,
+    num_envs: int = 16,
+    record: bool = False,
+) -> tuple[np.ndarray, list[np.ndarray], dict]:
+    """Play ``games`` greedy test games with a registered model; (rewards, frames, metadata)."""
+    from pongexp.model_io import load_policy
+
+    pol = load_policy(model_uri, tracking_uri)
+    env = env_for(pol.meta, min(num_envs, games))
+    try:
+        rewards, movie = play(
+            pol.module, env, games, seed, int(pol.meta.get("obs_shape", [4])[0]), record=record
+        )
+    finally:
+        env.close()
+    return rewards, movie, pol.meta
+
+
+def save_gif(
+    frames: list[np.ndarray], path: str, scale: int = 3, every: int = 2, max_frames: int = 900
+) -> None:
+    """An animated GIF of grayscale frames (every ``every``-th, at most ``max_frames``)."""
+    from PIL import Image
+
+    pick = frames[::every][:max_frames]
+    imgs = [
+        Image.fromarray(f).resize((f.shape[1] * scale, f.shape[0] * scale), Image.NEAREST)
+        for f in pick
+    ]
+    if imgs:
+        imgs[0].save(
+            path, save_all=True, append_images=imgs[1:], duration=1000 // 30 * every, loop=0
+        )
