@@ -1,0 +1,130 @@
+"""The report end to end on tiny registered models; evaluation reproducibility; bad input."""
+
+import shutil
+import subprocess
+
+import numpy as np
+import pytest
+from conftest import REPO, pongexp_cmd
+
+from pongexp import report as rep
+from pongexp.config import load_study
+from pongexp.evaluate import evaluate_model
+from pongexp.train import train
+
+pytestmark = pytest.mark.slow
+
+TINY = {
+    "num_envs": 1,
+    "episodes": 2,
+    "total_steps": 0,
+    "learning_starts": 300,
+    "train_every": 16,
+    "batch_size": 16,
+    "seq_len": 4,
+    "burn_in": 2,
+    "checkpoint_every": 2,
+    "precision": "fp32",
+    "study": "rep",
+}
+
+
+@pytest.fixture(scope="module")
+def models(tmp_path_factory):
+    """One tiny trained and registered model per method, in a store of the module's own."""
+    root = tmp_path_factory.mktemp("report")
+    uri = f"sqlite:///{root / 'mlflow.db'}"
+    study = load_study(REPO / "studies" / "demo.toml")
+    for cfg in study.cells(TINY | {"seed": 0}):
+        assert train(cfg.replace(study="rep"), uri, progress=False).status == "finished"
+    return root, uri
+
+
+def test_report_files_tables_and_html(models, tmp_path):
+    root, uri = models
+    r = rep.build("rep", games=4, tracking_uri=uri, progress=lambda s: None)
+    assert len(r.table4) == 6 and set(r.table4["better"]) <= set(rep.LABELS.values())
+    assert list(r.table1_mean["method"]) == ["DQN", "DQN+LSTM", "SARSA", "SARSA+LSTM"]
+    assert len(r.table1) == 4 and (r.table1["steps"] > 0).all()
+    assert all(len(m.rewards) == 4 for m in r.models)
+    assert len(r.ci) == 4 and (r.ci["mean_ci_low"] <= r.ci["mean"]).all()
+    assert any("per-seed" in n for n in r.notes)  # one seed: said, not silently skipped
+    out = tmp_path / "out"
+    rep.write(r, out)
+    for name in (
+        "report.md",
+        "report.html",
+        "table1.csv",
+        "table4.csv",
+        "ci.csv",
+        "fig_training.png",
+        "fig_test_hist.png",
+        "test_rewards.csv",
+    ):
+        assert (out / name).stat().st_size > 0, name
+    assert len(list(out.glob("game_*.gif"))) == 4
+    md = (out / "report.md").read_text()
+    assert "Table 4" in md and "Table 1" in md
+    # a second build reads the cached test games instead of replaying them
+    again = rep.build("rep", games=4, tracking_uri=uri, gifs=False, progress=lambda s: None)
+    assert all(m.eval_seconds is None for m in again.models)
+    assert all(
+        np.array_equal(a.rewards, b.rewards) for a, b in zip(r.models, again.models, strict=True)
+    )
+    _screenshot_is_not_blank(out / "report.html", tmp_path / "shot.png")
+
+
+def _screenshot_is_not_blank(html, png):
+    chromium = shutil.which("chromium") or shutil.which("chromium-browser")
+    if chromium is None:
+        pytest.skip("Debian's chromium is not installed (make test / .ci/run install it)")
+    subprocess.run(
+        [
+            chromium,
+            "--headless",
+            "--no-sandbox",
+            "--disable-gpu",
+            "--disable-quic",
+            "--no-first-run",
+            "--disable-background-networking",
+            "--disable-component-update",
+            "--disable-sync",
+            f"--user-data-dir={png.parent / 'chrome'}",
+            f"--screenshot={png}",
+            "--window-size=1200,1600",
+            html.as_uri(),
+        ],
+        capture_output=True,
+        timeout=120,
+        check=False,
+    )
+    from PIL import Image
+
+    img = np.asarray(Image.open(png).convert("L"), dtype=float)
+    assert img.std() > 10 and (img < 128).mean() > 0.01  # text, tables and plots drawn
+
+
+def test_evaluation_is_reproducible(models):
+    _, uri = models
+    a, _, meta = evaluate_model("models:/pong-dqn-none/1", 3, seed=7, tracking_uri=uri)
+    b, _, _ = evaluate_model("models:/pong-dqn-none/1", 3, seed=7, tracking_uri=uri)
+    assert meta["memory"] == "none" and len(a) == 3 and np.array_equal(a, b)
+
+
+def test_cli_errors_for_missing_models(models, tmp_path):
+    _, uri = models
+    env = {"MLFLOW_TRACKING_URI": uri, "PATH": "/usr/bin:/bin", "OMP_NUM_THREADS": "1"}
+    for args, needle in (
+        (["report", "nosuchstudy"], "no registered models"),
+        (["evaluate", "models:/pong-dqn-none/99", "--games", "1"], "cannot load"),
+    ):
+        out = subprocess.run(
+            [*pongexp_cmd(), *args],
+            env=env,
+            cwd=tmp_path,
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
+        lines = out.stderr.strip().splitlines()
+        assert out.returncode != 0 and len(lines) == 1 and needle in lines[0], out.stderr
