@@ -35,6 +35,7 @@ def _quiet() -> None:
     os.environ.setdefault("GIT_PYTHON_REFRESH", "quiet")
     for name in ("mlflow", "alembic", "urllib3"):
         logging.getLogger(name).setLevel(logging.WARNING)
+    logging.getLogger("mlflow.store.db.utils").setLevel(logging.ERROR)
     warnings.filterwarnings("ignore", module="mlflow")
 
 
@@ -60,11 +61,24 @@ def init_store(uri: str | None = None) -> str:
             f"tracking URI {uri!r}: use sqlite:///PATH, postgresql://... or http://"
         )
     try:
+        if not uri.startswith(("sqlite:", "http:", "https:")):
+            _ping_database(uri)  # MLflow itself retries a dead database for many seconds
         client(uri).search_experiments(max_results=1)
     except Exception as e:  # noqa: BLE001 - any failure here means "store unusable"
         first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         raise TrackingError(f"tracking store {uri!r} is not reachable: {first[:200]}") from None
     return uri
+
+
+def _ping_database(uri: str) -> None:
+    import sqlalchemy
+
+    engine = sqlalchemy.create_engine(uri, connect_args={"connect_timeout": 5})
+    try:
+        with engine.connect():
+            pass
+    finally:
+        engine.dispose()
 
 
 def _artifact_root(uri: str, study: str) -> str | None:
