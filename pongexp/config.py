@@ -59,6 +59,7 @@ class RunConfig:
 
     # learning
     gamma: float = field(default=0.99, metadata=_range(0.0, 1.0))
+    n_step: int = field(default=1, metadata=_range(1, 20))  # 1: the paper's one-step target
     lr: float = field(default=1e-4, metadata=_range(0.0, 1.0, lo_open=True))
     loss: str = field(default="mse", metadata=_choice("mse", "huber"))
     batch_size: int = field(default=128, metadata=_range(1))
@@ -158,6 +159,8 @@ def make_config(values: dict[str, Any]) -> RunConfig:
         raise ConfigError(f"eps_end: {cfg.eps_end} is above eps_start {cfg.eps_start}")
     if cfg.episodes == 0 and cfg.total_steps == 0:
         raise ConfigError("episodes: set episodes or total_steps (both are 0, no budget)")
+    if cfg.memory == "lstm" and cfg.n_step > 1:
+        raise ConfigError("n_step: n_step > 1 is for memory = none (sequences use one-step)")
     if cfg.memory == "lstm" and cfg.burn_in + cfg.seq_len + 1 > cfg.replay_size // cfg.num_envs:
         raise ConfigError("seq_len: burn_in + seq_len does not fit in replay_size per game")
     return cfg

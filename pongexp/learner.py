@@ -52,9 +52,9 @@ def td_targets(
     a_next: torch.Tensor,
     rewards: torch.Tensor,
     terminated: torch.Tensor,
-    gamma: float,
+    gamma: float | torch.Tensor,
 ) -> torch.Tensor:
-    """y = r + γ (1 - terminal) Q(s', a')."""
+    """y = r + γ (1 - terminal) Q(s', a'); ``gamma`` may be a per-sample γ^m (n-step)."""
     v = q_next.gather(-1, a_next.unsqueeze(-1)).squeeze(-1)
     return rewards + gamma * (~terminated).float() * v
 
@@ -100,7 +100,8 @@ class Learner:
             b.next_valid,
             self.cfg.sarsa_next_action,
         )
-        return td_targets(q_next.float(), a, b.rewards, b.terminated, self.cfg.gamma)
+        gamma = getattr(b, "discount", self.cfg.gamma)  # n-step batches carry γ^m
+        return td_targets(q_next.float(), a, b.rewards, b.terminated, gamma)
 
     def _q_transitions(self, b: Batch, epsilon: float):
         with self._autocast():

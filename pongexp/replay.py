@@ -27,7 +27,11 @@ import torch
 @dataclass
 class Batch:
     """Transitions: obs/next_obs [B,K,H,W] uint8; actions, rewards, terminated, next_actions
-    and next_valid (whether next_actions is an action actually taken) [B]."""
+    and next_valid (whether next_actions is an action actually taken), discount [B].
+
+    With n-step returns ``rewards`` is the discounted sum of up to n rewards, ``next_obs`` the
+    observation m <= n steps later (m < n where the episode ended first) and ``discount`` is
+    γ^m, so the target is always ``rewards + discount * (1 - terminated) * Q(next_obs, a')``."""
 
     obs: torch.Tensor
     actions: torch.Tensor
@@ -36,6 +40,7 @@ class Batch:
     next_obs: torch.Tensor
     next_actions: torch.Tensor
     next_valid: torch.Tensor
+    discount: torch.Tensor
 
 
 @dataclass
@@ -144,20 +149,36 @@ class ReplayBuffer:
         idx = np.maximum(idx, start) % self.cap
         return self.frames[e[..., None], idx]
 
-    def sample(self, batch_size: int) -> Batch:
-        """``batch_size`` transitions (s, a, r, terminal, s', a') drawn uniformly."""
-        e, t = self._draw(batch_size)
-        s, s1 = t % self.cap, (t + 1) % self.cap
-        obs = self._stacks(e, t)
-        nxt = self._stacks(e, t + 1)
+    def sample(self, batch_size: int, n_step: int = 1, gamma: float = 0.99) -> Batch:
+        """``batch_size`` transitions (s, a, R, terminal, s', a', γ^m) drawn uniformly, with
+        n-step returns cut at the end of the episode (see ``Batch``)."""
+        e, t = self._draw(batch_size, ahead=n_step)
+        s = t % self.cap
+        ret = np.zeros(len(t), dtype=np.float64)
+        disc = np.ones(len(t), dtype=np.float64)
+        m = np.zeros(len(t), dtype=np.int64)
+        alive = np.ones(len(t), dtype=bool)
+        done = np.zeros(len(t), dtype=bool)
+        for k in range(n_step):
+            sk = (t + k) % self.cap
+            if k:  # the episode goes on only through entries that took an action
+                alive &= self.has_action[e, sk] & (self.ep_start[e, sk] == self.ep_start[e, s])
+            ret += np.where(alive, disc * self.rewards[e, sk], 0.0)
+            disc = np.where(alive, disc * gamma, disc)
+            m += alive
+            ended = alive & self.terminated[e, sk]
+            done |= ended
+            alive &= ~ended
+        s1 = (t + m) % self.cap
         return Batch(
-            obs=torch.from_numpy(obs),
+            obs=torch.from_numpy(self._stacks(e, t)),
             actions=torch.from_numpy(self.actions[e, s]),
-            rewards=torch.from_numpy(self.rewards[e, s]),
-            terminated=torch.from_numpy(self.terminated[e, s]),
-            next_obs=torch.from_numpy(nxt),
+            rewards=torch.from_numpy(ret.astype(np.float32)),
+            terminated=torch.from_numpy(done),
+            next_obs=torch.from_numpy(self._stacks(e, t + m)),
             next_actions=torch.from_numpy(self.actions[e, s1]),
             next_valid=torch.from_numpy(self.has_action[e, s1]),
+            discount=torch.from_numpy(disc.astype(np.float32)),
         )
 
     def sample_sequences(self, n_seq: int, burn_in: int, seq_len: int) -> SequenceBatch:

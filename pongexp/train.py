@@ -216,7 +216,7 @@ class Trainer:
                 n_seq = max(1, cfg.batch_size // cfg.seq_len)
                 batch = self.buffer.sample_sequences(n_seq, cfg.burn_in, cfg.seq_len)
             else:
-                batch = self.buffer.sample(cfg.batch_size)
+                batch = self.buffer.sample(cfg.batch_size, cfg.n_step, cfg.gamma)
             loss, q = self.learner.update(batch, eps)
             if not math.isfinite(loss):
                 raise TrainingDiverged(f"loss became {loss} at step {self.steps}")

@@ -60,3 +60,16 @@ def test_epsilon_schedule_is_linear_then_flat():
     assert epsilon_at(100_000, cfg) == pytest.approx(0.51)
     assert epsilon_at(200_000, cfg) == pytest.approx(0.02)
     assert epsilon_at(10**7, cfg) == pytest.approx(0.02)
+
+
+def test_n_step_target_uses_the_per_sample_discount():
+    a = next_actions(Q_NEXT, "dqn", epsilon=0.0)
+    # rewards already summed over m steps; discount = gamma^m (0.9^3, 0.9^1, 0.9^2)
+    disc = torch.tensor([0.729, 0.9, 0.81])
+    y = td_targets(Q_NEXT, a, R, TERM, gamma=disc)
+    assert torch.allclose(y, torch.tensor([1 + 0.729 * 3.0, 0.0, -1 + 0.81 * 2.5]))
+
+
+def test_n_step_is_refused_for_sequences():
+    with pytest.raises(Exception, match="^n_step: "):
+        make_config({"memory": "lstm", "n_step": 3})

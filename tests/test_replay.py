@@ -137,3 +137,55 @@ def test_state_dict_round_trip_reproduces_samples():
     other.load_state_dict(saved)
     a, b = buf.sample(64), other.sample(64)
     assert torch.equal(a.obs, b.obs) and torch.equal(a.actions, b.actions)
+
+
+def test_n_step_returns_stop_at_the_end_of_the_episode():
+    gamma, n = 0.9, 3
+    buf = ReplayBuffer(2, 10_000, (2, 2), K, seed=0)
+    lens = [[3, 9, 2, 12, 5], [1, 7, 6, 1, 10]]
+    fill(buf, lens)
+    b = buf.sample(4000, n_step=n, gamma=gamma)
+    g, ep, st = decode(b.obs.numpy())
+    g2, ep2, st2 = decode(b.next_obs.numpy())
+    cur = st[:, -1].astype(int)
+    length = np.array([lens[int(a)][int(c)] for a, c in zip(g[:, -1], ep[:, -1], strict=True)])
+    m = np.minimum(n, length - cur)  # rewards are the step indices: r_t = t
+    want = np.array(
+        [sum(gamma**k * (s + k) for k in range(j)) for s, j in zip(cur, m, strict=True)]
+    )
+    assert np.allclose(b.rewards.numpy(), want)
+    assert np.allclose(b.discount.numpy(), gamma**m)
+    assert (ep2 == ep[:, -1:]).all() and (st2[:, -1] == cur + m).all()  # never the next episode
+    assert (b.terminated.numpy() == (cur + m == length)).all()
+    assert (m < n).any() and (m == n).any()
+
+
+def test_n_step_return_of_a_truncated_episode_bootstraps_from_its_last_observation():
+    buf = ReplayBuffer(1, 100, (2, 2), 1, seed=0)
+    t = np.array([True])
+    f = np.array([False])
+    # episode 0: three steps with rewards 1, 2, 4, cut by the time limit (never terminal),
+    # its last observation (no action), then episode 1 with rewards 100, 100, ...
+    for i, (r, first, has) in enumerate([(1, t, t), (2, f, t), (4, f, t), (0, f, f)]):
+        buf.add(np.full((1, 2, 2), i, np.uint8), first, np.array([i]), np.array([r]), f, has)
+    for i in range(6):
+        buf.add(
+            np.full((1, 2, 2), 10 + i, np.uint8),
+            t if i == 0 else f,
+            np.array([0]),
+            np.array([100.0]),
+            f,
+            t,
+        )
+    b = buf.sample(400, n_step=3, gamma=0.5)
+    start = b.obs.numpy()[:, 0, 0, 0]
+    for s0, r, d, nxt in [
+        (0, 1 + 2 * 0.5 + 4 * 0.25, 0.125, 3),
+        (1, 2 + 4 * 0.5, 0.25, 3),
+        (2, 4, 0.5, 3),
+    ]:
+        sel = start == s0
+        assert sel.any()
+        assert np.allclose(b.rewards.numpy()[sel], r) and np.allclose(b.discount.numpy()[sel], d)
+        assert (b.next_obs.numpy()[sel, 0, 0, 0] == nxt).all()
+        assert not b.terminated.numpy()[sel].any() and not b.next_valid.numpy()[sel].any()
