@@ -154,6 +154,26 @@ def worker(
 
 @app.command()
 @one_line_errors
+def tune(
+    study: Annotated[str, typer.Argument(help="study TOML file with a [tune] table")],
+    trials: Annotated[
+        int | None, typer.Option(help="finished trials wanted per method (default: [tune])")
+    ] = None,
+    workers: Annotated[int, typer.Option(min=1, help="local worker processes")] = 1,
+    storage: StorageOpt = None,
+    tracking_uri: UriOpt = None,
+    export: Annotated[
+        str | None, typer.Option(help="write the best parameters to this study file")
+    ] = None,
+) -> None:
+    """Tune lr and the ε schedule with Optuna (crash-safe: run it again to continue)."""
+    from pongexp.tune import tune as run_tune
+
+    raise typer.Exit(run_tune(load_study(study), trials, workers, storage, tracking_uri, export))
+
+
+@app.command()
+@one_line_errors
 def evaluate(
     model_uri: Annotated[str, typer.Argument(help="e.g. models:/pong-sarsa-lstm/3")],
     games: Annotated[int, typer.Option(min=1, help="test games")] = 100,

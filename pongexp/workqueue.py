@@ -134,15 +134,25 @@ def cell_states(study) -> list[CellState]:
 
 
 def recover_dead_local(study) -> list[str]:
-    """Re-queue cells whose RUNNING trial belongs to a dead worker on this host."""
+    """Re-queue the trials whose RUNNING worker died on this host (found by host and pid).
+
+    Each is marked FAIL and a copy is enqueued with the same params (a tuning trial's sampled
+    values; ``{}`` for a grid cell) and queue attributes, so no work is lost. Returns the
+    recovered cells' keys, or ``trial N`` for trials without a cell (tuning)."""
     from optuna.trial import TrialState
 
+    waiting = study.get_trials(deepcopy=False, states=(TrialState.WAITING,))
+    queued = {t.user_attrs.get("requeued_from") for t in waiting}
     recovered = []
     for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
-        if "cell" in t.user_attrs and is_alive_here(t.user_attrs) is False:
-            study.tell(t.number, state=TrialState.FAIL, skip_if_finished=True)
-            study.enqueue_trial({}, user_attrs=_queue_attrs(t.user_attrs))
-            recovered.append(t.user_attrs["cell"])
+        if is_alive_here(t.user_attrs) is not False:
+            continue
+        study.tell(t.number, state=TrialState.FAIL, skip_if_finished=True)
+        if t.number not in queued:  # an interrupted worker may have re-queued it already
+            params = t.params or t.system_attrs.get("fixed_params", {})
+            attrs = {**_queue_attrs(t.user_attrs), "requeued_from": t.number}
+            study.enqueue_trial(params, user_attrs=attrs)
+        recovered.append(t.user_attrs.get("cell", f"trial {t.number}"))
     return recovered
 
 

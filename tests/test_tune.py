@@ -1,0 +1,261 @@
+"""Tuning on real Pong with a real Optuna journal and a real (temporary) SQLite MLflow store."""
+
+from __future__ import annotations
+
+import socket
+import subprocess
+import sys
+
+import optuna
+import pytest
+from mlflow.tracking import MlflowClient
+from optuna.trial import TrialState
+
+from pongexp.config import ConfigError, load_study
+from pongexp.tune import optuna_study_name, parse_tune_table, tune
+from pongexp.workqueue import open_storage
+
+pytestmark = pytest.mark.slow
+
+# 250 agent steps per episode (1,000 frames): a trial of 2 episodes takes a few seconds.
+# eps_start is tuned so that trials differ deterministically: eps_start = 1 plays at random
+# (the decay is far longer than the trial), eps_start = 0 plays the untrained net greedily,
+# which loses every point and is pruned against the random trial at its second episode.
+STUDY = """
+[study]
+name = "tiny"
+[run]
+episodes = 2
+total_steps = 0
+num_envs = 1
+max_episode_frames = 1000
+learning_starts = 100
+train_every = 16
+batch_size = 16
+replay_size = 1000
+eps_start = 1.0
+eps_end = 0.0
+eps_decay_steps = 100000
+checkpoint_every = 10
+log_every = 200
+precision = "fp32"
+[grid]
+algorithm = ["dqn"]
+memory = ["none"]
+seed = [0]
+[tune]
+{header}
+{tune}
+[tune.space]
+lr = {{ low = 1e-5, high = 1e-3, log = true }}
+eps_start = {{ low = 0.0, high = 1.0 }}
+eps_decay_steps = {{ low = 1000, high = 100000, log = true }}
+{space}
+"""
+
+PRUNING = """
+pruner = "median"
+pruner_startup_trials = 1
+pruner_warmup_steps = 0
+enqueue = [
+    { lr = 1e-4, eps_start = 1.0, eps_decay_steps = 100000 },
+    { lr = 1e-4, eps_start = 0.0, eps_decay_steps = 100000 },
+]
+"""
+
+HEADER = """
+methods = [["dqn", "none"]]
+trials = 4
+report_every = 1
+sampler_seed = 0
+sampler_startup_trials = 2
+"""
+
+NAME = optuna_study_name("tiny", "dqn", "none")
+
+
+def write_study(tmp_path, tune_lines: str = PRUNING, space: str = "", header: str = HEADER):
+    p = tmp_path / "tiny.toml"
+    p.write_text(STUDY.format(header=header, tune=tune_lines, space=space))
+    return load_study(p)
+
+
+def trials_of(storage: str) -> list:
+    return optuna.load_study(study_name=NAME, storage=open_storage(storage)).get_trials()
+
+
+def nested_runs(uri: str):
+    c = MlflowClient(uri, uri)
+    exp = c.get_experiment_by_name("tiny")
+    runs = c.search_runs([exp.experiment_id])
+    parents = [r for r in runs if r.data.tags.get("pongexp.tune_study") == NAME]
+    assert len(parents) == 1
+    parent = parents[0]
+    kids = {
+        int(r.data.tags["pongexp.trial"]): r
+        for r in runs
+        if r.data.tags.get("mlflow.parentRunId") == parent.info.run_id
+    }
+    assert len(kids) == len(runs) - 1  # every run but the parent is a trial
+    return c, parent, kids
+
+
+def test_tuning_study_prunes_tracks_every_trial_and_exports_the_best(store, tmp_path, capsys):
+    study = write_study(tmp_path)
+    storage = f"journal:{tmp_path / 'optuna.journal'}"
+    export = tmp_path / "tiny-tuned.toml"
+    assert tune(study, None, 1, storage, store, str(export)) == 0
+    out = capsys.readouterr().out
+    assert "dqn-none:" in out and "pruned" in out and "best train_reward" in out
+
+    ts = trials_of(storage)
+    assert len(ts) == 4 and all(t.state in (TrialState.COMPLETE, TrialState.PRUNED) for t in ts)
+    assert ts[0].state == TrialState.COMPLETE and ts[0].params["eps_start"] == 1.0
+    assert ts[1].state == TrialState.PRUNED and ts[1].params["eps_start"] == 0.0
+    assert isinstance(ts[2].params["eps_decay_steps"], int)
+
+    c, parent, kids = nested_runs(store)
+    assert sorted(kids) == [0, 1, 2, 3]
+    assert len({r.data.tags["pongexp.cell"] for r in kids.values()}) == 4
+    for t in ts:
+        run = kids[t.number]
+        assert t.user_attrs["run_id"] == run.info.run_id
+        assert run.data.tags["pongexp.optuna_study"] == NAME
+        assert float(run.data.params["lr"]) == t.params["lr"]
+        assert int(run.data.params["eps_decay_steps"]) == t.params["eps_decay_steps"]
+        assert run.data.params["register_model"] == "False"
+        if t.state == TrialState.PRUNED:
+            assert run.info.status == "KILLED"
+            assert run.data.tags["pongexp.pruned"] == "true"
+            assert "pongexp.failure" not in run.data.tags
+        else:
+            assert run.info.status == "FINISHED" and "pongexp.pruned" not in run.data.tags
+            assert run.data.metrics["tune_objective"] == pytest.approx(t.value)
+    assert not c.search_registered_models()  # tuning trials register no model
+
+    best = max((t for t in ts if t.state == TrialState.COMPLETE), key=lambda t: t.value)
+    assert parent.info.status == "FINISHED" and parent.info.run_name == "tune-dqn-none"
+    assert parent.data.metrics["best_value"] == pytest.approx(best.value)
+    assert parent.data.metrics["best_lr"] == pytest.approx(best.params["lr"])
+    assert parent.data.tags["best.trial"] == str(best.number)
+    assert float(parent.data.tags["best.lr"]) == best.params["lr"]
+
+    tuned = load_study(export)
+    assert tuned.name == "tiny-tuned"
+    assert tuned.base["lr"] == best.params["lr"]
+    assert tuned.base["eps_decay_steps"] == best.params["eps_decay_steps"]
+    assert tuned.base["max_episode_frames"] == 1000 and tuned.axes == study.axes
+    assert tuned.cells()[0].lr == best.params["lr"]
+
+
+def _dead_pid() -> str:
+    proc = subprocess.run(
+        [sys.executable, "-c", "import os; print(os.getpid())"],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    return proc.stdout.strip()
+
+
+def test_interrupted_tuning_continues_and_requeues_a_dead_workers_trial(store, tmp_path, capsys):
+    study = write_study(tmp_path, 'objective = "eval"\neval_games = 1\npruner = "none"')
+    storage = f"journal:{tmp_path / 'optuna.journal'}"
+    assert tune(study, 2, 1, storage, store, None) == 0
+    first = [(t.number, t.state, t.params, t.value) for t in trials_of(storage)]
+    assert [s for _, s, _, _ in first] == [TrialState.COMPLETE] * 2
+    c, parent, _ = nested_runs(store)
+    assert parent.info.status == "FINISHED"
+
+    # a worker of this host took a trial and died (its pid is gone)
+    o = optuna.load_study(study_name=NAME, storage=open_storage(storage))
+    dead_params = {"lr": 3e-4, "eps_start": 1.0, "eps_decay_steps": 5000}
+    o.enqueue_trial(dead_params)
+    dead = o.ask()
+    for dim in parse_tune_table(study).space:
+        dim.suggest(dead)
+    dead.set_user_attr("host", socket.gethostname())
+    dead.set_user_attr("pid", _dead_pid())
+    dead.set_user_attr("pid_start", "x")
+    capsys.readouterr()
+
+    assert tune(study, 3, 1, storage, store, None) == 0
+    out = capsys.readouterr().out
+    assert f"re-queued 1 trial(s) of dead workers: trial {dead.number}" in out
+    ts = trials_of(storage)
+    assert [(t.number, t.state, t.params, t.value) for t in ts[:2]] == first  # untouched
+    assert ts[dead.number].state == TrialState.FAIL
+    redo = ts[-1]
+    assert redo.state == TrialState.COMPLETE and redo.params == dead_params
+    assert redo.user_attrs["requeued_from"] == dead.number
+    assert sum(t.state == TrialState.COMPLETE for t in ts) == 3 and len(ts) == 4
+    c, parent, kids = nested_runs(store)
+    assert sorted(kids) == [0, 1, redo.number] and parent.info.status == "FINISHED"
+    assert all(r.info.status == "FINISHED" for r in kids.values())
+    assert float(kids[redo.number].data.params["lr"]) == dead_params["lr"]
+
+    assert tune(study, 3, 1, storage, store, None) == 0  # nothing left: no new trial
+    assert "0 to run" in capsys.readouterr().out and len(trials_of(storage)) == 4
+
+
+def test_a_trial_without_a_value_fails_with_the_reason(store, tmp_path, capsys):
+    # 60 agent steps: no episode ends, so the trial has no training reward
+    study = write_study(tmp_path, "episodes = 0\ntotal_steps = 60\nmax_failures = 2")
+    storage = f"journal:{tmp_path / 'optuna.journal'}"
+    assert tune(study, 1, 1, storage, store, str(tmp_path / "x.toml")) == 1
+    ts = trials_of(storage)
+    assert [t.state for t in ts] == [TrialState.FAIL] * 2  # then it gives up (max_failures)
+    assert all("no training episode finished" in t.user_attrs["error"] for t in ts)
+    _, _, kids = nested_runs(store)
+    assert all(r.info.status == "FAILED" for r in kids.values())
+    assert all("no training episode" in r.data.tags["pongexp.failure"] for r in kids.values())
+    assert not (tmp_path / "x.toml").exists()
+    assert "no complete trial" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    "tune_lines, space, key",
+    [
+        ("", "gamma = { low = 0.999, high = 0.9 }", "tune.space.gamma"),
+        ("", "nonsense = { low = 1, high = 2 }", "tune.space.nonsense"),
+        ("", "batch_size = { low = 16.0, high = 64 }", "tune.space.batch_size.low"),
+        ("", "gamma = { low = 0.0, high = 0.99, log = true }", "tune.space.gamma.low"),
+        ("", "grad_clip = { low = 0.0, high = 1.0, lg = true }", "tune.space.grad_clip.lg"),
+        ("", "memory = { choices = ['none'] }", "tune.space.memory"),
+        ('objective = "best_reward"', "", "tune.objective"),
+        ('pruner = "sometimes"', "", "tune.pruner"),
+        ("trails = 3", "", "tune.trails"),
+        ('methods = [["dqn", "gru"]]', "", "tune.methods"),
+        ("report_every = 0", "", "tune.report_every"),
+        ("enqueue = [{ gamma = 0.9 }]", "", "tune.enqueue[0].gamma"),
+    ],
+)
+def test_bad_tune_table_is_one_line_naming_the_key_before_any_trial(
+    tmp_path, tune_lines, space, key
+):
+    study = write_study(tmp_path, tune_lines, space, header="")
+    journal, db = tmp_path / "optuna.journal", tmp_path / "mlflow.db"
+    with pytest.raises(ConfigError) as e:
+        tune(study, None, 1, f"journal:{journal}", f"sqlite:///{db}", None)
+    msg = str(e.value)
+    assert msg.startswith(key + ":") and "\n" not in msg, msg
+    assert not journal.exists() and not db.exists()  # nothing written anywhere
+
+
+def test_no_tune_table_is_a_config_error(tmp_path):
+    p = tmp_path / "plain.toml"
+    p.write_text('[study]\nname = "plain"\n[run]\nepisodes = 1\n')
+    with pytest.raises(ConfigError, match=r"^tune: .*no \[tune\] table"):
+        parse_tune_table(load_study(p))
+
+
+def test_two_local_workers_share_one_study(store, tmp_path):
+    study = write_study(tmp_path, 'pruner = "none"')
+    storage = f"journal:{tmp_path / 'optuna.journal'}"
+    assert tune(study, 2, 2, storage, store, None) == 0
+    ts = trials_of(storage)
+    done = [t for t in ts if t.state == TrialState.COMPLETE]
+    assert len(done) == 2 and done[0].params != done[1].params  # each worker samples its own
+    assert all(t.user_attrs.get("surplus") for t in ts if t.state != TrialState.COMPLETE)
+    _, parent, kids = nested_runs(store)
+    assert sorted(kids) == sorted(t.number for t in done) and parent.info.status == "FINISHED"
