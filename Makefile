@@ -8,7 +8,9 @@ TORCH_SPEC ?= torch==2.13.0
 STUDY ?= studies/paper.toml
 WORKERS ?= 1
 TRACKING_URI ?= sqlite:///mlflow.db
+STORAGE ?= journal:optuna.journal
 export MLFLOW_TRACKING_URI ?= $(TRACKING_URI)
+export PONGEXP_STORAGE ?= $(STORAGE)
 
 .PHONY: setup grid demo tune report ui dashboard bench test lint clean
 
@@ -29,7 +31,7 @@ demo: setup
 	$(BIN)/pongexp report studies/demo.toml
 
 tune: setup
-	$(BIN)/pongexp tune $(STUDY)
+	$(BIN)/pongexp tune $(STUDY) --workers $(WORKERS)
 
 report: setup
 	$(BIN)/pongexp report $(STUDY)
@@ -37,8 +39,12 @@ report: setup
 ui: setup
 	$(BIN)/mlflow ui --backend-store-uri $(TRACKING_URI) --host 127.0.0.1 --port 5000
 
+# optuna-dashboard on the queue/tuning storage (journal file or PostgreSQL URL)
 dashboard: setup
-	$(BIN)/optuna-dashboard $$($(BIN)/pongexp storage-url $(STUDY)) --host 127.0.0.1 --port 8080
+	@s="$(PONGEXP_STORAGE)"; case "$$s" in \
+	  journal:*) set -- "$${s#journal:}" --storage-class JournalFileStorage ;; *) set -- "$$s" ;; esac; \
+	  echo "optuna-dashboard on $$1 at http://127.0.0.1:8080"; \
+	  $(BIN)/optuna-dashboard "$$@" --host 127.0.0.1 --port 8080
 
 bench: setup
 	$(BIN)/pongexp bench --study $(STUDY)
