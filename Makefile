@@ -53,8 +53,10 @@ lint: setup
 	$(BIN)/ruff check pongexp tests
 	$(BIN)/ruff format --check pongexp tests
 
+# the suite runs in two processes (pytest-xdist); PYTEST_ARGS="" runs it in one
+PYTEST_ARGS ?= -n 2
 test: lint
-	$(BIN)/pytest -q
+	$(BIN)/pytest -q $(PYTEST_ARGS)
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache
