@@ -96,7 +96,9 @@ def _wait_for_checkpoint(root: Path, proc, timeout=240):
     t0 = time.time()
     while time.time() - t0 < timeout:
         pointers = list(root.glob("mlartifacts/**/checkpoints/latest.json"))
-        if pointers and json.loads(pointers[0].read_text())["episodes"] >= 2:
+        # metrics are logged right after each checkpoint: once checkpoint 3 exists, those of
+        # checkpoint 2 (episodes 0 and 1) are in the store
+        if pointers and json.loads(pointers[0].read_text())["episodes"] >= 3:
             return
         assert proc.poll() is None, "training ended before it could be killed"
         time.sleep(0.2)
