@@ -20,6 +20,11 @@ from pongexp.nets import HIDDEN, QNetwork
 from pongexp.replay import ReplayBuffer
 
 
+def with_memory(cfg, memory: str):
+    """``cfg`` with another memory; sequences use one-step targets, so n_step drops to 1."""
+    return cfg.replace(memory=memory, n_step=cfg.n_step if memory == "none" else 1)
+
+
 def _timed(fn, seconds: float) -> float:
     """Calls of ``fn`` per second over about ``seconds`` (after one warm-up call)."""
     fn()
@@ -84,7 +89,7 @@ def bench_acting(cfg, num_envs: int, seconds: float) -> float:
 
 
 def bench_updates(cfg, memory: str, precision: str, seconds: float) -> float:
-    cfg = cfg.replace(memory=memory, precision=precision)
+    cfg = with_memory(cfg, memory).replace(precision=precision)
     shape = (cfg.frame_stack, 80, 64)
     net, tgt = QNetwork(shape, 6, memory), QNetwork(shape, 6, memory)
     learner = Learner(cfg, net, tgt, torch.device("cpu"))
@@ -141,7 +146,7 @@ def run_bench(study: StudyConfig, overrides: dict, num_envs: int, seconds: float
     raw = bench_env_raw(cfg, num_envs, seconds)
     tab.add_row(f"ale-py vector env, {num_envs} games", f"{raw:,.0f} steps/s", "random actions")
     for mem in ("none", "lstm"):
-        act = bench_acting(cfg.replace(memory=mem), num_envs, seconds)
+        act = bench_acting(with_memory(cfg, mem), num_envs, seconds)
         tab.add_row(
             f"acting path ({mem}), {num_envs} games",
             f"{act:,.0f} steps/s",
