@@ -113,9 +113,9 @@ def status_table(q) -> tuple[str, Counter]:
     for c in cells:
         if c.state == "running":
             p = c.progress
+            ewma = f"{p['ewma']:+6.2f}" if "ewma" in p else "     -"  # no episode ended yet
             lines.append(
-                f"  running  {c.name:<18} episode {p.get('episode', 0):>4}  "
-                f"reward(ewma) {p.get('ewma', 0.0):+6.2f}"
+                f"  running  {c.name:<18} episode {p.get('episode', 0):>4}  reward(ewma) {ewma}"
             )
         elif c.state == "failed":
             lines.append(f"  failed   {c.name:<18} {c.error[:80]}")
