@@ -8,6 +8,11 @@ import torch
 from pongexp.env import FrameStacker
 from pongexp.nets import HIDDEN
 
+# One torch thread for the batch-16 forward pass: on 2 cores 100 games took 33 s with 1 thread
+# and 36 s with 2 on a quiet machine, and 40 s vs 144 s beside a training run (OpenMP threads
+# spin-wait for a busy core).
+EVAL_THREADS = 1
+
 
 def play(
     policy,
@@ -77,17 +82,25 @@ def evaluate_model(
     tracking_uri: str | None = None,
     num_envs: int = 16,
     record: bool = False,
+    torch_threads: int = EVAL_THREADS,
 ) -> tuple[np.ndarray, list[np.ndarray], dict]:
-    """Play ``games`` greedy test games with a registered model; (rewards, frames, metadata)."""
+    """Play ``games`` greedy test games with a registered model; (rewards, frames, metadata).
+
+    The forward pass runs on ``torch_threads`` threads (0: torch's default) while ale-py steps
+    the games on its own threads; the previous setting is restored afterwards."""
     from pongexp.model_io import load_policy
 
     pol = load_policy(model_uri, tracking_uri)
     env = env_for(pol.meta, min(num_envs, games))
+    before = torch.get_num_threads()
     try:
+        if torch_threads:
+            torch.set_num_threads(torch_threads)
         rewards, movie = play(
             pol.module, env, games, seed, int(pol.meta.get("obs_shape", [4])[0]), record=record
         )
     finally:
+        torch.set_num_threads(before)
         env.close()
     return rewards, movie, pol.meta
 
