@@ -324,10 +324,17 @@ def _fmt(v) -> str:
     if isinstance(v, (float, np.floating)):
         if np.isnan(v):
             return ""
+        if float(v).is_integer() and abs(v) >= 1:  # counts (episodes, seeds, steps)
+            return f"{v:,.0f}"
         if abs(v) >= 100:
             return f"{v:,.0f}"
         return f"{v:.3g}" if abs(v) < 1e-2 and v != 0 else f"{v:.3f}"
     return str(v)
+
+
+def _html_formatters(df: pd.DataFrame) -> dict:
+    """Format every float column of ``df`` the way the terminal tables do."""
+    return {c: _fmt for c in df.columns if pd.api.types.is_float_dtype(df[c])}
 
 
 def _sections(r: Report) -> list[tuple[str, str, pd.DataFrame | None, str | None]]:
@@ -409,10 +416,15 @@ def write(r: Report, out: Path) -> list[Path]:
     for title, text, df, fig in _sections(r):
         md += ["", f"## {title}", "", text]
         html += [f"<h2>{title}</h2>", f"<p>{text}</p>"]
-        if df is not None:
+        if df is not None and df.empty:
+            md += ["", "_(none: see the note at the top)_"]
+            html.append("<p><em>(none: see the note at the top)</em></p>")
+        elif df is not None:
             md += ["", _md(df)]
             html.append(
-                df.to_html(index=False, float_format=lambda v: f"{v:.4g}", na_rep="", border=0)
+                "<div class='wide'>"
+                + df.to_html(index=False, formatters=_html_formatters(df), na_rep="", border=0)
+                + "</div>"
             )
         if fig:
             md += ["", f"![{title}]({fig})"]
@@ -436,6 +448,7 @@ def write(r: Report, out: Path) -> list[Path]:
         "table{border-collapse:collapse;margin:1em 0}td,th{padding:4px 10px;"
         "border-bottom:1px solid #ddd;text-align:right}th{background:#f3f3f3}"
         "img{max-width:100%}.note{background:#fff6d5;padding:.5em}"
+        ".wide{overflow-x:auto}.wide table{font-size:90%}"
         ".gifs{display:flex;gap:1em;flex-wrap:wrap}"
     )
     (out / "report.html").write_text(
@@ -468,16 +481,32 @@ def print_tables(r: Report) -> None:
     from rich.table import Table
 
     con = Console()
-    for title, df in (
-        ("Table 1 (mean over seeds)", r.table1_mean),
-        ("Table 4: one-sided Mann-Whitney U", r.table4),
-        ("Mean / IQM with 95% bootstrap CIs", r.ci),
-    ):
+    # the terminal gets the columns that decide; the CSVs and report.html hold all of them
+    short = {
+        "Table 4: one-sided Mann-Whitney U (all columns: table4.csv)": (
+            r.table4,
+            [
+                "better",
+                "worse",
+                "mean_a",
+                "mean_b",
+                "p",
+                "reject_bonferroni",
+                "reject_holm",
+                "prob_improvement",
+            ],
+        ),
+        "Mean / IQM with 95% bootstrap CIs": (r.ci, None),
+        "Table 1 (mean over seeds)": (r.table1_mean, None),
+    }
+    for title, (df, cols) in short.items():
         if df.empty:
             continue
+        if cols:
+            df = df[[c for c in cols if c in df.columns]]
         t = Table(title=title)
         for col in df.columns:
-            t.add_column(str(col))
+            t.add_column(str(col), overflow="fold")
         for _, row in df.iterrows():
             t.add_row(*(_fmt(v) for v in row))
         con.print(t)
