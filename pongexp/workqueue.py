@@ -77,12 +77,16 @@ def _proc_start(pid: int) -> str:
 def worker_identity() -> dict[str, str]:
     """Host, pid and process start time: enough to tell later whether this worker is alive."""
     pid = os.getpid()
-    return {"host": socket.gethostname(), "pid": str(pid), "pid_start": _proc_start(pid)}
+    # written in this order, one attribute at a time: "pid" last, so a reader that sees it
+    # also sees the start time it is checked against
+    return {"host": socket.gethostname(), "pid_start": _proc_start(pid), "pid": str(pid)}
 
 
 def is_alive_here(attrs: dict) -> bool | None:
     """Whether the worker recorded in ``attrs`` is alive; None if it ran on another host."""
     if attrs.get("host") != socket.gethostname() or not attrs.get("pid"):
+        return None
+    if "pid_start" not in attrs:  # its worker is still writing who it is
         return None
     pid = int(attrs["pid"])
     return _proc_start(pid) != "" and _proc_start(pid) == attrs.get("pid_start", "")
