@@ -122,13 +122,15 @@ def bench_updates(cfg, memory: str, precision: str, seconds: float) -> float:
     return _timed(upd, seconds)
 
 
-def bench_train(cfg, steps: int) -> tuple[float, int]:
+def bench_train(cfg, steps: int, acting_rate: float) -> tuple[float, int]:
+    """Training steps/s once learning runs: learning starts as soon as replay holds one batch,
+    and those first steps (at about ``acting_rate``) are taken out of both counts."""
     from pongexp.train import Trainer
 
-    cfg = cfg.replace(total_steps=steps, episodes=0, learning_starts=min(cfg.learning_starts, 2000))
-    t = Trainer(cfg, progress=False)
-    res = t.run()
-    return res.steps / res.wall_seconds, res.updates
+    warm = -(-(cfg.batch_size + cfg.seq_len) // cfg.num_envs) * cfg.num_envs
+    cfg = cfg.replace(total_steps=steps + warm, episodes=0, learning_starts=0)
+    res = Trainer(cfg, progress=False).run()
+    return (res.steps - warm) / max(res.wall_seconds - warm / acting_rate, 1e-9), res.updates
 
 
 def run_bench(study: StudyConfig, overrides: dict, num_envs: int, seconds: float) -> None:
@@ -173,7 +175,7 @@ def run_bench(study: StudyConfig, overrides: dict, num_envs: int, seconds: float
             upd = bench_updates(c, c.memory, c.precision, seconds)
         bound = min(act, upd * c.train_every)
         serial = 1.0 / (1.0 / act + 1.0 / (upd * c.train_every))
-        sps, _ = bench_train(c, steps=max(3000, int(serial * seconds * 2)))
+        sps, _ = bench_train(c, max(200, int(serial * seconds * 2)), act)
         tab.add_row(
             f"{label} ({c.memory}, {c.precision}, {c.num_envs} games, "
             f"1 update / {c.train_every} steps)",
