@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import subprocess
 import sys
 import time
@@ -144,8 +143,7 @@ def launch(
         f"starting {workers} worker(s)",
         flush=True,
     )
-    threads = max(1, (os.cpu_count() or 1) // workers)
-    env = {**os.environ, "OMP_NUM_THREADS": str(threads)}
+    threads, env = queue.worker_threads(workers)
     args = [
         sys.executable,
         "-m",

@@ -179,12 +179,17 @@ class Trainer:
         self.rewards = [float(r) for r in ck["rewards"]]
         self.pending = [list(r) for r in ck["pending"]]
 
+    def flush_metrics(self) -> None:
+        """Log the metric records held since the last checkpoint to the run."""
+        if self.tracker is not None and self.tracker.run_id and self.pending:
+            self.tracker.log_records([tuple(r) for r in self.pending])
+        self.pending = []
+
     def _checkpoint(self, wall: float) -> None:
         if self.tracker is None:
             return
         self.tracker.save_checkpoint(self._payload(wall), self.episodes)
-        self.tracker.log_records([tuple(r) for r in self.pending])
-        self.pending = []
+        self.flush_metrics()
         smooth = _ewma(self.rewards)
         self.tracker.set_tags(
             {"pongexp.progress": f"episode {self.episodes}, reward(ewma) {smooth:+.2f}"}

@@ -563,14 +563,6 @@ def _delete_tag(tracker: RunTracker, key: str) -> None:
         tracker.c.delete_tag(tracker.run_id, key)
 
 
-def _flush(trainer, tracker: RunTracker) -> None:
-    """Log the metrics the trainer holds since its last checkpoint (a stopped run keeps its
-    whole curve up to the stop)."""
-    if tracker.run_id and trainer.pending:
-        tracker.log_records([tuple(r) for r in trainer.pending])
-        trainer.pending = []
-
-
 def _mark_pruned(tracker: RunTracker, episode: int | None) -> None:
     """The trainer marked the run FAILED when TrialPruned went through it: make it KILLED."""
     if not tracker.run_id:
@@ -633,17 +625,17 @@ def _objective(
             else:
                 value = _tail_mean(res.rewards, spec.last_k)
         except optuna.TrialPruned:
-            _flush(trainer, tracker)
+            trainer.flush_metrics()  # a stopped trial keeps its curve
             _mark_pruned(tracker, reporter.pruned_at)
             raise
         except KeyboardInterrupt:  # keep the params: the next call resumes this run
-            _flush(trainer, tracker)
+            trainer.flush_metrics()
             trial.study.enqueue_trial(trial.params, user_attrs={"requeued_from": trial.number})
             raise
         except Exception as e:
             reason = f"{type(e).__name__}: {e}"[:500]
             trial.set_user_attr("error", reason)
-            _flush(trainer, tracker)
+            trainer.flush_metrics()
             if trained:  # the trainer ended the run FINISHED, but the trial has no value
                 tracker.fail(reason)
             raise
@@ -779,8 +771,7 @@ def _fmt_params(params: dict[str, Any]) -> str:
 
 
 def _spawn(study: StudyConfig, workers: int, storage, uri: str, target: int):
-    threads = max(1, (os.cpu_count() or 1) // workers)
-    env = {**os.environ, "OMP_NUM_THREADS": str(threads)}
+    threads, env = queue.worker_threads(workers)
     base = [sys.executable, "-m", "pongexp.tune", "worker", study.path]
     base += ["--storage", queue.resolve_storage(storage), "--tracking-uri", uri]
     base += ["--trials", str(target), "--threads", str(threads)]

@@ -74,6 +74,13 @@ def _proc_start(pid: int) -> str:
         return ""
 
 
+def worker_threads(workers: int) -> tuple[int, dict[str, str]]:
+    """Torch threads per local worker process (cores // workers, at least 1) and the
+    environment to start it with, so OpenMP does not oversubscribe the cores."""
+    threads = max(1, (os.cpu_count() or 1) // workers)
+    return threads, {**os.environ, "OMP_NUM_THREADS": str(threads)}
+
+
 def worker_identity() -> dict[str, str]:
     """Host, pid and process start time: enough to tell later whether this worker is alive."""
     pid = os.getpid()
