@@ -149,6 +149,9 @@ class RunTracker:
         if run is not None:
             self.run_id, self.status = run.info.run_id, "resume"
             self.c.update_run(self.run_id, status="RUNNING")
+            for key in (f"{TAG}failure", f"{TAG}stopped"):  # how it ended before
+                if key in run.data.tags:
+                    self.c.delete_tag(self.run_id, key)
             return self.status
         cfg = self.cfg
         tags = {
@@ -262,11 +265,17 @@ class RunTracker:
         self.c.set_terminated(self.run_id, status="FINISHED")
         return version
 
-    def fail(self, reason: str, status: str = "FAILED") -> None:
-        """Mark the run FAILED (or KILLED) with the reason as a tag."""
+    def fail(self, reason: str) -> None:
+        """End the run FAILED, the reason as tag ``pongexp.failure``."""
         if self.run_id:
             self.set_tags({f"{TAG}failure": reason[:4000]})
-            self.c.set_terminated(self.run_id, status=status)
+            self.c.set_terminated(self.run_id, status="FAILED")
+
+    def stop(self, reason: str) -> None:
+        """End the run KILLED (stopped on purpose), the reason as tag ``pongexp.stopped``."""
+        if self.run_id:
+            self.set_tags({f"{TAG}stopped": reason[:4000]})
+            self.c.set_terminated(self.run_id, status="KILLED")
 
     def _register(self, net, meta: dict[str, Any]) -> str:
         from pongexp.model_io import log_policy

@@ -26,6 +26,11 @@ class TrainingDiverged(RuntimeError):
     """The loss became NaN or infinite."""
 
 
+class StopTraining(Exception):
+    """Raised by an ``on_episode`` hook to end a run early for good (a pruned trial): the
+    trainer logs the metrics it holds and ends the run KILLED, tagged with the reason."""
+
+
 @dataclass
 class TrainResult:
     """What a call to ``train`` did."""
@@ -91,7 +96,7 @@ class Progress:
 class Trainer:
     """One run of one cell. ``env`` defaults to Pong; ``tracker`` (a RunTracker) may be None
     to train without MLflow. ``on_episode(index, rewards)`` is called after each episode
-    (the tuner's pruning hook); an exception there stops the run."""
+    (the tuner's pruning hook); raising ``StopTraining`` there ends the run early."""
 
     def __init__(
         self,
@@ -245,9 +250,14 @@ class Trainer:
                     result.resumed_from = self.episodes
         try:
             self._loop(result)
-        except KeyboardInterrupt:
+        except StopTraining as e:
+            self.flush_metrics()  # the run ends here for good: keep its curve
             if self.tracker is not None:
-                self.tracker.fail("interrupted", status="KILLED")
+                self.tracker.stop(str(e))
+            raise
+        except KeyboardInterrupt:  # metrics since the checkpoint are redone on resume
+            if self.tracker is not None:
+                self.tracker.stop("interrupted")
             raise
         except Exception as e:
             if self.tracker is not None:
@@ -259,7 +269,14 @@ class Trainer:
         cfg = self.cfg
         if cfg.episodes and self.episodes >= cfg.episodes:
             return False
-        return not (cfg.total_steps and self.steps >= cfg.total_steps)
+        if cfg.total_steps and self.steps >= cfg.total_steps:
+            return False
+        return not self.reached_stop_reward()
+
+    def reached_stop_reward(self) -> bool:
+        """Whether the mean of the last ``stop_window`` episodes reached ``stop_reward``."""
+        w = self.cfg.stop_window
+        return len(self.rewards) >= w and sum(self.rewards[-w:]) / w >= self.cfg.stop_reward
 
     def _loop(self, result: TrainResult) -> None:
         cfg, env, buf = self.cfg, self.env, self.buffer

@@ -476,8 +476,6 @@ class _TrialTracker(RunTracker):
         status = super().open()
         if status != "new":  # a re-queued trial continues the run of an interrupted one
             self.set_tags(self.extra_tags)
-        if status == "resume":
-            _delete_tag(self, f"{TAG}failure")
         self.c.update_run(self.run_id, name=f"trial-{self.trial.number:03d}")
         self.trial.set_user_attr("run_id", self.run_id)
         return status
@@ -491,7 +489,7 @@ class _Reporter:
         self.pruned_at: int | None = None
 
     def __call__(self, index: int, rewards: list[float]) -> None:
-        import optuna
+        from pongexp.train import StopTraining
 
         if (index + 1) % self.spec.report_every:
             return
@@ -499,7 +497,7 @@ class _Reporter:
         self.trial.report(value, step=index)
         if self.trial.should_prune():
             self.pruned_at = index
-            raise optuna.TrialPruned(f"pruned at episode {index} (value {value:+.2f})")
+            raise StopTraining(f"pruned at episode {index} (value {value:+.2f})")
 
 
 def _tail_mean(rewards: list[float], k: int) -> float:
@@ -558,20 +556,6 @@ def _value_of_finished_run(trainer, tracker: RunTracker, spec: TuneSpec) -> floa
     return evaluate_net(trainer.net, trainer.cfg, spec.eval_games, spec.eval_seed)
 
 
-def _delete_tag(tracker: RunTracker, key: str) -> None:
-    if key in tracker.c.get_run(tracker.run_id).data.tags:
-        tracker.c.delete_tag(tracker.run_id, key)
-
-
-def _mark_pruned(tracker: RunTracker, episode: int | None) -> None:
-    """The trainer marked the run FAILED when TrialPruned went through it: make it KILLED."""
-    if not tracker.run_id:
-        return
-    _delete_tag(tracker, f"{TAG}failure")
-    tracker.set_tags({f"{TAG}pruned": "true", f"{TAG}pruned_at_episode": episode})
-    tracker.c.set_terminated(tracker.run_id, status="KILLED")
-
-
 # --- the worker ------------------------------------------------------------------------------
 def _objective(
     study: StudyConfig,
@@ -585,7 +569,7 @@ def _objective(
     import optuna
     from mlflow.entities import Metric
 
-    from pongexp.train import Trainer
+    from pongexp.train import StopTraining, Trainer
 
     name = optuna_study_name(study.name, *method)
 
@@ -624,12 +608,11 @@ def _objective(
                 value = evaluate_net(trainer.net, cfg, spec.eval_games, spec.eval_seed)
             else:
                 value = _tail_mean(res.rewards, spec.last_k)
-        except optuna.TrialPruned:
-            trainer.flush_metrics()  # a stopped trial keeps its curve
-            _mark_pruned(tracker, reporter.pruned_at)
-            raise
+        except StopTraining as e:  # pruned: the trainer logged its curve and ended it KILLED
+            tags = {f"{TAG}pruned": "true", f"{TAG}pruned_at_episode": reporter.pruned_at}
+            tracker.set_tags(tags)
+            raise optuna.TrialPruned(str(e)) from None
         except KeyboardInterrupt:  # keep the params: the next call resumes this run
-            trainer.flush_metrics()
             trial.study.enqueue_trial(trial.params, user_attrs={"requeued_from": trial.number})
             raise
         except Exception as e:

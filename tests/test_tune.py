@@ -1,4 +1,4 @@
-"""Tuning on real Pong with a real Optuna journal and a real (temporary) SQLite MLflow store."""
+"""Tuning on real Pong with real Optuna storages (journal file, PostgreSQL) and MLflow stores."""
 
 from __future__ import annotations
 
@@ -8,6 +8,7 @@ import sys
 
 import optuna
 import pytest
+from backends import stores
 from mlflow.tracking import MlflowClient
 from optuna.trial import TrialState
 
@@ -128,6 +129,7 @@ def test_tuning_study_prunes_tracks_every_trial_and_exports_the_best(store, tmp_
             assert run.info.status == "KILLED"
             assert run.data.tags["pongexp.pruned"] == "true"
             assert "pongexp.failure" not in run.data.tags
+            assert run.data.tags["pongexp.stopped"].startswith("pruned at episode")
         else:
             assert run.info.status == "FINISHED" and "pongexp.pruned" not in run.data.tags
             assert run.data.metrics["tune_objective"] == pytest.approx(t.value)
@@ -249,13 +251,17 @@ def test_no_tune_table_is_a_config_error(tmp_path):
         parse_tune_table(load_study(p))
 
 
-def test_two_local_workers_share_one_study(store, tmp_path):
+@pytest.mark.parametrize("kind", ["local", "postgres"])
+def test_two_workers_share_one_study(kind, tmp_path, monkeypatch):
+    # local: journal file + SQLite; postgres: Optuna RDB (heartbeats) + an MLflow server on PG
+    monkeypatch.chdir(tmp_path)  # a SQLite store keeps its artifacts under ./mlruns
     study = write_study(tmp_path, 'pruner = "none"')
-    storage = f"journal:{tmp_path / 'optuna.journal'}"
-    assert tune(study, 2, 2, storage, store, None) == 0
-    ts = trials_of(storage)
-    done = [t for t in ts if t.state == TrialState.COMPLETE]
-    assert len(done) == 2 and done[0].params != done[1].params  # each worker samples its own
-    assert all(t.user_attrs.get("surplus") for t in ts if t.state != TrialState.COMPLETE)
-    _, parent, kids = nested_runs(store)
-    assert sorted(kids) == sorted(t.number for t in done) and parent.info.status == "FINISHED"
+    with stores(kind, tmp_path) as s:
+        assert tune(study, 2, 2, s.storage, s.tracking_uri, None) == 0
+        ts = trials_of(s.storage)
+        done = [t for t in ts if t.state == TrialState.COMPLETE]
+        assert len(done) == 2 and done[0].params != done[1].params  # each samples its own
+        assert all(t.user_attrs.get("surplus") for t in ts if t.state != TrialState.COMPLETE)
+        _, parent, kids = nested_runs(s.tracking_uri)
+        assert sorted(kids) == sorted(t.number for t in done)
+        assert parent.info.status == "FINISHED"
