@@ -15,6 +15,7 @@ import dataclasses
 import hashlib
 import itertools
 import json
+import math
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
@@ -56,6 +57,9 @@ class RunConfig:
     # budget: stop at whichever comes first; 0 disables a limit
     episodes: int = field(default=400, metadata=_range(0))
     total_steps: int = field(default=0, metadata=_range(0))
+    # or once the mean reward of the last `stop_window` episodes reaches `stop_reward`
+    stop_reward: float = math.inf
+    stop_window: int = field(default=20, metadata=_range(1))
 
     # learning
     gamma: float = field(default=0.99, metadata=_range(0.0, 1.0))

@@ -53,3 +53,32 @@ def test_only_lstm_methods_solve_a_task_that_needs_memory(algorithm, memory):
         assert score >= 0.8
     else:
         assert abs(score) <= 0.3
+
+
+def test_a_run_ends_once_its_recent_mean_reward_reaches_stop_reward():
+    # CueEnv(4): random play earns 5/3 per game, so a mean of 4.6 over 20 games means learned
+    env = CueEnv(4)
+    cfg = make_config(
+        dict(
+            num_envs=4,
+            episodes=0,
+            total_steps=20000,
+            stop_reward=4.6,
+            stop_window=20,
+            lr=1e-3,
+            batch_size=64,
+            replay_size=4000,
+            learning_starts=500,
+            train_every=2,
+            target_update=200,
+            eps_decay_steps=2000,
+            eps_end=0.0,
+            gamma=0.9,
+            log_every=10**9,
+        )
+    )
+    trainer = Trainer(cfg, env=env, progress=False)
+    res = trainer.run()
+    assert res.steps < cfg.total_steps  # stopped by the reward, not the step budget
+    assert sum(res.rewards[-20:]) / 20 >= 4.6
+    assert sum(res.rewards[-21:-1]) / 20 < 4.6  # and at the first episode that reached it
