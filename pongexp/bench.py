@@ -1,7 +1,8 @@
 """``pongexp bench``: throughput of each hot loop on this machine, printed as a table.
 
 1. raw ale-py vector env (random actions, no Python preprocessing)
-2. acting path: env + crop + frame stack + network forward + ε-greedy, same number of games
+2. acting path: env + crop + frame stack + network forward + ε-greedy, same number of games,
+   and the forward pass alone (on few cores it competes with the emulator for the CPU)
 3. updates/s at the study's batch size, both memories, fp32 and bf16
 4. end-to-end training steps/s for the study's profile (no MLflow)
 """
@@ -88,6 +89,24 @@ def bench_acting(cfg, num_envs: int, seconds: float) -> float:
     return rate
 
 
+def bench_forward(cfg, num_envs: int, seconds: float) -> float:
+    """Forward passes/s of the acting network on ``num_envs`` stacked observations."""
+    shape = (cfg.frame_stack, *PongVecEnv.frame_shape)
+    net = QNetwork(shape, 6, cfg.memory)
+    learner = Learner(cfg, net, QNetwork(shape, 6, cfg.memory), torch.device("cpu"))
+    obs = torch.randint(0, 255, (num_envs, *shape), dtype=torch.uint8)
+    state = net.initial_state(num_envs) if net.recurrent else None
+
+    def fwd():
+        with torch.no_grad(), learner._autocast():
+            if state is not None:
+                net(obs.unsqueeze(0), state)
+            else:
+                net(obs)
+
+    return _timed(fwd, seconds)
+
+
 def bench_updates(cfg, memory: str, precision: str, seconds: float) -> float:
     cfg = with_memory(cfg, memory).replace(precision=precision)
     shape = (cfg.frame_stack, 80, 64)
@@ -147,12 +166,19 @@ def run_bench(study: StudyConfig, overrides: dict, num_envs: int, seconds: float
     tab = Table("measure", "figure", "note")
     raw = bench_env_raw(cfg, num_envs, seconds)
     tab.add_row(f"ale-py vector env, {num_envs} games", f"{raw:,.0f} steps/s", "random actions")
+    env_ms = 1000 * num_envs / raw
     for mem in ("none", "lstm"):
         act = bench_acting(with_memory(cfg, mem), num_envs, seconds)
         tab.add_row(
             f"acting path ({mem}), {num_envs} games",
             f"{act:,.0f} steps/s",
             f"{act / raw:.0%} of raw",
+        )
+        fwd_ms = 1000 / bench_forward(with_memory(cfg, mem), num_envs, seconds / 2)
+        tab.add_row(
+            f"  of which network forward ({mem}, {cfg.precision}), {num_envs} obs",
+            f"{fwd_ms:.2f} ms",
+            f"a raw env step of {num_envs} games: {env_ms:.2f} ms",
         )
     ups = {}
     for mem in ("none", "lstm"):
