@@ -146,7 +146,11 @@ def bench_train(cfg, steps: int, acting_rate: float) -> tuple[float, int]:
     and those first steps (at about ``acting_rate``) are taken out of both counts."""
     from pongexp.train import Trainer
 
-    warm = -(-(cfg.batch_size + cfg.seq_len) // cfg.num_envs) * cfg.num_envs
+    # vector steps before replay can give a batch (Trainer.can_learn)
+    ahead, extra = (
+        (cfg.burn_in + cfg.seq_len, cfg.burn_in) if cfg.memory == "lstm" else (cfg.n_step, 0)
+    )
+    warm = max(-(-cfg.batch_size // cfg.num_envs), ahead + 1 + extra) * cfg.num_envs
     cfg = cfg.replace(total_steps=steps + warm, episodes=0, learning_starts=0)
     res = Trainer(cfg, progress=False).run()
     return (res.steps - warm) / max(res.wall_seconds - warm / acting_rate, 1e-9), res.updates

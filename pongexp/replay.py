@@ -118,13 +118,19 @@ class ReplayBuffer:
         self.t += 1
 
     # --- sampling ----------------------------------------------------------------------
+    def can_sample(self, ahead: int = 1, lo_extra: int = 0) -> bool:
+        """Whether each game holds entries from ``lo_extra`` (plus the frame stack) before a
+        transition to ``ahead`` after it: ``ahead = n_step`` for ``sample``, ``burn_in +
+        seq_len`` (with ``lo_extra = burn_in``) for ``sample_sequences``."""
+        return self.t - 1 - ahead >= max(0, self.t - self.cap + self.stack - 1) + lo_extra
+
     def _draw(self, n: int, lo_extra: int = 0, ahead: int = 1) -> tuple[np.ndarray, np.ndarray]:
         """``n`` (game, absolute index) pairs of valid transitions t whose entries from
         ``t - lo_extra`` (less the frame stack) to ``t + ahead`` are all still held."""
+        if not self.can_sample(ahead, lo_extra):
+            raise ValueError("replay holds too few entries to sample from")
         lo = max(0, self.t - self.cap + self.stack - 1) + lo_extra
         hi = self.t - 1 - ahead
-        if hi < lo:
-            raise ValueError("replay holds too few entries to sample from")
         envs, ts = [], []
         got = 0
         for _ in range(100):

@@ -215,9 +215,19 @@ class Trainer:
             actions[explore] = self.rng.integers(0, self.env.n_actions, int(explore.sum()))
         return actions, state
 
+    def can_learn(self) -> bool:
+        """Whether replay holds a batch: enough entries, and per game enough for one n-step
+        transition (or one sequence with its burn-in)."""
+        cfg = self.cfg
+        if len(self.buffer) < cfg.batch_size:
+            return False
+        if self.net.recurrent:
+            return self.buffer.can_sample(cfg.burn_in + cfg.seq_len, cfg.burn_in)
+        return self.buffer.can_sample(cfg.n_step)
+
     def _learn(self, n_new: int, eps: float) -> None:
         cfg = self.cfg
-        if self.steps < cfg.learning_starts or len(self.buffer) < cfg.batch_size + cfg.seq_len:
+        if self.steps < cfg.learning_starts or not self.can_learn():
             return
         self.update_credit += n_new / cfg.train_every
         while self.update_credit >= 1.0:

@@ -3,9 +3,12 @@
 import numpy as np
 import pytest
 import torch
+from envs import CueEnv
 
+from pongexp.config import make_config
 from pongexp.env import FrameStacker
 from pongexp.replay import ReplayBuffer
+from pongexp.train import Trainer
 
 K = 4
 
@@ -189,3 +192,45 @@ def test_n_step_return_of_a_truncated_episode_bootstraps_from_its_last_observati
         assert np.allclose(b.rewards.numpy()[sel], r) and np.allclose(b.discount.numpy()[sel], d)
         assert (b.next_obs.numpy()[sel, 0, 0, 0] == nxt).all()
         assert not b.terminated.numpy()[sel].any() and not b.next_valid.numpy()[sel].any()
+
+
+def test_can_sample_says_exactly_when_an_n_step_transition_or_a_sequence_exists():
+    buf = ReplayBuffer(2, 1000, (2, 2), K, hidden_size=3, seed=0)
+    z = np.zeros((2, 3), np.float32)
+    for t in range(40):
+        for ahead, extra, draw in (
+            (10, 0, lambda: buf.sample(4, n_step=10)),
+            (12, 4, lambda: buf.sample_sequences(2, burn_in=4, seq_len=8)),
+        ):
+            ready = buf.can_sample(ahead, extra)
+            assert ready == (t >= ahead + 1 + extra)  # t entries per game so far
+            if ready:
+                draw()
+            else:
+                with pytest.raises(ValueError, match="too few entries"):
+                    draw()
+        frames = np.zeros((2, 2, 2), np.uint8)
+        acts, rew = np.zeros(2, np.int64), np.zeros(2, np.float32)
+        buf.add(frames, np.full(2, t == 0), acts, rew, np.zeros(2, bool), np.ones(2, bool), (z, z))
+
+
+@pytest.mark.parametrize("memory, n_step", [("none", 10), ("lstm", 1)])
+def test_a_run_learning_from_step_0_waits_for_whole_n_step_transitions_or_sequences(memory, n_step):
+    env = CueEnv(4)
+    cfg = make_config(
+        dict(
+            num_envs=4,
+            memory=memory,
+            n_step=n_step,
+            episodes=0,
+            total_steps=200,
+            batch_size=8,  # fewer entries than one 10-step transition or sequence needs
+            learning_starts=0,
+            train_every=4,
+            seq_len=8,
+            burn_in=4,
+            log_every=10**9,
+        )
+    )
+    res = Trainer(cfg, env=env, progress=False).run()
+    assert res.steps >= 200 and res.updates > 0
