@@ -11,8 +11,8 @@ from pongexp.train import Trainer
 METHODS = [("dqn", "none"), ("dqn", "lstm"), ("sarsa", "none"), ("sarsa", "lstm")]
 
 
-def fit(make_env, algorithm, memory, steps, **kw):
-    env = make_env()
+def small_task_config(env, algorithm, memory, steps, **kw):
+    """The settings every synthetic-task run here shares; ``kw`` overrides them."""
     values = dict(
         algorithm=algorithm,
         memory=memory,
@@ -32,7 +32,12 @@ def fit(make_env, algorithm, memory, steps, **kw):
         burn_in=4,
         log_every=10**9,
     )
-    cfg = make_config({**values, **kw})
+    return make_config({**values, **kw})
+
+
+def fit(make_env, algorithm, memory, steps, **kw):
+    env = make_env()
+    cfg = small_task_config(env, algorithm, memory, steps, **kw)
     trainer = Trainer(cfg, env=env, progress=False)
     trainer.run()
     rewards, _ = play(ExportedPolicy(trainer.net).eval(), make_env(), 200, seed=123)
@@ -58,24 +63,16 @@ def test_only_lstm_methods_solve_a_task_that_needs_memory(algorithm, memory):
 def test_a_run_ends_once_its_recent_mean_reward_reaches_stop_reward():
     # CueEnv(4): random play earns 5/3 per game, so a mean of 4.6 over 20 games means learned
     env = CueEnv(4)
-    cfg = make_config(
-        dict(
-            num_envs=4,
-            episodes=0,
-            total_steps=20000,
-            stop_reward=4.6,
-            stop_window=20,
-            lr=1e-3,
-            batch_size=64,
-            replay_size=4000,
-            learning_starts=500,
-            train_every=2,
-            target_update=200,
-            eps_decay_steps=2000,
-            eps_end=0.0,
-            gamma=0.9,
-            log_every=10**9,
-        )
+    cfg = small_task_config(
+        env,
+        "dqn",
+        "none",
+        20000,
+        stop_reward=4.6,
+        stop_window=20,
+        train_every=2,
+        eps_decay_steps=2000,
+        eps_end=0.0,
     )
     trainer = Trainer(cfg, env=env, progress=False)
     res = trainer.run()
