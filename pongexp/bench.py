@@ -144,13 +144,11 @@ def bench_updates(cfg, memory: str, precision: str, seconds: float) -> float:
 def bench_train(cfg, steps: int, acting_rate: float) -> tuple[float, int]:
     """Training steps/s once learning runs: learning starts as soon as replay holds one batch,
     and those first steps (at about ``acting_rate``) are taken out of both counts."""
-    from pongexp.train import Trainer
+    from pongexp.train import Trainer, replay_margins
 
     # vector steps before replay can give a batch (Trainer.can_learn)
-    ahead, extra = (
-        (cfg.burn_in + cfg.seq_len, cfg.burn_in) if cfg.memory == "lstm" else (cfg.n_step, 0)
-    )
-    warm = max(-(-cfg.batch_size // cfg.num_envs), ahead + 1 + extra) * cfg.num_envs
+    needed = ReplayBuffer.entries_needed(*replay_margins(cfg))
+    warm = max(-(-cfg.batch_size // cfg.num_envs), needed) * cfg.num_envs
     cfg = cfg.replace(total_steps=steps + warm, episodes=0, learning_starts=0)
     res = Trainer(cfg, progress=False).run()
     return (res.steps - warm) / max(res.wall_seconds - warm / acting_rate, 1e-9), res.updates

@@ -118,6 +118,12 @@ class ReplayBuffer:
         self.t += 1
 
     # --- sampling ----------------------------------------------------------------------
+    @staticmethod
+    def entries_needed(ahead: int = 1, lo_extra: int = 0) -> int:
+        """Entries per game from which ``can_sample(ahead, lo_extra)`` holds (in a buffer
+        that has not wrapped)."""
+        return ahead + 1 + lo_extra
+
     def can_sample(self, ahead: int = 1, lo_extra: int = 0) -> bool:
         """Whether each game holds entries from ``lo_extra`` (plus the frame stack) before a
         transition to ``ahead`` after it: ``ahead = n_step`` for ``sample``, ``burn_in +

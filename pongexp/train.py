@@ -93,6 +93,15 @@ class Progress:
             self.bar.stop()
 
 
+def replay_margins(cfg: RunConfig) -> tuple[int, int]:
+    """``(ahead, lo_extra)`` of one sample, for ``ReplayBuffer.can_sample``: an n-step
+    transition needs ``n_step`` entries after it; a sequence ``burn_in + seq_len`` after its
+    start and ``burn_in`` before it."""
+    if cfg.memory == "lstm":
+        return cfg.burn_in + cfg.seq_len, cfg.burn_in
+    return cfg.n_step, 0
+
+
 class Trainer:
     """One run of one cell. ``env`` defaults to Pong; ``tracker`` (a RunTracker) may be None
     to train without MLflow. ``on_episode(index, rewards)`` is called after each episode
@@ -218,12 +227,9 @@ class Trainer:
     def can_learn(self) -> bool:
         """Whether replay holds a batch: enough entries, and per game enough for one n-step
         transition (or one sequence with its burn-in)."""
-        cfg = self.cfg
-        if len(self.buffer) < cfg.batch_size:
+        if len(self.buffer) < self.cfg.batch_size:
             return False
-        if self.net.recurrent:
-            return self.buffer.can_sample(cfg.burn_in + cfg.seq_len, cfg.burn_in)
-        return self.buffer.can_sample(cfg.n_step)
+        return self.buffer.can_sample(*replay_margins(self.cfg))
 
     def _learn(self, n_new: int, eps: float) -> None:
         cfg = self.cfg

@@ -204,6 +204,7 @@ def test_can_sample_says_exactly_when_an_n_step_transition_or_a_sequence_exists(
         ):
             ready = buf.can_sample(ahead, extra)
             assert ready == (t >= ahead + 1 + extra)  # t entries per game so far
+            assert ready == (t >= ReplayBuffer.entries_needed(ahead, extra))
             if ready:
                 draw()
             else:
