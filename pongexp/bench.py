@@ -16,7 +16,7 @@ import torch
 
 from pongexp.config import StudyConfig
 from pongexp.env import FrameStacker, PongVecEnv
-from pongexp.learner import Learner
+from pongexp.learner import Learner, epsilon_greedy
 from pongexp.nets import HIDDEN, QNetwork
 from pongexp.replay import ReplayBuffer
 
@@ -71,17 +71,8 @@ def bench_acting(cfg, num_envs: int, seconds: float) -> float:
 
     def step():
         nonlocal frames, first, state
-        obs = torch.from_numpy(stacker.push(frames, first))
-        with torch.no_grad(), learner._autocast():
-            if state is not None:
-                q, state = net(obs.unsqueeze(0), state)
-                q = q[0]
-            else:
-                q = net(obs)
-        a = q.argmax(1).numpy()
-        explore = rng.random(num_envs) < 0.1
-        a[explore] = rng.integers(0, env.n_actions, int(explore.sum()))
-        frames, _, term, trunc = env.step(a)
+        greedy, state = learner.greedy(torch.from_numpy(stacker.push(frames, first)), state)
+        frames, _, term, trunc = env.step(epsilon_greedy(greedy.numpy(), 0.1, rng, env.n_actions))
         first = term | trunc
 
     rate = _timed(step, seconds) * num_envs
@@ -98,11 +89,7 @@ def bench_forward(cfg, num_envs: int, seconds: float) -> float:
     state = net.initial_state(num_envs) if net.recurrent else None
 
     def fwd():
-        with torch.no_grad(), learner._autocast():
-            if state is not None:
-                net(obs.unsqueeze(0), state)
-            else:
-                net(obs)
+        learner.greedy(obs, state)
 
     return _timed(fwd, seconds)
 
@@ -203,7 +190,7 @@ def run_bench(study: StudyConfig, overrides: dict, num_envs: int, seconds: float
             upd = bench_updates(c, c.memory, c.precision, seconds)
         bound = min(act, upd * c.train_every)
         serial = 1.0 / (1.0 / act + 1.0 / (upd * c.train_every))
-        sps, _ = bench_train(c, max(200, int(serial * seconds * 2)), act)
+        sps, _ = bench_train(c, max(4 * c.num_envs, int(serial * seconds * 2)), act)
         tab.add_row(
             f"{label} ({c.memory}, {c.precision}, {c.num_envs} games, "
             f"1 update / {c.train_every} steps)",

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import contextlib
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 
@@ -69,6 +70,17 @@ def td_loss(q_sa: torch.Tensor, y: torch.Tensor, mask: torch.Tensor | None, kind
     return (err * m).sum() / m.sum().clamp_min(1.0)
 
 
+def epsilon_greedy(
+    greedy: np.ndarray, eps: float, rng: np.random.Generator, n_actions: int
+) -> np.ndarray:
+    """``greedy`` with each entry replaced, with probability ``eps``, by a uniform action."""
+    explore = rng.random(len(greedy)) < eps
+    if explore.any():
+        greedy = greedy.copy()
+        greedy[explore] = rng.integers(0, n_actions, int(explore.sum()))
+    return greedy
+
+
 class Learner:
     """Online and target nets, Adam, and one update step from a replay batch."""
 
@@ -89,6 +101,17 @@ class Learner:
         if self.cfg.precision == "bf16":
             return torch.autocast(device_type=self.device.type, dtype=torch.bfloat16)
         return contextlib.nullcontext()
+
+    def greedy(self, obs: torch.Tensor, state=None):
+        """Greedy actions [B] of the online net for one step of stacked uint8 observations
+        [B,C,H,W], in the run's precision; an LSTM's state goes in and comes back."""
+        with torch.no_grad(), self._autocast():
+            if self.net.recurrent:
+                q, state = self.net(obs.unsqueeze(0), state)
+                q = q[0]
+            else:
+                q = self.net(obs)
+        return q.argmax(1), state
 
     def _bootstrap(self, q_next, b, epsilon):
         a = next_actions(

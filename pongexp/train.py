@@ -15,7 +15,7 @@ import torch
 from pongexp.checkpoint import CheckpointError
 from pongexp.config import RunConfig
 from pongexp.env import FrameStacker, make_env
-from pongexp.learner import Learner, epsilon_at
+from pongexp.learner import Learner, epsilon_at, epsilon_greedy
 from pongexp.nets import HIDDEN, QNetwork
 from pongexp.replay import ReplayBuffer
 
@@ -211,18 +211,8 @@ class Trainer:
 
     # --- acting ------------------------------------------------------------------------
     def _act(self, stack: np.ndarray, state, eps: float):
-        obs = torch.from_numpy(stack).to(self.device)
-        with torch.no_grad(), self.learner._autocast():
-            if self.net.recurrent:
-                q, state = self.net(obs.unsqueeze(0), state)
-                q = q[0]
-            else:
-                q = self.net(obs)
-        actions = q.argmax(1).cpu().numpy()
-        explore = self.rng.random(len(actions)) < eps
-        if explore.any():
-            actions[explore] = self.rng.integers(0, self.env.n_actions, int(explore.sum()))
-        return actions, state
+        greedy, state = self.learner.greedy(torch.from_numpy(stack).to(self.device), state)
+        return epsilon_greedy(greedy.cpu().numpy(), eps, self.rng, self.env.n_actions), state
 
     def can_learn(self) -> bool:
         """Whether replay holds a batch: enough entries, and per game enough for one n-step

@@ -1,10 +1,11 @@
 """TD targets and loss against hand-computed values."""
 
+import numpy as np
 import pytest
 import torch
 
 from pongexp.config import make_config
-from pongexp.learner import epsilon_at, next_actions, td_loss, td_targets
+from pongexp.learner import epsilon_at, epsilon_greedy, next_actions, td_loss, td_targets
 
 Q_NEXT = torch.tensor([[1.0, 3.0, 2.0], [0.5, -1.0, 4.0], [2.0, 2.5, -3.0]])
 R = torch.tensor([1.0, 0.0, -1.0])
@@ -73,3 +74,14 @@ def test_n_step_target_uses_the_per_sample_discount():
 def test_n_step_is_refused_for_sequences():
     with pytest.raises(Exception, match="^n_step: "):
         make_config({"memory": "lstm", "n_step": 3})
+
+
+def test_epsilon_greedy_keeps_greedy_at_0_is_uniform_at_1_and_leaves_its_input():
+    rng = np.random.default_rng(0)
+    greedy = np.full(6000, 2)
+    assert (epsilon_greedy(greedy, 0.0, rng, 6) == 2).all()
+    counts = np.bincount(epsilon_greedy(greedy, 1.0, rng, 6), minlength=6)
+    assert counts.min() > 850 and counts.max() < 1150  # 1000 each expected
+    changed = (epsilon_greedy(greedy, 0.3, rng, 6) != 2).mean()
+    assert abs(changed - 0.3 * 5 / 6) < 0.02  # a random pick may repeat the greedy action
+    assert (greedy == 2).all()

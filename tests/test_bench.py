@@ -1,0 +1,30 @@
+"""`pongexp bench` runs every measurement to the end and prints each figure (no timing asserted)."""
+
+import re
+
+from conftest import REPO
+
+from pongexp.bench import run_bench
+from pongexp.config import load_study
+
+S = r"[\s│]+"  # between two cells
+E2E = S + r"[\d,]+" + S + r"[\d,]+ \(serial [\d,]+\)" + S + r"\d+%"  # steps/s, bound, of bound
+
+
+def test_bench_prints_every_figure_for_the_fast_profile(capsys, monkeypatch):
+    # the fast profile's 10-step returns once crashed bench's end-to-end run (learning from step 0)
+    monkeypatch.setenv("COLUMNS", "200")  # one table row per line
+    study = load_study(str(REPO / "studies" / "fast.toml"))
+    run_bench(study, {"num_envs": 2}, num_envs=2, seconds=0.1)
+    out = capsys.readouterr().out
+    for row in (
+        r"ale-py vector env, 2 games" + S + r"[\d,]+ steps/s",
+        r"acting path \(none\), 2 games" + S + r"[\d,]+ steps/s",
+        r"acting path \(lstm\), 2 games" + S + r"[\d,]+ steps/s",
+        r"network forward \(none, bf16\), 2 obs" + S + r"[\d.]+ ms",
+        r"updates \(none, fp32\), batch 32" + S + r"[\d,.]+ updates/s",
+        r"updates \(lstm, bf16\), batch 32" + S + r"[\d,.]+ updates/s",
+        r"study profile \(none, bf16, 2 games, 1 update / 2 steps\)" + E2E,
+        r"paper profile \(none, fp32, 1 games, 1 update / 1 steps\)" + E2E,
+    ):
+        assert re.search(row, out), f"{row!r} not in:\n{out}"
