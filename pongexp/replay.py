@@ -128,7 +128,8 @@ class ReplayBuffer:
         """Whether each game holds entries from ``lo_extra`` (plus the frame stack) before a
         transition to ``ahead`` after it: ``ahead = n_step`` for ``sample``, ``burn_in +
         seq_len`` (with ``lo_extra = burn_in``) for ``sample_sequences``."""
-        return self.t - 1 - ahead >= max(0, self.t - self.cap + self.stack - 1) + lo_extra
+        oldest = max(0, self.t - self.cap + self.stack - 1)  # first index still whole
+        return self.t - oldest >= self.entries_needed(ahead, lo_extra)
 
     def _draw(self, n: int, lo_extra: int = 0, ahead: int = 1) -> tuple[np.ndarray, np.ndarray]:
         """``n`` (game, absolute index) pairs of valid transitions t whose entries from
