@@ -95,6 +95,8 @@ def bench_forward(cfg, num_envs: int, seconds: float) -> float:
 
 
 def bench_updates(cfg, memory: str, precision: str, seconds: float) -> float:
+    from pongexp.train import sample_batch
+
     cfg = with_memory(cfg, memory).replace(precision=precision)
     shape = (cfg.frame_stack, 80, 64)
     net, tgt = QNetwork(shape, 6, memory), QNetwork(shape, 6, memory)
@@ -117,13 +119,7 @@ def bench_updates(cfg, memory: str, precision: str, seconds: float) -> float:
         )
 
     def upd():
-        if net.recurrent:
-            b = buf.sample_sequences(
-                max(1, cfg.batch_size // cfg.seq_len), cfg.burn_in, cfg.seq_len
-            )
-        else:
-            b = buf.sample(cfg.batch_size)
-        learner.update(b, 0.1)
+        learner.update(sample_batch(buf, cfg), 0.1)
 
     return _timed(upd, seconds)
 

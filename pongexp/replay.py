@@ -128,15 +128,18 @@ class ReplayBuffer:
         """Whether each game holds entries from ``lo_extra`` (plus the frame stack) before a
         transition to ``ahead`` after it: ``ahead = n_step`` for ``sample``, ``burn_in +
         seq_len`` (with ``lo_extra = burn_in``) for ``sample_sequences``."""
-        oldest = max(0, self.t - self.cap + self.stack - 1)  # first index still whole
-        return self.t - oldest >= self.entries_needed(ahead, lo_extra)
+        return self.t - self._oldest() >= self.entries_needed(ahead, lo_extra)
+
+    def _oldest(self) -> int:
+        """The first absolute index whose entry and frame stack are still held."""
+        return max(0, self.t - self.cap + self.stack - 1)
 
     def _draw(self, n: int, lo_extra: int = 0, ahead: int = 1) -> tuple[np.ndarray, np.ndarray]:
         """``n`` (game, absolute index) pairs of valid transitions t whose entries from
         ``t - lo_extra`` (less the frame stack) to ``t + ahead`` are all still held."""
         if not self.can_sample(ahead, lo_extra):
             raise ValueError("replay holds too few entries to sample from")
-        lo = max(0, self.t - self.cap + self.stack - 1) + lo_extra
+        lo = self._oldest() + lo_extra
         hi = self.t - 1 - ahead
         envs, ts = [], []
         got = 0

@@ -102,6 +102,16 @@ def replay_margins(cfg: RunConfig) -> tuple[int, int]:
     return cfg.n_step, 0
 
 
+def sample_batch(buffer: ReplayBuffer, cfg: RunConfig):
+    """One update's batch: ``batch_size`` n-step transitions, or ``batch_size // seq_len``
+    sequences with burn-in for an LSTM (``batch_size`` counts loss-bearing steps)."""
+    if cfg.memory == "lstm":
+        return buffer.sample_sequences(
+            max(1, cfg.batch_size // cfg.seq_len), cfg.burn_in, cfg.seq_len
+        )
+    return buffer.sample(cfg.batch_size, cfg.n_step, cfg.gamma)
+
+
 class Trainer:
     """One run of one cell. ``env`` defaults to Pong; ``tracker`` (a RunTracker) may be None
     to train without MLflow. ``on_episode(index, rewards)`` is called after each episode
@@ -228,12 +238,7 @@ class Trainer:
         self.update_credit += n_new / cfg.train_every
         while self.update_credit >= 1.0:
             self.update_credit -= 1.0
-            if self.net.recurrent:
-                n_seq = max(1, cfg.batch_size // cfg.seq_len)
-                batch = self.buffer.sample_sequences(n_seq, cfg.burn_in, cfg.seq_len)
-            else:
-                batch = self.buffer.sample(cfg.batch_size, cfg.n_step, cfg.gamma)
-            loss, q = self.learner.update(batch, eps)
+            loss, q = self.learner.update(sample_batch(self.buffer, cfg), eps)
             if not math.isfinite(loss):
                 raise TrainingDiverged(f"loss became {loss} at step {self.steps}")
             self._loss_acc.append(loss)
