@@ -22,8 +22,8 @@ from pongexp.replay import ReplayBuffer
 
 
 def with_memory(cfg, memory: str):
-    """``cfg`` with another memory; sequences use one-step targets, so n_step drops to 1."""
-    return cfg.replace(memory=memory, n_step=cfg.n_step if memory == "none" else 1)
+    """``cfg`` with another memory (same n-step returns, same batch of loss-bearing steps)."""
+    return cfg.replace(memory=memory)
 
 
 def _timed(fn, seconds: float) -> float:

@@ -16,11 +16,11 @@ import hashlib
 import itertools
 import json
 import math
+import re
+import tomllib
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
-
-import tomllib
 
 
 class ConfigError(ValueError):
@@ -139,6 +139,8 @@ def _check_value(key: str, value: Any) -> Any:
         raise ConfigError(f"{key}: expected true or false, got {value!r}")
     if want is not bool and (isinstance(value, bool) or not isinstance(value, want)):
         raise ConfigError(f"{key}: expected {want.__name__}, got {value!r}")
+    if want is float and not math.isfinite(value) and not (key == "stop_reward" and value > 0):
+        raise ConfigError(f"{key}: {value!r} is not a finite number")
     meta = f.metadata
     if "choices" in meta and value not in meta["choices"]:
         raise ConfigError(f"{key}: {value!r} is not one of {', '.join(meta['choices'])}")
@@ -151,6 +153,41 @@ def _check_value(key: str, value: Any) -> Any:
     return value
 
 
+STUDY_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,99}")
+MAX_SEED = 20_000  # ALE seeds are int32: the trainer seeds game i with seed * 100_003 + ...
+MAX_REPLAY = 50_000_000  # ~256 GB of frames at 80x64
+
+
+def check_study_name(name: Any) -> str:
+    """A study name becomes an experiment, a folder under mlartifacts/ and reports/: letters,
+    digits, ``_ . -`` only, starting with a letter or digit (so no ``..``, ``/`` or quote)."""
+    if not isinstance(name, str) or not STUDY_NAME.fullmatch(name) or ".." in name:
+        raise ConfigError(
+            f"study.name: {name!r} is not a plain name (letters, digits, _ . -; at most 100; "
+            "it becomes a folder)"
+        )
+    return name
+
+
+def _check_runnable(cfg: RunConfig) -> None:
+    """Values each field accepts alone but that cannot run."""
+    if cfg.seed > MAX_SEED:
+        raise ConfigError(f"seed: {cfg.seed} is out of range (must be <= {MAX_SEED})")
+    if cfg.replay_size > MAX_REPLAY:
+        raise ConfigError(f"replay_size: {cfg.replay_size} is out of range (<= {MAX_REPLAY})")
+    if cfg.replay_size < cfg.batch_size:
+        raise ConfigError(
+            f"replay_size: {cfg.replay_size} is below batch_size {cfg.batch_size} "
+            "(no batch could ever be drawn)"
+        )
+    try:
+        from ale_py.roms import get_all_rom_ids
+    except ImportError:  # pragma: no cover - ale-py is a dependency
+        return
+    if cfg.game not in get_all_rom_ids():
+        raise ConfigError(f"game: {cfg.game!r} is not an ALE game (e.g. pong, breakout)")
+
+
 def make_config(values: dict[str, Any]) -> RunConfig:
     """Build a validated RunConfig from a dict; unknown keys and bad values raise ConfigError."""
     clean = {}
@@ -159,14 +196,16 @@ def make_config(values: dict[str, Any]) -> RunConfig:
             raise ConfigError(f"unknown config key {key!r}")
         clean[key] = _check_value(key, value)
     cfg = RunConfig(**clean)
+    check_study_name(cfg.study)
+    _check_runnable(cfg)
     if cfg.eps_end > cfg.eps_start:
         raise ConfigError(f"eps_end: {cfg.eps_end} is above eps_start {cfg.eps_start}")
     if cfg.episodes == 0 and cfg.total_steps == 0:
         raise ConfigError("episodes: set episodes or total_steps (both are 0, no budget)")
-    if cfg.memory == "lstm" and cfg.n_step > 1:
-        raise ConfigError("n_step: n_step > 1 is for memory = none (sequences use one-step)")
-    if cfg.memory == "lstm" and cfg.burn_in + cfg.seq_len + 1 > cfg.replay_size // cfg.num_envs:
-        raise ConfigError("seq_len: burn_in + seq_len does not fit in replay_size per game")
+    if cfg.memory == "lstm" and (
+        cfg.burn_in + cfg.seq_len + cfg.n_step > cfg.replay_size // cfg.num_envs
+    ):
+        raise ConfigError("seq_len: burn_in + seq_len + n_step exceed replay_size per game")
     return cfg
 
 
@@ -217,18 +256,30 @@ class StudyConfig:
 def load_study(path: str | Path) -> StudyConfig:
     """Load and validate a study TOML file."""
     p = Path(path)
+    if p.is_dir():
+        raise ConfigError(f"study file {str(p)!r} is a folder, not a TOML file")
     if not p.is_file():
         raise ConfigError(f"study file {str(p)!r} not found")
     try:
-        data = tomllib.loads(p.read_text())
+        data = tomllib.loads(p.read_text(encoding="utf-8"))
+    except UnicodeDecodeError:
+        raise ConfigError(f"study file {str(p)!r} is not UTF-8 text") from None
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"study file {str(p)!r} is not valid TOML: {e}") from None
+    except OSError as e:
+        raise ConfigError(f"study file {str(p)!r} cannot be read: {e.strerror}") from None
+    if not data:
+        raise ConfigError(f"study file {str(p)!r} is empty (see studies/demo.toml)")
     unknown = set(data) - {"study", "run", "grid", "tune"}
     if unknown:
         raise ConfigError(f"study file {str(p)!r}: unknown table {sorted(unknown)[0]!r}")
+    for table in ("study", "run", "grid", "tune"):
+        if not isinstance(data.get(table, {}), dict):
+            raise ConfigError(f"{table}: expected a table [{table}], got {data[table]!r}")
     name = data.get("study", {}).get("name", p.stem)
     if not isinstance(name, str) or not name:
         raise ConfigError("study.name: expected a non-empty string")
+    check_study_name(name)
     base = dict(data.get("run", {}))
     axes: dict[str, list[Any]] = {}
     for key, values in data.get("grid", {}).items():

@@ -123,8 +123,7 @@ class Learner:
             b.next_valid,
             self.cfg.sarsa_next_action,
         )
-        gamma = getattr(b, "discount", self.cfg.gamma)  # n-step batches carry γ^m
-        return td_targets(q_next.float(), a, b.rewards, b.terminated, gamma)
+        return td_targets(q_next.float(), a, b.rewards, b.terminated, b.discount)
 
     def _q_transitions(self, b: Batch, epsilon: float):
         with self._autocast():
@@ -138,18 +137,22 @@ class Learner:
         length = b.actions.shape[0]
         with self._autocast():
             with torch.no_grad():
-                q_t, _ = self.target(b.obs, b.state)  # [L+1,B,A]
+                q_t, _ = self.target(b.obs, b.state)  # [L+n,B,A]
             q, _ = self.net(b.obs[:length], b.state)  # burn-in steps are masked in the loss
         q_sa = q.float().gather(-1, b.actions.unsqueeze(-1)).squeeze(-1)
-        return q_sa, self._bootstrap(q_t[1:], b, epsilon), b.mask
+        index = b.next_index.unsqueeze(-1).expand(-1, -1, q_t.shape[-1])
+        q_next = q_t.gather(0, index)  # Q_target at step t + m of each step t
+        return q_sa, self._bootstrap(q_next, b, epsilon), b.mask
+
+    def q_and_targets(self, batch: Batch | SequenceBatch, epsilon: float):
+        """(Q(s, a) of the online net, TD targets y, loss mask or None) for a replay batch."""
+        if isinstance(batch, SequenceBatch):
+            return self._q_sequences(batch, epsilon)
+        return self._q_transitions(batch, epsilon)
 
     def update(self, batch: Batch | SequenceBatch, epsilon: float) -> tuple[float, float]:
         """One gradient step; returns (loss, mean Q of the taken actions)."""
-        batch = _to_device(batch, self.device)
-        if isinstance(batch, SequenceBatch):
-            q_sa, y, mask = self._q_sequences(batch, epsilon)
-        else:
-            q_sa, y, mask = self._q_transitions(batch, epsilon)
+        q_sa, y, mask = self.q_and_targets(_to_device(batch, self.device), epsilon)
         loss = td_loss(q_sa, y, mask, self.cfg.loss)
         self.opt.zero_grad(set_to_none=True)
         loss.backward()

@@ -12,7 +12,9 @@ sequences (memory = "lstm"): an anchor transition t is drawn uniformly, the sequ
 ``burn_in`` steps earlier from the recurrent state the actor stored there, and those burn-in
 steps carry no loss. If the episode began less than ``burn_in`` steps before t, the sequence
 starts at the episode's first step from the zero state instead (exact, so no burn-in). Steps
-past the end of the episode are masked, so no sequence crosses an episode boundary.
+past the end of the episode are masked, so no sequence crosses an episode boundary. Both
+samplers give n-step returns by one rule (``_n_step``): a sequence is unrolled ``n - 1``
+steps further so that its last loss-bearing step has a whole n-step target too.
 """
 
 from __future__ import annotations
@@ -45,17 +47,22 @@ class Batch:
 
 @dataclass
 class SequenceBatch:
-    """Sequences, time-major: obs [L+1,B,K,H,W] (the last is the final step's next obs);
-    actions, rewards, terminated, mask (loss-bearing steps), next_actions, next_valid [L,B];
-    state = (h, c) stored at acting time for the first step, each [1,B,hidden]."""
+    """Sequences, time-major, of L = burn_in + seq_len steps unrolled n - 1 steps further:
+    obs [L+n,B,K,H,W]; per step [L,B]: actions, the n-step rewards, terminated, mask
+    (loss-bearing steps), next_index (where in ``obs`` the step's target bootstraps: t + m),
+    next_actions / next_valid (the action taken there) and discount (γ^m); state = (h, c)
+    stored at acting time for the first step, each [1,B,hidden]. With n = 1 every step
+    bootstraps from the next one (m = 1)."""
 
     obs: torch.Tensor
     actions: torch.Tensor
     rewards: torch.Tensor
     terminated: torch.Tensor
     mask: torch.Tensor
+    next_index: torch.Tensor
     next_actions: torch.Tensor
     next_valid: torch.Tensor
+    discount: torch.Tensor
     state: tuple[torch.Tensor, torch.Tensor]
 
 
@@ -165,16 +172,16 @@ class ReplayBuffer:
         idx = np.maximum(idx, start) % self.cap
         return self.frames[e[..., None], idx]
 
-    def sample(self, batch_size: int, n_step: int = 1, gamma: float = 0.99) -> Batch:
-        """``batch_size`` transitions (s, a, R, terminal, s', a', γ^m) drawn uniformly, with
-        n-step returns cut at the end of the episode (see ``Batch``)."""
-        e, t = self._draw(batch_size, ahead=n_step)
+    def _n_step(self, e: np.ndarray, t: np.ndarray, n_step: int, gamma: float):
+        """n-step returns from entries (e, t) of any matching shape: the discounted sum of
+        the next m <= ``n_step`` rewards, cut where the episode ends (terminal: ``done``) or
+        its last observation comes (time limit); returns (return, γ^m, done, m)."""
         s = t % self.cap
-        ret = np.zeros(len(t), dtype=np.float64)
-        disc = np.ones(len(t), dtype=np.float64)
-        m = np.zeros(len(t), dtype=np.int64)
-        alive = np.ones(len(t), dtype=bool)
-        done = np.zeros(len(t), dtype=bool)
+        ret = np.zeros(t.shape, dtype=np.float64)
+        disc = np.ones(t.shape, dtype=np.float64)
+        m = np.zeros(t.shape, dtype=np.int64)
+        alive = np.ones(t.shape, dtype=bool)
+        done = np.zeros(t.shape, dtype=bool)
         for k in range(n_step):
             sk = (t + k) % self.cap
             if k:  # the episode goes on only through entries that took an action
@@ -185,42 +192,57 @@ class ReplayBuffer:
             ended = alive & self.terminated[e, sk]
             done |= ended
             alive &= ~ended
+        return ret.astype(np.float32), disc.astype(np.float32), done, m
+
+    def sample(self, batch_size: int, n_step: int = 1, gamma: float = 0.99) -> Batch:
+        """``batch_size`` transitions (s, a, R, terminal, s', a', γ^m) drawn uniformly, with
+        n-step returns cut at the end of the episode (see ``Batch``)."""
+        e, t = self._draw(batch_size, ahead=n_step)
+        ret, disc, done, m = self._n_step(e, t, n_step, gamma)
         s1 = (t + m) % self.cap
         return Batch(
             obs=torch.from_numpy(self._stacks(e, t)),
-            actions=torch.from_numpy(self.actions[e, s]),
-            rewards=torch.from_numpy(ret.astype(np.float32)),
+            actions=torch.from_numpy(self.actions[e, t % self.cap]),
+            rewards=torch.from_numpy(ret),
             terminated=torch.from_numpy(done),
             next_obs=torch.from_numpy(self._stacks(e, t + m)),
             next_actions=torch.from_numpy(self.actions[e, s1]),
             next_valid=torch.from_numpy(self.has_action[e, s1]),
-            discount=torch.from_numpy(disc.astype(np.float32)),
+            discount=torch.from_numpy(disc),
         )
 
-    def sample_sequences(self, n_seq: int, burn_in: int, seq_len: int) -> SequenceBatch:
-        """``n_seq`` sequences of ``burn_in + seq_len`` steps (see the module docstring)."""
+    def sample_sequences(
+        self, n_seq: int, burn_in: int, seq_len: int, n_step: int = 1, gamma: float = 0.99
+    ) -> SequenceBatch:
+        """``n_seq`` sequences of ``burn_in + seq_len`` steps (see the module docstring),
+        unrolled ``n_step - 1`` steps further so that every step has its n-step target."""
         length = burn_in + seq_len
-        e, anchor = self._draw(n_seq, lo_extra=burn_in, ahead=length)
+        e, anchor = self._draw(n_seq, lo_extra=burn_in, ahead=length + n_step - 1)
         ep0 = self.ep_start[e, anchor % self.cap]
         t0 = np.maximum(anchor - burn_in, ep0)
-        tt = t0[None, :] + np.arange(length + 1)[:, None]  # [L+1, B] absolute indices
+        tt = t0[None, :] + np.arange(length + n_step)[:, None]  # [L+n, B] absolute indices
         ee = np.broadcast_to(e[None, :], tt.shape)
         slot = tt % self.cap
         same = self.ep_start[ee, slot] == self.ep_start[e, t0 % self.cap][None, :]
-        step_slot, e_l = slot[:-1], ee[:-1]
-        past_burn_in = (tt[:-1] >= anchor[None, :]) | (t0 == ep0)[None, :]
-        mask = self.has_action[e_l, step_slot] & same[:-1] & same[1:] & past_burn_in
+        t_l, e_l, step_slot = tt[:length], ee[:length], slot[:length]
+        past_burn_in = (t_l >= anchor[None, :]) | (t0 == ep0)[None, :]
+        mask = self.has_action[e_l, step_slot] & same[:length] & same[1 : length + 1]
+        mask &= past_burn_in
+        ret, disc, done, m = self._n_step(e_l, t_l, n_step, gamma)
+        boot_slot = (t_l + m) % self.cap
         s0 = t0 % self.cap
         h = torch.from_numpy(self.h[e, s0]).unsqueeze(0)
         c = torch.from_numpy(self.c[e, s0]).unsqueeze(0)
         return SequenceBatch(
             obs=torch.from_numpy(self._stacks(ee, tt)),
             actions=torch.from_numpy(self.actions[e_l, step_slot]),
-            rewards=torch.from_numpy(self.rewards[e_l, step_slot]),
-            terminated=torch.from_numpy(self.terminated[e_l, step_slot]),
+            rewards=torch.from_numpy(ret),
+            terminated=torch.from_numpy(done),
             mask=torch.from_numpy(mask),
-            next_actions=torch.from_numpy(self.actions[e_l, slot[1:]]),
-            next_valid=torch.from_numpy(self.has_action[e_l, slot[1:]]),
+            next_index=torch.from_numpy(np.arange(length)[:, None] + m),
+            next_actions=torch.from_numpy(self.actions[e_l, boot_slot]),
+            next_valid=torch.from_numpy(self.has_action[e_l, boot_slot]),
+            discount=torch.from_numpy(disc),
             state=(h, c),
         )
 

@@ -95,10 +95,10 @@ class Progress:
 
 def replay_margins(cfg: RunConfig) -> tuple[int, int]:
     """``(ahead, lo_extra)`` of one sample, for ``ReplayBuffer.can_sample``: an n-step
-    transition needs ``n_step`` entries after it; a sequence ``burn_in + seq_len`` after its
-    start and ``burn_in`` before it."""
+    transition needs ``n_step`` entries after it; a sequence ``burn_in + seq_len + n_step - 1``
+    after its start and ``burn_in`` before it."""
     if cfg.memory == "lstm":
-        return cfg.burn_in + cfg.seq_len, cfg.burn_in
+        return cfg.burn_in + cfg.seq_len + cfg.n_step - 1, cfg.burn_in
     return cfg.n_step, 0
 
 
@@ -107,7 +107,7 @@ def sample_batch(buffer: ReplayBuffer, cfg: RunConfig):
     sequences with burn-in for an LSTM (``batch_size`` counts loss-bearing steps)."""
     if cfg.memory == "lstm":
         return buffer.sample_sequences(
-            max(1, cfg.batch_size // cfg.seq_len), cfg.burn_in, cfg.seq_len
+            max(1, cfg.batch_size // cfg.seq_len), cfg.burn_in, cfg.seq_len, cfg.n_step, cfg.gamma
         )
     return buffer.sample(cfg.batch_size, cfg.n_step, cfg.gamma)
 

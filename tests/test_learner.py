@@ -3,9 +3,19 @@
 import numpy as np
 import pytest
 import torch
+from test_replay import TWO_STEP, episodes_with_known_ends
 
 from pongexp.config import make_config
-from pongexp.learner import epsilon_at, epsilon_greedy, next_actions, td_loss, td_targets
+from pongexp.learner import (
+    Learner,
+    epsilon_at,
+    epsilon_greedy,
+    next_actions,
+    td_loss,
+    td_targets,
+)
+from pongexp.nets import QNetwork
+from pongexp.replay import ReplayBuffer
 
 Q_NEXT = torch.tensor([[1.0, 3.0, 2.0], [0.5, -1.0, 4.0], [2.0, 2.5, -3.0]])
 R = torch.tensor([1.0, 0.0, -1.0])
@@ -71,9 +81,27 @@ def test_n_step_target_uses_the_per_sample_discount():
     assert torch.allclose(y, torch.tensor([1 + 0.729 * 3.0, 0.0, -1 + 0.81 * 2.5]))
 
 
-def test_n_step_is_refused_for_sequences():
-    with pytest.raises(Exception, match="^n_step: "):
-        make_config({"memory": "lstm", "n_step": 3})
+class EntryValues(torch.nn.Module):
+    """A stand-in target net for sequences: Q(s, a) = (frame value of s) + a."""
+
+    def forward(self, obs, state=None):
+        v = obs[:, :, -1, 0, 0].float()  # [T, B]
+        return v.unsqueeze(-1) + torch.arange(6.0), state
+
+
+def test_sequence_targets_bootstrap_n_steps_ahead_from_the_target_net():
+    cfg = make_config({"memory": "lstm", "n_step": 2, "gamma": 0.5, "seq_len": 3, "burn_in": 0})
+    net = QNetwork((1, 36, 36), 6, "lstm")
+    learner = Learner(cfg, net, QNetwork((1, 36, 36), 6, "lstm"), torch.device("cpu"))
+    learner.target = EntryValues()
+    buf = ReplayBuffer(1, 100, (36, 36), 1, hidden_size=256, seed=0)
+    episodes_with_known_ends(buf, (36, 36))
+    batch = buf.sample_sequences(200, burn_in=0, seq_len=3, n_step=2, gamma=0.5)
+    _, y, mask = learner.q_and_targets(batch, epsilon=0.0)
+    entry = batch.obs[:3, :, 0, 0, 0].long()
+    for i, s in zip(*torch.nonzero(mask, as_tuple=True), strict=True):
+        ret, disc, term, boot = TWO_STEP[int(entry[i, s])]
+        assert y[i, s].item() == pytest.approx(ret + (0 if term else disc * (boot + 5)))
 
 
 def test_epsilon_greedy_keeps_greedy_at_0_is_uniform_at_1_and_leaves_its_input():

@@ -235,3 +235,60 @@ def test_a_run_learning_from_step_0_waits_for_whole_n_step_transitions_or_sequen
     )
     res = Trainer(cfg, env=env, progress=False).run()
     assert res.steps >= 200 and res.updates > 0
+
+
+def episodes_with_known_ends(buf, shape=(2, 2)):
+    """One game, stack 1, frame value = absolute entry index i, action i % 6. Episode A ends
+    terminal (rewards 1, 2, 4, 8; entry 4 its last observation), episode B is cut by the time
+    limit (16, 32, 64; entry 8), episode C goes on (rewards 1 from entry 9)."""
+    t, f = np.array([True]), np.array([False])
+    plan = [(1, t, t, f), (2, f, t, f), (4, f, t, f), (8, f, t, t), (0, f, f, f)]
+    plan += [(16, t, t, f), (32, f, t, f), (64, f, t, f), (0, f, f, f)]
+    plan += [(1, t if i == 0 else f, t, f) for i in range(12)]
+    for i, (r, first, has, term) in enumerate(plan):
+        buf.add(
+            np.full((1, *shape), i, np.uint8), first, np.array([i % 6]), np.array([r]), term, has
+        )
+
+
+# entry -> (2-step return with γ = 0.5, γ^m, terminal, entry the target bootstraps from)
+TWO_STEP = {
+    0: (1 + 0.5 * 2, 0.25, False, 2),
+    1: (2 + 0.5 * 4, 0.25, False, 3),
+    2: (4 + 0.5 * 8, 0.25, True, 4),  # the episode ends on the second reward
+    3: (8, 0.5, True, 4),  # the last step before the terminal observation
+    5: (16 + 0.5 * 32, 0.25, False, 7),
+    6: (32 + 0.5 * 64, 0.25, False, 8),  # bootstraps from the time-limit observation
+    7: (64, 0.5, False, 8),  # cut by the time limit: never the next episode
+    **{i: (1.5, 0.25, False, i + 2) for i in range(9, 19)},  # mid-episode
+}
+
+
+def test_n_step_sequences_match_hand_computed_targets_at_terminal_truncated_and_mid_episode():
+    buf = ReplayBuffer(1, 100, (2, 2), 1, hidden_size=3, seed=0)
+    episodes_with_known_ends(buf)
+    b = buf.sample_sequences(400, burn_in=0, seq_len=3, n_step=2, gamma=0.5)
+    assert b.obs.shape[0] == 3 + 2 - 1 + 1  # unrolled n - 1 steps further
+    entry = b.obs.numpy()[:, :, 0, 0, 0].astype(int)  # [L+n, B]
+    mask = b.mask.numpy()
+    seen = set()
+    for i, s in zip(*np.nonzero(mask), strict=True):
+        ret, disc, term, boot = TWO_STEP[entry[i, s]]
+        assert b.rewards[i, s].item() == pytest.approx(ret)
+        assert b.discount[i, s].item() == pytest.approx(disc)
+        assert bool(b.terminated[i, s]) == term
+        assert entry[b.next_index[i, s], s] == boot
+        assert b.next_actions[i, s].item() == boot % 6  # the action stored at that entry
+        assert bool(b.next_valid[i, s]) == (boot not in (4, 8))
+        seen.add(int(entry[i, s]))
+    assert {2, 3, 6, 7, 9} <= seen
+    assert not (set(entry[:3][mask]) & {4, 8})  # a last observation takes no action: no loss
+
+
+def test_sequences_with_one_step_bootstrap_from_the_next_step():
+    buf = ReplayBuffer(2, 10_000, (2, 2), K, hidden_size=3, seed=2)
+    fill(buf, [[3, 9, 2, 12, 5, 8], [1, 7, 6, 1, 10, 4]], hidden=3)
+    b = buf.sample_sequences(500, 2, 5, n_step=1, gamma=0.9)
+    assert b.obs.shape[0] == 2 + 5 + 1
+    assert (b.next_index.numpy() == np.arange(7)[:, None] + 1).all()
+    assert torch.allclose(b.discount, torch.full((7, 500), 0.9))
