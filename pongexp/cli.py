@@ -15,7 +15,7 @@ from typing import Annotated, Any
 import typer
 
 from pongexp.checkpoint import CheckpointError
-from pongexp.config import ConfigError, RunConfig, load_study, parse_override
+from pongexp.config import ConfigError, RunConfig, check_study_name, load_study, parse_override
 
 app = typer.Typer(
     add_completion=False,
@@ -23,6 +23,8 @@ app = typer.Typer(
     pretty_exceptions_show_locals=False,
     help="DQN / Deep SARSA (± LSTM) on Atari Pong, tracked in MLflow, tuned with Optuna.",
 )
+
+MAX_GAME_SEED = 2**31 - 2**20  # ALE seeds are int32; game i of a batch gets seed + i
 
 USER_ERRORS: tuple[type[Exception], ...] = (ConfigError, CheckpointError)
 
@@ -66,6 +68,11 @@ UriOpt = Annotated[
 ]
 
 
+def _check_game_seed(seed: int) -> None:
+    if not 0 <= seed <= MAX_GAME_SEED:
+        raise ConfigError(f"--seed: {seed} is out of range (0 to {MAX_GAME_SEED})")
+
+
 def _overrides(sets: list[str] | None, **named: Any) -> dict[str, Any]:
     out = dict(parse_override(s) for s in sets or [])
     out.update({k: v for k, v in named.items() if v is not None})
@@ -89,9 +96,11 @@ def train(
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="no progress display")] = False,
 ) -> None:
     """Train one cell (algorithm × memory × seed) as an MLflow run; resumes if interrupted."""
+    from pongexp.preflight import check_cell
     from pongexp.train import train as run_train
 
     cfg = run_config(study, set_, algorithm=algorithm, memory=memory, seed=seed)
+    check_cell(cfg)  # before any store is touched
     res = run_train(cfg, tracking_uri, progress=not quiet)
     if res.status == "skipped":
         typer.echo(f"{cfg.run_name}: already finished (run {res.run_id}); nothing to do")
@@ -128,8 +137,8 @@ def grid(
     from pongexp import grid as g
 
     spec = load_study(study)
-    if status:
-        text, _ = g.status_table(g.open_queue(storage, spec.name))
+    if status:  # reads the storage, never writes it
+        text, _ = g.status_table(g.load_queue(storage, spec.name))
         typer.echo(text)
         return
     raise typer.Exit(g.launch(spec, workers, storage, tracking_uri))
@@ -144,9 +153,12 @@ def worker(
     threads: Annotated[int, typer.Option(help="torch threads (0 = all cores)")] = 0,
 ) -> None:
     """Join a grid from any machine: take queued cells until none is left."""
-    from pongexp.grid import run_worker
+    from pongexp.grid import load_queue, run_worker
     from pongexp.tracking import init_store
 
+    if threads < 0:
+        raise ConfigError(f"--threads: {threads} is out of range (must be >= 0)")
+    load_queue(storage, study)  # the grid must have been queued: a typo is an error
     init_store(tracking_uri)
     n = run_worker(storage, study, tracking_uri, threads)
     typer.echo(f"worker {os.getpid()}: ran {n} cell(s); queue empty")
@@ -184,9 +196,12 @@ def evaluate(
     """Play greedy test games with one model and print the reward statistics."""
     import time
 
-    from pongexp.evaluate import evaluate_model, save_gif
+    from pongexp.evaluate import check_writable, evaluate_model, save_gif
     from pongexp.stats import iqm
 
+    _check_game_seed(seed)
+    if gif:
+        check_writable(gif)  # before the games, not after them
     t0 = time.perf_counter()
     rewards, frames, _ = evaluate_model(model_uri, games, seed, tracking_uri, record=bool(gif))
     dt = time.perf_counter() - t0
@@ -215,9 +230,11 @@ def report(
 
     from pongexp import report as rep
 
-    name = load_study(study).name if study.endswith(".toml") else study
-    r = rep.build(name, games, tracking_uri, seed, ewma, replay, gif)
+    _check_game_seed(seed)
+    name = load_study(study).name if study.endswith(".toml") else check_study_name(study)
     folder = Path(out or f"reports/{name}")
+    rep.check_out(folder)  # before the games, not after them
+    r = rep.build(name, games, tracking_uri, seed, ewma, replay, gif)
     rep.write(r, folder)
     rep.print_tables(r)
     run_id = rep.log_report_run(r, folder, tracking_uri)

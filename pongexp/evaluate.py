@@ -25,8 +25,8 @@ def play(
 ) -> tuple[np.ndarray, list[np.ndarray]]:
     """Play ``games`` games; returns (rewards in game order, frames of game 0 if ``record``).
 
-    ``policy(obs[B,K,H,W] uint8, h, c) -> (q, h, c)`` is an ``ExportedPolicy`` or the
-    TorchScript loaded from the registry. Game ``g`` is played by env ``g % num_envs``, so
+    ``policy(obs[B,K,H,W] uint8, h, c) -> (q, h, c)`` is an ``ExportedPolicy`` (a registered
+    model loads as one, ``model_io.load_policy``). Game ``g`` is played by env ``g % num_envs``, so
     which games are kept does not depend on how long they last (no bias to short games).
     """
     n = env.num_envs
@@ -103,6 +103,24 @@ def evaluate_model(
         torch.set_num_threads(before)
         env.close()
     return rewards, movie, pol.meta
+
+
+def check_writable(path: str) -> None:
+    """Raise a one-line ConfigError unless a file can be written at ``path`` (its folder
+    exists and is writable, and it is not itself a folder)."""
+    import os
+    from pathlib import Path
+
+    from pongexp.config import ConfigError
+
+    p = Path(path)
+    parent = p.parent if str(p.parent) else Path(".")
+    if p.is_dir():
+        raise ConfigError(f"--gif {path!r} is a folder, not a file name")
+    if not parent.is_dir():
+        raise ConfigError(f"--gif {path!r}: folder {str(parent)!r} does not exist")
+    if not os.access(parent, os.W_OK):
+        raise ConfigError(f"--gif {path!r}: folder {str(parent)!r} is not writable")
 
 
 def save_gif(

@@ -32,6 +32,21 @@ def open_queue(storage: str | None, study: str):
     )
 
 
+def load_queue(storage: str | None, study: str):
+    """The grid queue of ``study``, read-only: a StorageError (one line) if no grid of that
+    name was ever queued in ``storage`` (``pongexp grid STUDY`` queues it)."""
+    import optuna
+
+    backend = queue.open_storage(storage, read_only=True)
+    try:
+        return optuna.load_study(study_name=queue_name(study), storage=backend)
+    except KeyError:
+        raise queue.StorageError(
+            f"no grid named {study!r} in storage {queue.resolve_storage(storage)!r} "
+            "(queue it first with `pongexp grid STUDY_FILE`)"
+        ) from None
+
+
 def prepare(study: StudyConfig, storage: str | None, tracking_uri: str | None):
     """Check both stores, create the MLflow store and experiment once, queue missing cells.
 
@@ -130,6 +145,10 @@ def launch(
     """Queue what is left of ``study`` and run it with ``workers`` local worker processes.
 
     Returns the process exit status: 0 when every cell is done."""
+    from pongexp.preflight import check_cell
+
+    for cell in study.cells():  # local workers run every cell on this machine
+        check_cell(cell)
     q, queued, recovered = prepare(study, storage, tracking_uri)
     _, count = status_table(q)
     total = len(study.cells())

@@ -1,54 +1,116 @@
-"""Trained policies in and out of the MLflow Model Registry.
+"""Trained policies in and out of the MLflow Model Registry, without pickled code.
 
-A policy is saved as a traced TorchScript ``ExportedPolicy`` (see nets.py): loading it needs
-torch alone. Its metadata (memory, observation shape, env settings) travels in the MLmodel.
+A registered model is an MLflow model of the custom flavor ``pongexp`` (this module is the
+flavor) holding two files of data, never code:
+
+- ``weights.pt``: the Q-network's ``state_dict`` (tensors only), written with ``torch.save``
+  and read with ``torch.load(weights_only=True)``, which refuses any pickled object that is
+  not a tensor or a plain container;
+- ``policy.json``: the format, the network's shape (memory, obs_shape, n_actions), the
+  SHA-256 of ``weights.pt`` and the run's metadata (env settings, study, seed ...).
+
+Loading rebuilds ``pongexp.nets.QNetwork`` from ``policy.json``, loads the weights into it and
+wraps it in ``ExportedPolicy``: ``policy(obs, h, c) -> (q, h, c)``. Models of the earlier
+TorchScript format (an MLflow ``pytorch`` flavor, ``data/model.pth``) are refused: loading them
+unpickles the file.
 """
 
 from __future__ import annotations
 
+import copy
+import hashlib
+import json
 import logging
+import re
+import tempfile
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import torch
 
-from pongexp.nets import HIDDEN, ExportedPolicy, QNetwork
+from pongexp.nets import ExportedPolicy, QNetwork
+
+FORMAT = "pongexp-policy"
+FORMAT_VERSION = 1
+POLICY_FILE = "policy.json"
+WEIGHTS_FILE = "weights.pt"
+FLAVOR_NAME = "pongexp"
+MAX_POLICY_BYTES = 1 << 20  # policy.json is a few hundred bytes
+MAX_WEIGHTS_BYTES = 1 << 30  # the paper's net is ~2 MB
+
+log = logging.getLogger(__name__)
 
 
 class ModelLoadError(RuntimeError):
     """A model could not be found or loaded; the message is one line."""
 
 
-def trace_policy(net: QNetwork) -> torch.jit.ScriptModule:
-    """TorchScript of the one-step policy of ``net`` (a CPU copy, eval mode)."""
-    import copy
+# --- writing -----------------------------------------------------------------------------------
+def _cpu_state(net: QNetwork) -> dict[str, torch.Tensor]:
+    return {k: v.detach().to("cpu", copy=True).contiguous() for k, v in net.state_dict().items()}
 
-    cpu = copy.deepcopy(net).cpu().eval()
-    pol = ExportedPolicy(cpu).eval()
-    obs = torch.zeros(2, *cpu.obs_shape, dtype=torch.uint8)
-    h = torch.zeros(1, 2, HIDDEN)
-    with torch.no_grad():
-        return torch.jit.trace(pol, (obs, h, h.clone()), check_trace=False)
+
+def save_policy(net: QNetwork, meta: dict[str, Any], path: str | Path) -> Path:
+    """Write ``net`` and ``meta`` as a policy directory (``weights.pt`` + ``policy.json``)."""
+    out = Path(path)
+    out.mkdir(parents=True, exist_ok=True)
+    weights = out / WEIGHTS_FILE
+    torch.save(_cpu_state(net), weights)
+    policy = {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "memory": net.memory,
+        "obs_shape": [int(x) for x in net.obs_shape],
+        "n_actions": int(net.n_actions),
+        "weights": WEIGHTS_FILE,
+        "weights_sha256": hashlib.sha256(weights.read_bytes()).hexdigest(),
+        "meta": json.loads(json.dumps(meta, default=str)),
+    }
+    (out / POLICY_FILE).write_text(json.dumps(policy, indent=1, sort_keys=True))
+    return out
+
+
+def save_model(path: str, mlflow_model, net: QNetwork, meta: dict[str, Any], **_: Any) -> None:
+    """The flavor's ``save_model`` (called by ``mlflow.models.Model.log``): the policy files
+    plus an ``MLmodel`` that names them."""
+    from mlflow.models.model import MLMODEL_FILE_NAME
+
+    save_policy(net, meta, path)
+    mlflow_model.add_flavor(
+        FLAVOR_NAME,
+        format=FORMAT,
+        format_version=FORMAT_VERSION,
+        policy=POLICY_FILE,
+        weights=WEIGHTS_FILE,
+        torch_version=torch.__version__.split("+")[0],
+    )
+    mlflow_model.save(str(Path(path) / MLMODEL_FILE_NAME))
 
 
 def log_policy(tracker, net: QNetwork, meta: dict[str, Any]) -> str:
-    """Log ``net`` as the run's ``model`` and register it; returns the version number."""
+    """Log ``net`` as a model of the tracker's run and register it as a version of
+    ``pong-{algorithm}-{memory}`` with the pongexp version tags; returns the version number."""
+    import sys
+
     import mlflow
-    import mlflow.pytorch
+    from mlflow.models import Model
 
     cfg = tracker.cfg
-    logging.getLogger("mlflow.pytorch").setLevel(logging.ERROR)  # TorchScript, not pickle
     mlflow.set_tracking_uri(tracker.uri)
     mlflow.set_registry_uri(tracker.uri)
-    with mlflow.start_run(run_id=tracker.run_id):
-        info = mlflow.pytorch.log_model(
-            trace_policy(net),
+    cpu = copy.deepcopy(net).cpu().float().eval()
+    with mlflow.start_run(run_id=tracker.run_id):  # the model belongs to the run's experiment
+        info = Model.log(
+            artifact_path=None,  # deprecated in MLflow 3, still a required positional
             name="model",
+            flavor=sys.modules[__name__],
             registered_model_name=cfg.registered_model_name,
-            pip_requirements=[f"torch=={torch.__version__.split('+')[0]}"],
-            metadata=meta,
             await_registration_for=60,
-            serialization_format="pickle",  # TorchScript is saved with torch.jit.save
+            metadata=meta,
+            run_id=tracker.run_id,
+            net=cpu,
+            meta=meta,
         )
     version = str(info.registered_model_version)
     tags = {
@@ -64,11 +126,12 @@ def log_policy(tracker, net: QNetwork, meta: dict[str, Any]) -> str:
     return version
 
 
+# --- reading -----------------------------------------------------------------------------------
 @dataclass
 class Policy:
     """A loaded policy: ``module(obs, h, c) -> (q, h, c)`` plus its metadata."""
 
-    module: torch.jit.ScriptModule
+    module: ExportedPolicy
     meta: dict[str, Any]
 
     @property
@@ -76,22 +139,130 @@ class Policy:
         return self.meta.get("memory") == "lstm"
 
 
+def _first_line(e: BaseException) -> str:
+    return (str(e).strip().splitlines() or [type(e).__name__])[0][:200]
+
+
+def _is_local(model_uri: str) -> bool:
+    return not re.match(r"^[A-Za-z][A-Za-z0-9+.-]*:", model_uri)
+
+
+def _fetch(model_uri: str, name: str, dst: str, tracking_uri: str) -> Path:
+    """One file of the model, as a local path (downloaded unless the model is a folder)."""
+    if _is_local(model_uri):
+        p = Path(model_uri) / name
+        if not Path(model_uri).is_dir():
+            raise ModelLoadError(f"cannot load model {model_uri!r}: no such model folder")
+        return p
+    import mlflow.artifacts
+
+    uri = model_uri.rstrip("/") + "/" + name
+    try:
+        return Path(
+            mlflow.artifacts.download_artifacts(
+                artifact_uri=uri, dst_path=dst, tracking_uri=tracking_uri
+            )
+        )
+    except Exception as e:  # noqa: BLE001 - not found, no such version, unreachable store
+        if name == POLICY_FILE:
+            try:  # the model exists but is not ours: say so
+                mlflow.artifacts.download_artifacts(
+                    artifact_uri=model_uri.rstrip("/") + "/MLmodel",
+                    dst_path=dst,
+                    tracking_uri=tracking_uri,
+                )
+            except Exception:  # noqa: BLE001
+                raise ModelLoadError(f"cannot load model {model_uri!r}: {_first_line(e)}") from None
+            return Path(dst) / POLICY_FILE  # absent: reported by the caller
+        raise ModelLoadError(f"cannot load model {model_uri!r}: {_first_line(e)}") from None
+
+
+def _check_policy(model_uri: str, path: Path) -> dict[str, Any]:
+    bad = f"cannot load model {model_uri!r}"
+    if not path.is_file():
+        raise ModelLoadError(
+            f"{bad}: it has no {POLICY_FILE}, so it is not a pongexp policy (models of the "
+            "earlier TorchScript format are refused: loading them would unpickle code)"
+        )
+    if path.stat().st_size > MAX_POLICY_BYTES:
+        raise ModelLoadError(f"{bad}: {POLICY_FILE} is too large")
+    try:
+        policy = json.loads(path.read_text(encoding="utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError):
+        raise ModelLoadError(f"{bad}: {POLICY_FILE} is not valid JSON") from None
+    if not isinstance(policy, dict) or policy.get("format") != FORMAT:
+        raise ModelLoadError(f"{bad}: {POLICY_FILE} is not a pongexp policy")
+    if policy.get("format_version") != FORMAT_VERSION:
+        raise ModelLoadError(
+            f"{bad}: policy format version {policy.get('format_version')!r} is not "
+            f"{FORMAT_VERSION} (written by another pongexp version)"
+        )
+    shape = policy.get("obs_shape")
+    if not (
+        isinstance(shape, list)
+        and len(shape) == 3
+        and all(isinstance(x, int) and not isinstance(x, bool) for x in shape)
+        and 1 <= shape[0] <= 16
+        and all(36 <= x <= 1024 for x in shape[1:])
+    ):
+        raise ModelLoadError(f"{bad}: obs_shape {shape!r} is not [stack, height, width]")
+    n = policy.get("n_actions")
+    if not (isinstance(n, int) and not isinstance(n, bool) and 1 <= n <= 18):
+        raise ModelLoadError(f"{bad}: n_actions {n!r} is not 1..18")
+    if policy.get("memory") not in ("none", "lstm"):
+        raise ModelLoadError(f"{bad}: memory {policy.get('memory')!r} is not none or lstm")
+    if policy.get("weights") != WEIGHTS_FILE:
+        raise ModelLoadError(f"{bad}: weights file {policy.get('weights')!r} is not weights.pt")
+    digest = policy.get("weights_sha256")
+    if not (isinstance(digest, str) and re.fullmatch(r"[0-9a-f]{64}", digest)):
+        raise ModelLoadError(f"{bad}: {POLICY_FILE} has no valid weights_sha256")
+    if not isinstance(policy.get("meta", {}), dict):
+        raise ModelLoadError(f"{bad}: {POLICY_FILE} meta is not a table")
+    return policy
+
+
+def _load_weights(model_uri: str, path: Path, policy: dict[str, Any]) -> QNetwork:
+    bad = f"cannot load model {model_uri!r}"
+    if not path.is_file():
+        raise ModelLoadError(f"{bad}: {WEIGHTS_FILE} is missing")
+    if path.stat().st_size > MAX_WEIGHTS_BYTES:
+        raise ModelLoadError(f"{bad}: {WEIGHTS_FILE} is too large")
+    data = path.read_bytes()
+    if hashlib.sha256(data).hexdigest() != policy["weights_sha256"]:
+        raise ModelLoadError(f"{bad}: {WEIGHTS_FILE} does not match its checksum")
+    try:  # tensors and plain containers only: a pickled object is refused, never built
+        state = torch.load(path, weights_only=True, map_location="cpu")
+    except Exception as e:  # noqa: BLE001
+        raise ModelLoadError(
+            f"{bad}: {WEIGHTS_FILE} is not a state_dict of tensors ({type(e).__name__})"
+        ) from None
+    if not isinstance(state, dict) or not all(
+        isinstance(k, str) and isinstance(v, torch.Tensor) for k, v in state.items()
+    ):
+        raise ModelLoadError(f"{bad}: {WEIGHTS_FILE} is not a state_dict of tensors")
+    net = QNetwork(tuple(policy["obs_shape"]), policy["n_actions"], policy["memory"])
+    try:
+        net.load_state_dict(state, strict=True)
+    except RuntimeError as e:
+        raise ModelLoadError(f"{bad}: weights do not fit the network: {_first_line(e)}") from None
+    return net.eval()
+
+
 def load_policy(model_uri: str, tracking_uri: str | None = None) -> Policy:
-    """Load ``models:/NAME/VERSION`` (or ``runs:/ID/model``) as a Policy."""
+    """Load ``models:/NAME/VERSION``, ``runs:/ID/model``, ``models:/MODEL_ID`` or a local
+    policy folder as a Policy. Nothing in the files is unpickled as code; any problem is a
+    one-line ModelLoadError."""
     from pongexp.tracking import _quiet, resolve_uri
 
     _quiet()
-    import mlflow
-    import mlflow.pytorch
-    from mlflow.models import Model
-
     uri = resolve_uri(tracking_uri)
-    mlflow.set_tracking_uri(uri)
-    mlflow.set_registry_uri(uri)
-    try:
-        module = mlflow.pytorch.load_model(model_uri, map_location="cpu")
-        meta = Model.load(model_uri).metadata or {}
-    except Exception as e:  # noqa: BLE001 - any failure is "cannot load"
-        first = (str(e).strip().splitlines() or [type(e).__name__])[0]
-        raise ModelLoadError(f"cannot load model {model_uri!r}: {first[:200]}") from None
-    return Policy(module.eval(), dict(meta))
+    with tempfile.TemporaryDirectory() as tmp:
+        policy = _check_policy(model_uri, _fetch(model_uri, POLICY_FILE, tmp, uri))
+        net = _load_weights(model_uri, _fetch(model_uri, WEIGHTS_FILE, tmp, uri), policy)
+    meta = {
+        **policy.get("meta", {}),
+        "memory": policy["memory"],
+        "obs_shape": policy["obs_shape"],
+        "n_actions": policy["n_actions"],
+    }
+    return Policy(ExportedPolicy(net).eval(), meta)

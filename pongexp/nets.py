@@ -76,8 +76,9 @@ class ExportedPolicy(nn.Module):
     """A one-step, script-friendly wrapper with the same signature for both memories.
 
     ``forward(obs[B,C,H,W] uint8, h[1,B,256], c[1,B,256]) -> (q[B,A], h, c)``; for
-    ``memory="none"`` the state passes through unchanged. Saved as TorchScript so that
-    evaluation needs torch alone, not this package.
+    ``memory="none"`` the state passes through unchanged. A registered model is the wrapped
+    net's ``state_dict`` plus JSON metadata (``pongexp.model_io``); loading rebuilds the
+    ``QNetwork`` and wraps it in this class, so nothing is unpickled as code.
     """
 
     def __init__(self, net: QNetwork):

@@ -384,6 +384,20 @@ def _sections(r: Report) -> list[tuple[str, str, pd.DataFrame | None, str | None
     ]
 
 
+def check_out(out: Path) -> None:
+    """Raise a one-line ReportError unless the report can be written into ``out`` (checked
+    before any game is played)."""
+    import os
+
+    if out.exists() and not out.is_dir():
+        raise ReportError(f"output folder {str(out)!r} is a file")
+    probe = out
+    while not probe.exists():
+        probe = probe.parent
+    if not probe.is_dir() or not os.access(probe, os.W_OK):
+        raise ReportError(f"output folder {str(out)!r} cannot be created in {str(probe)!r}")
+
+
 def write(r: Report, out: Path) -> list[Path]:
     """Write report.md, report.html (self-contained), CSVs, PNGs and GIFs into ``out``."""
     out.mkdir(parents=True, exist_ok=True)

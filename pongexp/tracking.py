@@ -54,20 +54,76 @@ def client(uri: str | None = None):
 
 
 def init_store(uri: str | None = None) -> str:
-    """Create and migrate the store once (before any worker starts) and check it answers."""
+    """Create and migrate the store once (before any worker starts) and check it answers.
+
+    Fails in seconds, with one line, for a URI that cannot work: an in-memory SQLite database
+    (everything would vanish at exit), a SQLite path that is not a usable database file, an
+    http(s) server that does not answer, a database that refuses connections."""
     uri = resolve_uri(uri)
     if uri.startswith("file:") or "://" not in uri:
         raise TrackingError(
             f"tracking URI {uri!r}: use sqlite:///PATH, postgresql://... or http://"
         )
+    if uri.startswith("sqlite:"):
+        _check_sqlite(uri)
     try:
-        if not uri.startswith(("sqlite:", "http:", "https:")):
+        if uri.startswith(("http:", "https:")):
+            _ping_server(uri)  # MLflow itself retries an unreachable server for minutes
+        elif not uri.startswith("sqlite:"):
             _ping_database(uri)  # MLflow itself retries a dead database for many seconds
         client(uri).search_experiments(max_results=1)
     except Exception as e:  # noqa: BLE001 - any failure here means "store unusable"
         first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         raise TrackingError(f"tracking store {uri!r} is not reachable: {first[:200]}") from None
     return uri
+
+
+def sqlite_path(uri: str) -> Path | None:
+    """The database file of a ``sqlite:///PATH`` URI; None for an in-memory database."""
+    if not uri.startswith("sqlite:///"):
+        return None
+    raw = uri[len("sqlite:///") :].split("?", 1)[0]
+    if raw in ("", ":memory:") or "mode=memory" in uri:
+        return None
+    return Path(raw)
+
+
+def _check_sqlite(uri: str) -> None:
+    import sqlite3
+
+    path = sqlite_path(uri)
+    if path is None:
+        raise TrackingError(
+            f"tracking URI {uri!r} is an in-memory database: every run and model would be "
+            "lost at exit; use sqlite:///PATH"
+        )
+    if path.is_dir():
+        raise TrackingError(f"tracking URI {uri!r}: {str(path)!r} is a folder, not a database")
+    if not path.parent.is_dir():
+        raise TrackingError(f"tracking URI {uri!r}: folder {str(path.parent)!r} does not exist")
+    try:  # MLflow retries an unusable file for about 100 s; sqlite3 says why at once
+        con = sqlite3.connect(str(path), timeout=5)
+        try:
+            con.execute("pragma schema_version").fetchone()
+        finally:
+            con.close()
+    except sqlite3.Error as e:
+        raise TrackingError(f"tracking URI {uri!r}: not a usable SQLite database: {e}") from None
+
+
+def _ping_server(uri: str, timeout: float = 10.0) -> None:
+    """Raise unless an HTTP server answers at ``uri`` within ``timeout`` seconds."""
+    import urllib.error
+    import urllib.request
+
+    try:
+        with urllib.request.urlopen(uri.rstrip("/") + "/health", timeout=timeout):
+            pass
+    except urllib.error.HTTPError:
+        pass  # it answered: MLflow's own calls tell whether it is an MLflow server
+    except (urllib.error.URLError, OSError) as e:
+        reason = getattr(e, "reason", e)
+        raise ConnectionError(f"no answer within {timeout:.0f} s ({reason})") from None
 
 
 def _ping_database(uri: str) -> None:
@@ -82,10 +138,16 @@ def _ping_database(uri: str) -> None:
 
 
 def _artifact_root(uri: str, study: str) -> str | None:
-    if uri.startswith("sqlite:///"):
-        db = Path(uri[len("sqlite:///") :]).resolve()
-        return (db.parent / "mlartifacts" / study).as_uri()
-    return None  # a tracking server chooses (artifact proxying)
+    """``mlartifacts/STUDY`` beside a SQLite database; a study name that would leave that
+    folder (``..``, a path separator) is refused."""
+    path = sqlite_path(uri)
+    if path is None:
+        return None  # a tracking server chooses (artifact proxying)
+    base = (path.resolve().parent / "mlartifacts").resolve()
+    root = (base / study).resolve()
+    if root.parent != base or study in ("", ".", "..") or "/" in study or "\\" in study:
+        raise TrackingError(f"experiment {study!r}: not a plain folder name under mlartifacts/")
+    return root.as_uri()
 
 
 def experiment_id(c, study: str, uri: str) -> str:
@@ -139,6 +201,7 @@ class RunTracker:
         self.run_id: str = ""
         self.status = "new"
         self._last_step: dict[str, int] = {}
+        self._resume_checkpoint: dict | None = None  # read by open() for load_checkpoint()
 
     def open(self) -> str:
         """Find or create the cell's run. Returns "new", "resume" or "finished"."""
@@ -148,6 +211,9 @@ class RunTracker:
             return self.status
         if run is not None:
             self.run_id, self.status = run.info.run_id, "resume"
+            # read and check the checkpoint before touching the run: a bad pointer or a store
+            # error leaves the run as it was
+            self._resume_checkpoint = self._read_checkpoint() or {}
             self.c.update_run(self.run_id, status="RUNNING")
             for key in (f"{TAG}failure", f"{TAG}stopped"):  # how it ended before
                 if key in run.data.tags:
@@ -209,16 +275,27 @@ class RunTracker:
         the previous complete checkpoint."""
         import torch
 
-        name = f"ckpt-{episodes:06d}.pt"
-        with tempfile.TemporaryDirectory() as tmp:
-            path = Path(tmp) / name
-            torch.save(payload, path.with_suffix(".part"))
-            os.replace(path.with_suffix(".part"), path)
-            digest = hashlib.sha256(path.read_bytes()).hexdigest()
-            self.c.log_artifact(self.run_id, str(path), CKPT_DIR)
-            pointer = Path(tmp) / "latest.json"
-            pointer.write_text(json.dumps({"file": name, "sha256": digest, "episodes": episodes}))
-            self.c.log_artifact(self.run_id, str(pointer), CKPT_DIR)
+        from pongexp.checkpoint import checkpoint_name
+
+        name = checkpoint_name(episodes)
+        try:
+            with tempfile.TemporaryDirectory() as tmp:
+                path = Path(tmp) / name
+                torch.save(payload, path.with_suffix(".part"))
+                os.replace(path.with_suffix(".part"), path)
+                digest = hashlib.sha256(path.read_bytes()).hexdigest()
+                self.c.log_artifact(self.run_id, str(path), CKPT_DIR)
+                pointer = Path(tmp) / "latest.json"
+                pointer.write_text(
+                    json.dumps({"file": name, "sha256": digest, "episodes": episodes})
+                )
+                self.c.log_artifact(self.run_id, str(pointer), CKPT_DIR)
+        except (OSError, RuntimeError) as e:  # disk full, store gone: the old pointer holds
+            why = getattr(e, "strerror", None) or (str(e).strip().splitlines() or [""])[0]
+            raise TrackingError(
+                f"cannot write checkpoint {name} of run {self.run_id}: {why[:200]}; the run "
+                "keeps its previous checkpoint (free space, then run the command again)"
+            ) from None
         self._prune_checkpoints(keep=name)
 
     def _prune_checkpoints(self, keep: str) -> None:
@@ -240,18 +317,57 @@ class RunTracker:
             log.debug("could not prune checkpoints: %s", e)
 
     def load_checkpoint(self) -> dict | None:
-        """The run's latest checkpoint, or None if it has none. Raises CheckpointError if the
-        file is corrupted."""
-        from pongexp.checkpoint import read_checkpoint
+        """The run's latest checkpoint, or None if the run has none (no ``latest.json``).
 
+        Raises CheckpointError (one line) for a damaged or foreign pointer or checkpoint, and
+        TrackingError when the store cannot be read: a resume never silently starts over.
+        Only ``checkpoints/ckpt-N.pt`` files of the run itself are ever read."""
+        if self._resume_checkpoint is not None:  # read (and checked) by open()
+            ck, self._resume_checkpoint = self._resume_checkpoint, None
+            return ck or None
+        return self._read_checkpoint()
+
+    def _store_error(self, what: str, e: Exception) -> TrackingError:
+        first = (str(e).strip().splitlines() or [type(e).__name__])[0][:200]
+        return TrackingError(
+            f"cannot read {what} of run {self.run_id}: {first}; the run and its checkpoints "
+            "are left as they were (run the command again once the store answers)"
+        )
+
+    def _read_checkpoint(self) -> dict | None:
+        from pongexp.checkpoint import (
+            POINTER,
+            CheckpointError,
+            check_training_state,
+            parse_pointer,
+            read_checkpoint,
+        )
+
+        try:
+            held = {f.path.rsplit("/", 1)[-1] for f in self.c.list_artifacts(self.run_id, CKPT_DIR)}
+        except Exception as e:  # noqa: BLE001 - the store did not answer
+            raise self._store_error(f"{CKPT_DIR}/", e) from None
+        if POINTER not in held:
+            return None  # never checkpointed: the run starts from episode 0
         with tempfile.TemporaryDirectory() as tmp:
             try:
-                pointer = self.c.download_artifacts(self.run_id, f"{CKPT_DIR}/latest.json", tmp)
-            except Exception:  # noqa: BLE001 - no checkpoint logged yet
-                return None
-            meta = json.loads(Path(pointer).read_text())
-            path = self.c.download_artifacts(self.run_id, f"{CKPT_DIR}/{meta['file']}", tmp)
-            return read_checkpoint(path, meta.get("sha256"))
+                pointer = self.c.download_artifacts(self.run_id, f"{CKPT_DIR}/{POINTER}", tmp)
+            except Exception as e:  # noqa: BLE001
+                raise self._store_error(f"{CKPT_DIR}/{POINTER}", e) from None
+            meta = parse_pointer(pointer, f"{CKPT_DIR}")
+            name = meta["file"]
+            if name not in held:
+                raise CheckpointError(
+                    f"{CKPT_DIR}/{POINTER} names {name!r}, which run {self.run_id} does not hold"
+                )
+            try:
+                path = self.c.download_artifacts(self.run_id, f"{CKPT_DIR}/{name}", tmp)
+            except Exception as e:  # noqa: BLE001
+                raise self._store_error(f"{CKPT_DIR}/{name}", e) from None
+            base = Path(tmp).resolve()
+            if not Path(path).resolve().is_relative_to(base):  # pragma: no cover - belt
+                raise CheckpointError(f"checkpoint {name!r} was not read from the run")
+            return check_training_state(read_checkpoint(path, meta["sha256"]), name)
 
     # --- end ---------------------------------------------------------------------------
     def finish(self, totals: dict[str, float], net, model_meta: dict[str, Any]) -> str | None:

@@ -270,6 +270,8 @@ def parse_tune_table(study: StudyConfig) -> TuneSpec:
     space = tuple(_parse_dim(study, name, v) for name, v in space_raw.items())
     names = {p.name for p in space}
     enqueue = []
+    if not isinstance(raw.get("enqueue", []), list):
+        raise ConfigError(f"tune.enqueue: expected a list of tables, got {raw['enqueue']!r}")
     for i, item in enumerate(raw.get("enqueue", [])):
         if not isinstance(item, dict) or not item:
             raise ConfigError(f"tune.enqueue[{i}]: expected a table of parameter values")
@@ -389,6 +391,11 @@ def _best(ostudy):
 
 
 # --- MLflow: the parent run of a tuning study ------------------------------------------------
+def _quoted(value: str) -> str:
+    """``value`` inside a single-quoted MLflow filter string."""
+    return value.replace("\\", "\\\\").replace("'", "\\'")
+
+
 def parent_run(c, exp_id: str, name: str, method: tuple[str, str], spec: TuneSpec) -> str:
     """Find or create the MLflow parent run of Optuna study ``name`` (tag ``pongexp.tune_study``).
 
@@ -396,7 +403,7 @@ def parent_run(c, exp_id: str, name: str, method: tuple[str, str], spec: TuneSpe
 
     def find():
         runs = c.search_runs(
-            [exp_id], filter_string=f"tags.`{TAG}tune_study` = '{name}'", max_results=50
+            [exp_id], filter_string=f"tags.`{TAG}tune_study` = '{_quoted(name)}'", max_results=50
         )
         return sorted(runs, key=lambda r: (r.info.start_time, r.info.run_id))
 
@@ -575,7 +582,7 @@ def _objective(
 
     def objective(trial: optuna.Trial) -> float:
         if _is_surplus(trial, target):  # two workers asked for the last trial at once
-            fixed = trial.system_attrs.get("fixed_params")
+            fixed = trial.user_attrs.get(queue.QUEUED_PARAMS)
             if fixed is not None:  # it was a queued trial: queue it again
                 trial.study.enqueue_trial(fixed, user_attrs=dict(trial.user_attrs))
             trial.set_user_attr("surplus", True)
@@ -613,7 +620,10 @@ def _objective(
             tracker.set_tags(tags)
             raise optuna.TrialPruned(str(e)) from None
         except KeyboardInterrupt:  # keep the params: the next call resumes this run
-            trial.study.enqueue_trial(trial.params, user_attrs={"requeued_from": trial.number})
+            trial.study.enqueue_trial(
+                trial.params,
+                user_attrs={"requeued_from": trial.number, queue.QUEUED_PARAMS: trial.params},
+            )
             raise
         except Exception as e:
             reason = f"{type(e).__name__}: {e}"[:500]
@@ -636,7 +646,9 @@ def _prepare_method(storage, c, exp_id: str, study: StudyConfig, spec: TuneSpec,
     name = optuna_study_name(study.name, *method)
     ostudy = open_method_study(storage, name, spec)
     for point in spec.enqueue:
-        ostudy.enqueue_trial(dict(point), skip_if_exists=True)
+        ostudy.enqueue_trial(
+            dict(point), user_attrs={queue.QUEUED_PARAMS: dict(point)}, skip_if_exists=True
+        )
     parent_id = parent_run(c, exp_id, name, method, spec)
     log_parent(c, parent_id, ostudy, target)
     return ostudy, parent_id

@@ -22,6 +22,9 @@ from pathlib import Path
 DEFAULT_STORAGE = "journal:optuna.journal"
 HEARTBEAT_S = 20
 GRACE_S = 60
+# user attribute of an enqueued trial holding the params it was enqueued with (Optuna keeps
+# them only in a private system attribute)
+QUEUED_PARAMS = "queued_params"
 
 
 class StorageError(RuntimeError):
@@ -33,8 +36,11 @@ def resolve_storage(url: str | None) -> str:
     return url or os.environ.get("PONGEXP_STORAGE") or DEFAULT_STORAGE
 
 
-def open_storage(url: str | None = None):
-    """An Optuna storage for ``url``; raises StorageError (one line) when it is unusable."""
+def open_storage(url: str | None = None, read_only: bool = False):
+    """An Optuna storage for ``url``; raises StorageError (one line) when it is unusable.
+
+    ``read_only``: only look (``grid --status``): a missing journal file is an error instead
+    of being created, and no table is created in a database."""
     import warnings
 
     import optuna
@@ -49,17 +55,24 @@ def open_storage(url: str | None = None):
             path = Path(url[len("journal:") :]).expanduser()
             if path.parent and not path.parent.is_dir():
                 raise StorageError(f"storage {url!r}: folder {str(path.parent)!r} does not exist")
+            if path.is_dir():
+                raise StorageError(f"storage {url!r}: {str(path)!r} is a folder, not a file")
+            if read_only and not path.is_file():
+                raise StorageError(f"storage {url!r}: {str(path)!r} does not exist (no grid yet)")
             return JournalStorage(JournalFileBackend(str(path)))
         if "://" not in url:
             raise StorageError(f"storage {url!r}: use journal:PATH or postgresql://...")
-        kwargs = {}
-        if not url.startswith("sqlite"):
+        kwargs: dict = {"skip_table_creation": True} if read_only else {}
+        if not url.startswith("sqlite") and not read_only:
             kwargs = dict(
                 heartbeat_interval=HEARTBEAT_S,
                 grace_period=GRACE_S,
                 heartbeat_stale_trial_callback=RetryHeartbeatStaleTrialCallback(max_retry=3),
             )
-        return RDBStorage(url, engine_kwargs={"pool_pre_ping": True}, **kwargs)
+        engine = {"pool_pre_ping": True}
+        if url.startswith("postgresql"):  # fail in seconds, not after the driver's retries
+            engine["connect_args"] = {"connect_timeout": 10}
+        return RDBStorage(url, engine_kwargs=engine, **kwargs)
     except StorageError:
         raise
     except Exception as e:  # noqa: BLE001 - any failure here means "storage unusable"
@@ -160,8 +173,10 @@ def recover_dead_local(study) -> list[str]:
             continue
         study.tell(t.number, state=TrialState.FAIL, skip_if_finished=True)
         if t.number not in queued:  # an interrupted worker may have re-queued it already
-            params = t.params or t.system_attrs.get("fixed_params", {})
+            params = t.params or t.user_attrs.get(QUEUED_PARAMS, {})
             attrs = {**_queue_attrs(t.user_attrs), "requeued_from": t.number}
+            if params:
+                attrs[QUEUED_PARAMS] = params
             study.enqueue_trial(params, user_attrs=attrs)
         recovered.append(t.user_attrs.get("cell", f"trial {t.number}"))
     return recovered
