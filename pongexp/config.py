@@ -95,6 +95,12 @@ class RunConfig:
     log_every: int = field(default=1000, metadata=_range(1))
     register_model: bool = True
 
+    # evaluation during training: `eval_games` greedy games on their own env every
+    # `eval_every` agent steps (0: never); register the final net (the paper) or the best one
+    eval_every: int = field(default=0, metadata=_range(0))
+    eval_games: int = field(default=8, metadata=_range(1, 1000))
+    register: str = field(default="final", metadata=_choice("final", "best"))
+
     # --- derived -------------------------------------------------------------------------
     @property
     def run_name(self) -> str:
@@ -105,6 +111,7 @@ class RunConfig:
     def config_hash(self) -> str:
         """Stable hash of every field that changes what is learned (not bookkeeping)."""
         skip = {"device", "torch_threads", "checkpoint_every", "log_every", "register_model"}
+        skip |= {"eval_every", "eval_games"}  # evaluation plays its own games
         d = {k: v for k, v in dataclasses.asdict(self).items() if k not in skip}
         return hashlib.sha1(json.dumps(d, sort_keys=True).encode()).hexdigest()[:12]
 
@@ -200,6 +207,8 @@ def make_config(values: dict[str, Any]) -> RunConfig:
     _check_runnable(cfg)
     if cfg.eps_end > cfg.eps_start:
         raise ConfigError(f"eps_end: {cfg.eps_end} is above eps_start {cfg.eps_start}")
+    if cfg.register == "best" and not cfg.eval_every:
+        raise ConfigError("register: 'best' needs evaluations during training (eval_every > 0)")
     if cfg.episodes == 0 and cfg.total_steps == 0:
         raise ConfigError("episodes: set episodes or total_steps (both are 0, no budget)")
     if cfg.memory == "lstm" and (

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+
 import numpy as np
 import torch
 
@@ -92,17 +94,37 @@ def evaluate_model(
 
     pol = load_policy(model_uri, tracking_uri)
     env = env_for(pol.meta, min(num_envs, games))
-    before = torch.get_num_threads()
     try:
-        if torch_threads:
-            torch.set_num_threads(torch_threads)
-        rewards, movie = play(
-            pol.module, env, games, seed, int(pol.meta.get("obs_shape", [4])[0]), record=record
-        )
+        with torch_threads_set(torch_threads):
+            frame_stack = int(pol.meta.get("obs_shape", [4])[0])
+            rewards, movie = play(pol.module, env, games, seed, frame_stack, record=record)
     finally:
-        torch.set_num_threads(before)
         env.close()
     return rewards, movie, pol.meta
+
+
+@contextlib.contextmanager
+def torch_threads_set(threads: int):
+    """Run the block on ``threads`` torch threads (0: unchanged), then restore the setting."""
+    before = torch.get_num_threads()
+    try:
+        if threads:
+            torch.set_num_threads(threads)
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+def play_net(net, env, games: int, seed: int, torch_threads: int = EVAL_THREADS) -> np.ndarray:
+    """Rewards of ``games`` greedy games of a training ``QNetwork`` (a CPU fp32 copy plays)."""
+    import copy
+
+    from pongexp.nets import ExportedPolicy
+
+    policy = ExportedPolicy(copy.deepcopy(net).cpu().float()).eval()
+    with torch_threads_set(torch_threads):
+        rewards, _ = play(policy, env, games, seed, frame_stack=net.obs_shape[0])
+    return rewards
 
 
 def check_writable(path: str) -> None:

@@ -20,6 +20,9 @@ from pongexp.nets import HIDDEN, QNetwork
 from pongexp.replay import ReplayBuffer
 
 CKPT_VERSION = 1
+# Evaluation games during training are seeded apart from the training games and from the
+# report's test games (seeds from 0), so choosing the best snapshot never sees the test set.
+EVAL_SEED = 1 << 30
 
 
 class TrainingDiverged(RuntimeError):
@@ -77,10 +80,14 @@ class Progress:
             self.task = self.bar.add_task(label, total=total or None, info="")
             self.bar.start()
 
-    def update(self, episodes: int, smooth: float, steps: int, sps: float) -> None:
+    def update(
+        self, episodes: int, smooth: float, steps: int, sps: float, evaluated: float | None = None
+    ) -> None:
         if not self.enabled:
             return
         info = f"reward(ewma) {smooth:+6.2f}  steps {steps:,}  {sps:,.0f} steps/s"
+        if evaluated is not None:
+            info += f"  eval {evaluated:+.1f}"
         if self.bar is not None:
             self.bar.update(self.task, completed=episodes, info=info)
         elif time.monotonic() - self._last > 30:
@@ -113,9 +120,10 @@ def sample_batch(buffer: ReplayBuffer, cfg: RunConfig):
 
 
 class Trainer:
-    """One run of one cell. ``env`` defaults to Pong; ``tracker`` (a RunTracker) may be None
-    to train without MLflow. ``on_episode(index, rewards)`` is called after each episode
-    (the tuner's pruning hook); raising ``StopTraining`` there ends the run early."""
+    """One run of one cell. ``env`` defaults to Pong, ``eval_env`` (the games of the
+    evaluations during training) to Pong with up to 16 games; ``tracker`` (a RunTracker) may
+    be None to train without MLflow. ``on_episode(index, rewards)`` is called after each
+    episode (the tuner's pruning hook); raising ``StopTraining`` there ends the run early."""
 
     def __init__(
         self,
@@ -124,6 +132,7 @@ class Trainer:
         tracker=None,
         progress: bool = True,
         on_episode: Callable[[int, list[float]], None] | None = None,
+        eval_env=None,
     ):
         self.cfg = cfg
         self.env = env if env is not None else make_env(cfg)
@@ -154,6 +163,9 @@ class Trainer:
         self.update_credit = 0.0
         self.next_sync = cfg.target_update
         self.rewards: list[float] = []
+        self.best: dict = {}  # register = "best": the best-evaluated snapshot so far
+        self.last_eval: float | None = None
+        self._eval_env, self._made_eval_env = eval_env, False
         self.pending: list[list] = []  # metric records not yet confirmed in MLflow
         self._loss_acc: list[float] = []
         self._q_acc: list[float] = []
@@ -182,6 +194,7 @@ class Trainer:
             "replay": self.buffer.state_dict(),
             "rewards": list(self.rewards),
             "pending": list(self.pending),
+            "best": dict(self.best),
         }
 
     def _restore(self, ck: dict) -> None:
@@ -202,6 +215,7 @@ class Trainer:
         self.buffer.load_state_dict(ck["replay"])
         self.rewards = [float(r) for r in ck["rewards"]]
         self.pending = [list(r) for r in ck["pending"]]
+        self.best = dict(ck.get("best") or {})
 
     def flush_metrics(self) -> None:
         """Log the metric records held since the last checkpoint to the run."""
@@ -243,6 +257,39 @@ class Trainer:
                 raise TrainingDiverged(f"loss became {loss} at step {self.steps}")
             self._loss_acc.append(loss)
             self._q_acc.append(q)
+
+    # --- evaluation during training -----------------------------------------------------
+    def evaluate(self, ts: int) -> float:
+        """Play ``eval_games`` greedy games with the online net on the run's own evaluation
+        env; log ``eval_reward_mean`` / ``eval_reward_iqm`` at this agent step and keep the
+        best snapshot (ties: the later one). Returns the mean."""
+        from pongexp.evaluate import play_net
+        from pongexp.stats import iqm
+
+        cfg = self.cfg
+        if self._eval_env is None:  # made on first use, closed at the end of the loop
+            self._eval_env = make_env(cfg.replace(num_envs=min(cfg.eval_games, 16)))
+            self._made_eval_env = True
+        rewards = play_net(self.net, self._eval_env, cfg.eval_games, EVAL_SEED + cfg.seed)
+        mean = float(rewards.mean())
+        self.pending += [
+            ["eval_reward_mean", mean, self.steps, ts],
+            ["eval_reward_iqm", iqm(rewards), self.steps, ts],
+        ]
+        self.last_eval = mean
+        if cfg.register == "best" and (not self.best or mean >= self.best["reward"]):
+            state = {k: v.detach().cpu().clone() for k, v in self.net.state_dict().items()}
+            self.best = {"reward": mean, "steps": self.steps, "net": state}
+        return mean
+
+    def _net_to_register(self) -> tuple[QNetwork, dict]:
+        """The net a finished run registers, and what to add to its metadata."""
+        if self.cfg.register != "best" or not self.best:
+            return self.net, {"snapshot": "final", "snapshot_steps": self.steps}
+        net = QNetwork(self.net.obs_shape, self.net.n_actions, self.cfg.memory)
+        net.load_state_dict(self.best["net"])
+        extra = {"snapshot": "best", "snapshot_steps": int(self.best["steps"])}
+        return net, {**extra, "snapshot_eval_reward": float(self.best["reward"])}
 
     # --- the loop ----------------------------------------------------------------------
     def run(self) -> TrainResult:
@@ -304,6 +351,8 @@ class Trainer:
         ep_len = np.zeros(n, dtype=np.int64)
         progress = Progress(cfg.episodes, cfg.run_name, self.progress_enabled)
         next_log = (self.steps // cfg.log_every + 1) * cfg.log_every
+        every = cfg.eval_every or math.inf
+        next_eval = (self.steps // every + 1) * every
         sps_t, sps_steps = time.monotonic(), self.steps
         try:
             while self._budget_left():
@@ -333,18 +382,28 @@ class Trainer:
                         break
                 if done.any() and not cfg.target_update:
                     self.learner.sync_target()  # the paper: θ⁻ ← θ at each episode start
+                if self.steps >= next_eval:
+                    self.evaluate(ts_ms())
+                    next_eval = (self.steps // every + 1) * every
                 if self.steps >= next_log:
                     now = time.monotonic()
                     sps = (self.steps - sps_steps) / max(now - sps_t, 1e-9)
                     sps_t, sps_steps = now, self.steps
                     self._log_interval(eps, sps, ts_ms())
                     next_log = (self.steps // cfg.log_every + 1) * cfg.log_every
-                    progress.update(self.episodes, _ewma(self.rewards), self.steps, sps)
+                    progress.update(
+                        self.episodes, _ewma(self.rewards), self.steps, sps, self.last_eval
+                    )
                 frames = next_frames
                 first = ~has_action  # a frame after an episode's last one starts a new one
                 has_action = ~done
+            if cfg.eval_every and self.steps % cfg.eval_every:
+                self.evaluate(ts_ms())  # the final net too, unless just evaluated
         finally:
             progress.close()
+            if self._made_eval_env:
+                self._eval_env.close()
+                self._eval_env, self._made_eval_env = None, False
         wall = self.wall_before + time.monotonic() - t_start
         if self.tracker is not None:
             self._checkpoint(wall)
@@ -366,7 +425,8 @@ class Trainer:
                 "study": cfg.study,
                 "seed": cfg.seed,
             }
-            result.model_version = self.tracker.finish(totals, self.net, meta)
+            net, snapshot = self._net_to_register()
+            result.model_version = self.tracker.finish(totals, net, {**meta, **snapshot})
         result.episodes, result.steps = self.episodes, self.steps
         result.updates, result.wall_seconds = self.learner.updates, wall
         result.rewards = list(self.rewards)

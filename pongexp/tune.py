@@ -16,7 +16,6 @@ with the same params and resumes the same MLflow run (same cell key) from its ch
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 import json
 import math
@@ -535,16 +534,13 @@ def _is_surplus(trial, target: int) -> bool:
 def evaluate_net(net, cfg: RunConfig, games: int, seed: int) -> float:
     """Mean reward of ``games`` greedy Pong games played by ``net`` (a copy, on the CPU)."""
     from pongexp.env import PongVecEnv
-    from pongexp.evaluate import play
-    from pongexp.nets import ExportedPolicy
+    from pongexp.evaluate import play_net
 
-    policy = ExportedPolicy(copy.deepcopy(net).cpu().float()).eval()
     env = PongVecEnv(cfg, min(games, max(cfg.num_envs, 1)))
     try:
-        rewards, _ = play(policy, env, games, seed, frame_stack=cfg.frame_stack)
+        return float(play_net(net, env, games, seed).mean())
     finally:
         env.close()
-    return float(rewards.mean())
 
 
 def _value_of_finished_run(trainer, tracker: RunTracker, spec: TuneSpec) -> float:

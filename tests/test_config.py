@@ -24,6 +24,12 @@ def test_defaults_are_the_papers_settings():
         ({"eps_end": 1.5}, "eps_end"),
         ({"no_such_knob": 1}, "no_such_knob"),
         ({"register_model": 1}, "register_model"),
+        ({"register": "best"}, "register"),  # nothing to choose from without evaluations
+        ({"register": "last"}, "register"),
+        (
+            {"memory": "lstm", "n_step": 10, "replay_size": 80, "num_envs": 8, "batch_size": 8},
+            "seq_len",
+        ),
     ],
 )
 def test_bad_values_name_the_key(values, needle):
@@ -74,4 +80,5 @@ def test_study_errors(tmp_path):
 def test_config_hash_ignores_bookkeeping_only():
     a = RunConfig()
     assert dataclasses.replace(a, log_every=7).config_hash == a.config_hash
+    assert dataclasses.replace(a, eval_every=5000, eval_games=4).config_hash == a.config_hash
     assert dataclasses.replace(a, lr=3e-4).config_hash != a.config_hash

@@ -1,11 +1,15 @@
 """The four methods learn: small synthetic tasks whose answers are known (tests/envs.py)."""
 
 import pytest
+import torch
 from envs import CueEnv, MemoryEnv
+from mlflow.tracking import MlflowClient
 
 from pongexp.config import make_config
 from pongexp.evaluate import play
+from pongexp.model_io import load_policy
 from pongexp.nets import ExportedPolicy
+from pongexp.tracking import RunTracker
 from pongexp.train import Trainer
 
 METHODS = [("dqn", "none"), ("dqn", "lstm"), ("sarsa", "none"), ("sarsa", "lstm")]
@@ -80,3 +84,38 @@ def test_a_run_ends_once_its_recent_mean_reward_reaches_stop_reward():
     assert res.steps < cfg.total_steps  # stopped by the reward, not the step budget
     assert sum(res.rewards[-20:]) / 20 >= 4.6
     assert sum(res.rewards[-21:-1]) / 20 < 4.6  # and at the first episode that reached it
+
+
+@pytest.mark.parametrize("register", ["best", "final"])
+def test_evaluations_are_logged_by_step_and_best_registers_the_best_snapshot(store, register):
+    # learn CueEnv, then break the net at the very end (all Q = 0: always action 0, 5/3 per
+    # game): the final net plays badly, the best-evaluated snapshot well
+    env, total = CueEnv(4), 4000
+    cfg = small_task_config(
+        env, "dqn", "none", total, train_every=2, eval_every=1000, eval_games=40, register=register
+    )
+    trainer = Trainer(
+        cfg, env=env, tracker=RunTracker(cfg, store), progress=False, eval_env=CueEnv(8)
+    )
+
+    def break_at_the_end(index, rewards):
+        if trainer.steps >= total - 4:
+            with torch.no_grad():
+                trainer.net.head[-1].weight.zero_()
+                trainer.net.head[-1].bias.zero_()
+
+    trainer.on_episode = break_at_the_end
+    res = trainer.run()
+    client = MlflowClient(store, store)
+    evals = sorted(client.get_metric_history(res.run_id, "eval_reward_mean"), key=lambda m: m.step)
+    assert [m.step for m in evals] == [1000, 2000, 3000, 4000]  # by agent step, the final too
+    assert max(m.value for m in evals[:-1]) >= 4.5 and evals[-1].value <= 2.5
+    assert len(client.get_metric_history(res.run_id, "eval_reward_iqm")) == 4
+    policy = load_policy(f"models:/{cfg.registered_model_name}/{res.model_version}", store)
+    score = play(policy.module, CueEnv(4), 200, seed=7)[0].mean()
+    if register == "best":
+        best = max(evals[:-1], key=lambda m: (m.value, m.step))
+        assert policy.meta["snapshot"] == "best" and policy.meta["snapshot_steps"] == best.step
+        assert score >= 4.5
+    else:
+        assert policy.meta["snapshot"] == "final" and score <= 2.5
