@@ -210,3 +210,374 @@ def test_experiment_outside_the_artifact_root_is_refused(tmp_path):
 def test_in_memory_sqlite_is_refused(uri, cli_env, tmp_path):
     out = run(["train", "--study", DEMO, "-q", "--tracking-uri", uri], cli_env, tmp_path)
     one_line_error(out, "in-memory")
+
+
+# --- 4. checkpoint pointers -------------------------------------------------------------------
+def _cue_cfg(episodes: int = 4):
+    from pongexp.config import make_config
+
+    return make_config(
+        dict(
+            study="ckpt",
+            num_envs=2,
+            episodes=episodes,
+            total_steps=0,
+            batch_size=16,
+            replay_size=400,
+            learning_starts=10**6,  # no updates: these tests are about the bookkeeping
+            checkpoint_every=1,
+            log_every=10**9,
+            register_model=False,
+        )
+    )
+
+
+def _train(cfg, uri):
+    from envs import CueEnv
+
+    from pongexp.tracking import RunTracker
+    from pongexp.train import Trainer
+
+    return Trainer(cfg, env=CueEnv(2), tracker=RunTracker(cfg, uri), progress=False).run()
+
+
+@pytest.fixture
+def interrupted_run(store, tmp_path):
+    """A run with checkpoints that stopped before its end (status FAILED, as after a crash):
+    (config, client, run id, checkpoints folder)."""
+    from mlflow.tracking import MlflowClient
+
+    cfg = _cue_cfg()
+    res = _train(cfg, store)
+    c = MlflowClient(store, store)
+    c.update_run(res.run_id, status="FAILED")
+    folder = next(tmp_path.glob("mlartifacts/**/checkpoints"))
+    return cfg, c, res.run_id, folder
+
+
+def _episodes_logged(c, run_id) -> list[int]:
+    return sorted(m.step for m in c.get_metric_history(run_id, "episode_reward"))
+
+
+POINTERS = {
+    "garbage": (b"\x00\xffnot json{", "not valid JSON"),
+    "empty": (b"", "not valid JSON"),
+    "a list": (b"[1, 2]", "not a JSON object"),
+    "a missing file": (
+        json.dumps({"file": "ckpt-000099.pt", "sha256": "0" * 64}).encode(),
+        "does not hold",
+    ),
+    "a path outside": (
+        json.dumps({"file": "../../../../etc/hostname", "sha256": "0" * 64}).encode(),
+        "is not a checkpoint name",
+    ),
+}
+
+
+@pytest.mark.parametrize("case", list(POINTERS))
+def test_bad_checkpoint_pointer_is_one_line_and_the_run_is_kept(case, interrupted_run):
+    from pongexp.checkpoint import CheckpointError
+
+    cfg, c, run_id, folder = interrupted_run
+    content, needle = POINTERS[case]
+    (folder / "latest.json").write_bytes(content)
+    logged = _episodes_logged(c, run_id)
+    with pytest.raises(CheckpointError, match=needle) as err:
+        _train(cfg, c.tracking_uri)
+    assert "\n" not in str(err.value)
+    assert c.get_run(run_id).info.status == "FAILED"  # left as it was, not restarted
+    assert _episodes_logged(c, run_id) == logged == [0, 1, 2, 3]
+    assert (folder / "latest.json").read_bytes() == content
+
+
+def test_pointer_to_a_valid_checkpoint_outside_the_run_is_not_read(interrupted_run, tmp_path):
+    """A pointer naming a real, matching checkpoint outside the run's checkpoints folder
+    (``../``): the old loader would have resumed from it; it is refused unread."""
+    from pongexp.checkpoint import CheckpointError
+
+    cfg, c, run_id, folder = interrupted_run
+    real = next(folder.glob("ckpt-*.pt"))
+    outside = tmp_path / "outside.pt"
+    outside.write_bytes(real.read_bytes())
+    rel = os.path.relpath(outside, folder)
+    pointer = {"file": rel, "sha256": hashlib.sha256(outside.read_bytes()).hexdigest()}
+    (folder / "latest.json").write_text(json.dumps(pointer))
+    with pytest.raises(CheckpointError, match="is not a checkpoint name"):
+        _train(cfg, c.tracking_uri)
+    assert c.get_run(run_id).info.status == "FAILED"
+
+
+def test_checkpoint_without_replay_is_one_line(interrupted_run):
+    from pongexp.checkpoint import CheckpointError
+
+    cfg, c, run_id, folder = interrupted_run
+    ckpt = next(folder.glob("ckpt-*.pt"))
+    data = torch.load(ckpt, weights_only=True)
+    del data["replay"]
+    torch.save(data, ckpt)
+    pointer = json.loads((folder / "latest.json").read_text())
+    pointer["sha256"] = hashlib.sha256(ckpt.read_bytes()).hexdigest()
+    (folder / "latest.json").write_text(json.dumps(pointer))
+    with pytest.raises(CheckpointError, match="has no 'replay'") as err:
+        _train(cfg, c.tracking_uri)
+    assert "\n" not in str(err.value)
+    assert c.get_run(run_id).info.status == "FAILED"
+
+
+def test_store_error_while_reading_the_pointer_fails_instead_of_restarting(interrupted_run):
+    """The artifact store cannot read latest.json (here a dangling link in the artifact
+    folder; over HTTP, a server that stopped answering): the command fails, the run keeps
+    its episodes and status, and nothing restarts at episode 0."""
+    from pongexp.tracking import TrackingError
+
+    cfg, c, run_id, folder = interrupted_run
+    (folder / "latest.json").unlink()
+    (folder / "latest.json").symlink_to(folder / "gone" / "latest.json")
+    with pytest.raises(TrackingError, match="cannot read") as err:
+        _train(cfg, c.tracking_uri)
+    assert "\n" not in str(err.value)
+    assert c.get_run(run_id).info.status == "FAILED"
+    assert _episodes_logged(c, run_id) == [0, 1, 2, 3]
+
+
+def test_only_a_run_without_checkpoint_starts_from_episode_0(interrupted_run):
+    cfg, c, run_id, folder = interrupted_run
+    for f in folder.iterdir():  # the interrupted run loses its checkpoints entirely
+        f.unlink()
+    res = _train(cfg, c.tracking_uri)
+    assert res.run_id == run_id and res.resumed_from is None and res.episodes == 4
+    assert c.get_run(run_id).info.status == "FINISHED"
+
+
+def test_resume_from_a_good_checkpoint_still_works(interrupted_run):
+    cfg, c, run_id, folder = interrupted_run
+    res = _train(cfg, c.tracking_uri)
+    assert res.run_id == run_id and res.resumed_from == 4
+
+
+# --- 5. values that pass each field's check but cannot run -----------------------------------
+@pytest.mark.parametrize(
+    "setting, needle",
+    [
+        ("lr=nan", "lr: nan is not a finite number"),
+        ("gamma=nan", "gamma: nan is not a finite number"),
+        ("stop_reward=nan", "stop_reward: nan"),
+        ("replay_size=1000000000000", "replay_size"),
+        ("seed=100000000000000000000", "seed"),
+        ('game="nosuchgame"', "game: 'nosuchgame' is not an ALE game"),
+        ("replay_size=16", "below batch_size"),
+    ],
+)
+def test_value_that_cannot_run_is_one_line_before_any_work(setting, needle, cli_env, tmp_path):
+    out = run(["train", "--study", DEMO, "-q", "--set", setting], cli_env, tmp_path)
+    one_line_error(out, needle)
+    assert not (tmp_path / "mlartifacts").exists()  # refused before the run was created
+
+
+def test_infinite_stop_reward_still_means_no_target():
+    from pongexp.config import make_config
+
+    assert make_config({"stop_reward": float("inf")}).stop_reward == float("inf")
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has a GPU")
+def test_cuda_without_gpu_is_one_line_before_any_work(cli_env, tmp_path):
+    out = run(["train", "--study", DEMO, "-q", "--set", 'device="cuda"'], cli_env, tmp_path)
+    one_line_error(out, "device: cuda requested but torch sees no GPU")
+    assert not (tmp_path / "mlartifacts").exists()
+
+
+def test_replay_larger_than_memory_is_one_line_before_any_work(cli_env, tmp_path):
+    from pongexp.config import make_config
+    from pongexp.preflight import available_memory, replay_bytes
+
+    size = 40_000_000
+    have = available_memory()
+    if have is None or replay_bytes(make_config({"replay_size": size})) <= have:
+        pytest.skip("this machine has the memory for it")
+    out = run(["train", "--study", DEMO, "-q", "--set", f"replay_size={size}"], cli_env, tmp_path)
+    one_line_error(out, "GiB available")
+    assert not (tmp_path / "mlartifacts").exists()
+
+
+# --- 6. malformed study files -----------------------------------------------------------------
+STUDY_FILES = {
+    "not UTF-8": (b'[study]\nname = "caf\xe9"\n', "is not UTF-8 text"),
+    "study is a string": (b'study = "str"\n', "study: expected a table"),
+    "run is a number": (b"run = 5\n", "run: expected a table"),
+    "tune is a string": (b'tune = "yes"\n', "tune: expected a table"),
+    "empty": (b"", "is empty"),
+    "only comments": (b"# nothing\n", "is empty"),
+    "a quote in the name": (b'[study]\nname = "it\'s"\n', "study.name"),
+}
+
+
+@pytest.mark.parametrize("case", list(STUDY_FILES))
+def test_malformed_study_file_is_one_line(case, tmp_path):
+    from pongexp.config import ConfigError, load_study
+
+    content, needle = STUDY_FILES[case]
+    p = tmp_path / "s.toml"
+    p.write_bytes(content)
+    with pytest.raises(ConfigError, match=needle) as err:
+        load_study(p)
+    assert "\n" not in str(err.value)
+
+
+def test_study_file_that_is_a_folder_says_so(cli_env, tmp_path):
+    (tmp_path / "d.toml").mkdir()
+    out = run(["train", "--study", "d.toml", "-q"], cli_env, tmp_path)
+    one_line_error(out, "is a folder")
+
+
+def test_empty_study_file_does_not_train_the_defaults(cli_env, tmp_path):
+    (tmp_path / "e.toml").write_text("")
+    out = run(["train", "--study", "e.toml", "-q"], cli_env, tmp_path)
+    one_line_error(out, "is empty")
+    assert not (tmp_path / "mlartifacts").exists()
+
+
+def test_tune_enqueue_that_is_not_a_list_is_one_line(tmp_path):
+    from pongexp.config import ConfigError, load_study
+    from pongexp.tune import parse_tune_table
+
+    p = tmp_path / "t.toml"
+    p.write_text("[tune]\nenqueue = 5\n[tune.space]\nlr = { low = 1e-5, high = 1e-3 }\n")
+    with pytest.raises(ConfigError, match="tune.enqueue: expected a list"):
+        parse_tune_table(load_study(p))
+
+
+def test_tune_with_a_quote_in_the_study_name_is_one_line(cli_env, tmp_path):
+    p = tmp_path / "q.toml"
+    p.write_text(
+        '[study]\nname = "o\'brien"\n[tune]\n[tune.space]\nlr = { low = 1e-5, high = 1e-3 }\n'
+    )
+    out = run(["tune", str(p), "--storage", f"journal:{tmp_path / 'j.log'}"], cli_env, tmp_path)
+    one_line_error(out, "study.name")
+    assert not (tmp_path / "j.log").exists()
+
+
+# --- 7. workers and the grid's status ---------------------------------------------------------
+def _queue_a_grid(journal: Path) -> None:
+    import optuna
+
+    from pongexp.grid import queue_name
+    from pongexp.workqueue import open_storage
+
+    optuna.create_study(study_name=queue_name("real"), storage=open_storage(f"journal:{journal}"))
+
+
+def test_worker_for_a_study_never_queued_is_one_line(cli_env, tmp_path):
+    journal = tmp_path / "q.journal"
+    _queue_a_grid(journal)
+    before = journal.read_bytes()
+    out = run(["worker", "--study", "typo", "--storage", f"journal:{journal}"], cli_env, tmp_path)
+    one_line_error(out, "no grid named 'typo'")
+    assert journal.read_bytes() == before  # no empty queue was created
+
+
+def test_worker_with_negative_threads_is_one_line(cli_env, tmp_path):
+    journal = tmp_path / "q.journal"
+    _queue_a_grid(journal)
+    args = ["worker", "--study", "real", "--storage", f"journal:{journal}", "--threads", "-5"]
+    one_line_error(run(args, cli_env, tmp_path), "--threads")
+
+
+def test_grid_status_reads_the_storage_without_writing(cli_env, tmp_path):
+    study = tmp_path / "real.toml"
+    study.write_text('[study]\nname = "real"\n[grid]\nseed = [0, 1]\n')
+    missing = tmp_path / "none.journal"
+    out = run(
+        ["grid", str(study), "--status", "--storage", f"journal:{missing}"], cli_env, tmp_path
+    )
+    one_line_error(out, "does not exist")
+    assert not missing.exists()
+    journal = tmp_path / "q.journal"
+    _queue_a_grid(journal)
+    before = (journal.read_bytes(), journal.stat().st_mtime_ns)
+    out = run(
+        ["grid", str(study), "--status", "--storage", f"journal:{journal}"], cli_env, tmp_path
+    )
+    assert out.returncode == 0, out.stderr
+    assert "cells: 0 done" in out.stdout
+    assert (journal.read_bytes(), journal.stat().st_mtime_ns) == before
+
+
+# --- 8. failures that used to come late or slowly ---------------------------------------------
+@pytest.mark.parametrize(
+    "uri, needle",
+    [
+        ("sqlite:///no/such/folder/mlflow.db", "does not exist"),
+        ("sqlite:///{tmp}/junk.db", "not a usable SQLite database"),
+        ("sqlite:///{tmp}", "is a folder"),
+        ("http://127.0.0.1:9", "not reachable"),
+    ],
+)
+def test_unusable_store_fails_in_seconds(uri, needle, cli_env, tmp_path):
+    (tmp_path / "junk.db").write_bytes(b"this is not a database" * 100)
+    uri = uri.format(tmp=tmp_path)
+    t0 = time.monotonic()
+    out = run(["train", "--study", DEMO, "-q", "--tracking-uri", uri], cli_env, tmp_path)
+    one_line_error(out, needle)
+    assert time.monotonic() - t0 < 60  # it used to take 105 s (sqlite) to 250 s (http)
+
+
+def test_gif_into_a_missing_folder_fails_before_any_game(cli_env, tmp_path):
+    out = run(
+        ["evaluate", "models:/pong-dqn-none/1", "--gif", "missing/dir/x.gif"], cli_env, tmp_path
+    )
+    one_line_error(out, "--gif 'missing/dir/x.gif': folder 'missing/dir' does not exist")
+
+
+@pytest.fixture
+def tiny_disk(tmp_path):
+    """A 16 MiB file system for a store that then fills up, or skip."""
+    mnt = tmp_path / "tiny"
+    mnt.mkdir()
+    mount = ["mount", "-t", "tmpfs", "-o", "size=16m", "tmpfs", str(mnt)]
+    if subprocess.run(mount, capture_output=True).returncode != 0:
+        pytest.skip("cannot mount a small tmpfs here (needs root)")
+    yield mnt
+    subprocess.run(["umount", str(mnt)], check=False)
+
+
+def _fill(disk: Path, leave: int) -> None:
+    """Fill ``disk`` until it is full, then free ``leave`` bytes."""
+    filler = disk / "filler"
+    with open(filler, "wb") as f:
+        try:
+            while True:
+                f.write(b"\0" * 65536)
+                f.flush()
+        except OSError:
+            pass
+    os.truncate(filler, max(0, filler.stat().st_size - leave))
+
+
+def test_disk_full_during_a_checkpoint_is_one_line_and_keeps_the_last(tiny_disk):
+    from envs import CueEnv
+    from mlflow.tracking import MlflowClient
+
+    from pongexp.tracking import RunTracker, TrackingError
+    from pongexp.train import Trainer
+
+    uri = f"sqlite:///{tiny_disk / 'mlflow.db'}"
+    cfg = _cue_cfg(episodes=8)
+
+    def interrupt(i, rewards):
+        if i == 3:  # the 4th episode ends: interrupted before its checkpoint
+            raise KeyboardInterrupt
+
+    tracker = RunTracker(cfg, uri)
+    with pytest.raises(KeyboardInterrupt):
+        Trainer(cfg, env=CueEnv(2), tracker=tracker, progress=False, on_episode=interrupt).run()
+    folder = next(tiny_disk.glob("mlartifacts/**/checkpoints"))
+    kept = {f.name: f.read_bytes() for f in folder.iterdir()}
+    assert json.loads(kept["latest.json"])["episodes"] == 3
+    _fill(tiny_disk, leave=256 * 1024)  # room for the database, not for a checkpoint
+    with pytest.raises(TrackingError, match="cannot write checkpoint ckpt-000004.pt") as err:
+        _train(cfg, uri)
+    assert "\n" not in str(err.value)
+    for name, data in kept.items():  # the last good checkpoint and its pointer are intact
+        assert (folder / name).read_bytes() == data
+    assert _episodes_logged(MlflowClient(uri, uri), tracker.run_id) == [0, 1, 2]
