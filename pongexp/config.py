@@ -181,7 +181,9 @@ def _check_runnable(cfg: RunConfig) -> None:
     if cfg.seed > MAX_SEED:
         raise ConfigError(f"seed: {cfg.seed} is out of range (must be <= {MAX_SEED})")
     if cfg.replay_size > MAX_REPLAY:
-        raise ConfigError(f"replay_size: {cfg.replay_size} is out of range (<= {MAX_REPLAY})")
+        raise ConfigError(
+            f"replay_size: {cfg.replay_size} is out of range (must be <= {MAX_REPLAY})"
+        )
     if cfg.replay_size < cfg.batch_size:
         raise ConfigError(
             f"replay_size: {cfg.replay_size} is below batch_size {cfg.batch_size} "
