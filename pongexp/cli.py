@@ -179,9 +179,12 @@ def tune(
     ] = None,
 ) -> None:
     """Tune lr and the ε schedule with Optuna (crash-safe: run it again to continue)."""
+    from pongexp.preflight import check_cell
     from pongexp.tune import tune as run_tune
 
-    raise typer.Exit(run_tune(load_study(study), trials, workers, storage, tracking_uri, export))
+    spec = load_study(study)
+    check_cell(spec.run_config())  # the trials run on this machine
+    raise typer.Exit(run_tune(spec, trials, workers, storage, tracking_uri, export))
 
 
 @app.command()

@@ -252,10 +252,15 @@ def load_policy(model_uri: str, tracking_uri: str | None = None) -> Policy:
     """Load ``models:/NAME/VERSION``, ``runs:/ID/model``, ``models:/MODEL_ID`` or a local
     policy folder as a Policy. Nothing in the files is unpickled as code; any problem is a
     one-line ModelLoadError."""
-    from pongexp.tracking import _quiet, resolve_uri
+    from pongexp.tracking import TrackingError, _quiet, init_store, resolve_uri
 
     _quiet()
     uri = resolve_uri(tracking_uri)
+    if not _is_local(model_uri) and model_uri.startswith(("models:", "runs:")):
+        try:  # an unusable store fails in seconds here, not after MLflow's retries
+            init_store(uri)
+        except TrackingError as e:
+            raise ModelLoadError(f"cannot load model {model_uri!r}: {e}") from None
     with tempfile.TemporaryDirectory() as tmp:
         policy = _check_policy(model_uri, _fetch(model_uri, POLICY_FILE, tmp, uri))
         net = _load_weights(model_uri, _fetch(model_uri, WEIGHTS_FILE, tmp, uri), policy)

@@ -522,6 +522,13 @@ def test_unusable_store_fails_in_seconds(uri, needle, cli_env, tmp_path):
     assert time.monotonic() - t0 < 60  # it used to take 105 s (sqlite) to 250 s (http)
 
 
+def test_evaluate_on_an_unreachable_store_fails_in_seconds(cli_env, tmp_path):
+    t0 = time.monotonic()
+    args = ["evaluate", "models:/pong-dqn-none/1", "--tracking-uri", "http://127.0.0.1:9"]
+    one_line_error(run(args, cli_env, tmp_path), "not reachable")
+    assert time.monotonic() - t0 < 60
+
+
 def test_gif_into_a_missing_folder_fails_before_any_game(cli_env, tmp_path):
     out = run(
         ["evaluate", "models:/pong-dqn-none/1", "--gif", "missing/dir/x.gif"], cli_env, tmp_path
@@ -538,7 +545,8 @@ def tiny_disk(tmp_path):
     if subprocess.run(mount, capture_output=True).returncode != 0:
         pytest.skip("cannot mount a small tmpfs here (needs root)")
     yield mnt
-    subprocess.run(["umount", str(mnt)], check=False)
+    # lazily: the test process's database connection pool may still hold a file open there
+    subprocess.run(["umount", "--lazy", str(mnt)], check=False)
 
 
 def _fill(disk: Path, leave: int) -> None:
