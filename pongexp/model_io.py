@@ -249,8 +249,8 @@ def _load_weights(model_uri: str, path: Path, policy: dict[str, Any]) -> QNetwor
 
 
 def load_policy(model_uri: str, tracking_uri: str | None = None) -> Policy:
-    """Load ``models:/NAME/VERSION``, ``runs:/ID/model``, ``models:/MODEL_ID`` or a local
-    policy folder as a Policy. Nothing in the files is unpickled as code; any problem is a
+    """Load ``models:/NAME/VERSION`` (or ``models:/NAME@ALIAS``), ``runs:/ID/model`` or a
+    local policy folder as a Policy. Nothing in the files is unpickled as code; any problem is a
     one-line ModelLoadError."""
     from pongexp.tracking import TrackingError, _quiet, init_store, resolve_uri
 
