@@ -137,8 +137,36 @@ def bench_train(cfg, steps: int, acting_rate: float) -> tuple[float, int]:
     return (res.steps - warm) / max(res.wall_seconds - warm / acting_rate, 1e-9), res.updates
 
 
-def run_bench(study: StudyConfig, overrides: dict, num_envs: int, seconds: float) -> None:
-    """Print every figure; the study's run values set batch size, precision and profile."""
+def bench_end_to_end(cfg, seconds: float, updates: dict) -> tuple[float, float, float]:
+    """(steps/s of training, its bound, the serial ceiling) for one profile; ``updates``
+    caches updates/s by (memory, precision, batch size)."""
+    act = bench_acting(cfg, cfg.num_envs, seconds / 2)
+    key = (cfg.memory, cfg.precision, cfg.batch_size)
+    if key not in updates:
+        updates[key] = bench_updates(cfg, cfg.memory, cfg.precision, seconds)
+    upd = updates[key] * cfg.train_every  # agent steps/s that learning alone allows
+    bound, serial = min(act, upd), 1.0 / (1.0 / act + 1.0 / upd)
+    sps, _ = bench_train(cfg, max(4 * cfg.num_envs, int(serial * seconds * 2)), act)
+    return sps, bound, serial
+
+
+def _profile_label(label: str, c) -> str:
+    return (
+        f"{label} ({c.memory}, {c.precision}, {c.num_envs} games, "
+        f"{c.batch_size} every {c.train_every} steps)"
+    )
+
+
+def run_bench(
+    study: StudyConfig,
+    overrides: dict,
+    num_envs: int,
+    seconds: float,
+    baseline: StudyConfig | None = None,
+) -> None:
+    """Print every figure; the study's run values set batch size, precision and profile.
+    With ``baseline`` (another study, e.g. an earlier profile) its end-to-end figures are
+    measured in the same run and the study's are given as ratios of them."""
     from rich.console import Console
     from rich.table import Table
 
@@ -165,35 +193,40 @@ def run_bench(study: StudyConfig, overrides: dict, num_envs: int, seconds: float
             f"{fwd_ms:.2f} ms",
             f"a raw env step of {num_envs} games: {env_ms:.2f} ms",
         )
-    ups = {}
+    ups: dict = {}
     for mem in ("none", "lstm"):
         for prec in ("fp32", "bf16"):
-            ups[mem, prec] = bench_updates(cfg, mem, prec, seconds)
+            rate = bench_updates(cfg, mem, prec, seconds)
+            ups[mem, prec, cfg.batch_size] = rate
             tab.add_row(
                 f"updates ({mem}, {prec}), batch {cfg.batch_size}",
-                f"{ups[mem, prec]:,.1f} updates/s",
-                f"{1000 / ups[mem, prec]:.1f} ms each",
+                f"{rate:,.1f} updates/s",
+                f"{1000 / rate:.1f} ms each",
             )
     con.print(tab)
-    tab = Table("end-to-end profile", "steps/s", "bound", "of bound")
-    for label, c in (
-        ("study profile", cfg),
-        ("paper profile", cfg.replace(num_envs=1, batch_size=128, train_every=1, precision="fp32")),
-    ):
-        act = bench_acting(c, c.num_envs, seconds / 2)
-        upd = ups.get((c.memory, c.precision)) or bench_updates(c, c.memory, c.precision, seconds)
-        if c.batch_size != cfg.batch_size:
-            upd = bench_updates(c, c.memory, c.precision, seconds)
-        bound = min(act, upd * c.train_every)
-        serial = 1.0 / (1.0 / act + 1.0 / (upd * c.train_every))
-        sps, _ = bench_train(c, max(4 * c.num_envs, int(serial * seconds * 2)), act)
-        tab.add_row(
-            f"{label} ({c.memory}, {c.precision}, {c.num_envs} games, "
-            f"1 update / {c.train_every} steps)",
-            f"{sps:,.0f}",
-            f"{bound:,.0f} (serial {serial:,.0f})",
-            f"{sps / bound:.0%}",
-        )
+    paper = cfg.replace(num_envs=1, batch_size=128, train_every=1, precision="fp32")
+    profiles = [("study profile", cfg)]
+    if baseline is not None:
+        profiles.append((f"baseline {baseline.name}", baseline.run_config(overrides)))
+    profiles.append(("paper profile", paper))
+    tab = Table("end-to-end profile", "steps/s", "bound", "of bound", "study / baseline")
+    figures = {}
+    for mem in ("none", "lstm"):
+        for label, c in profiles:
+            c = with_memory(c, mem)
+            sps, bound, serial = bench_end_to_end(c, seconds, ups)
+            figures[label, mem] = sps, bound
+            ratio = ""
+            if label.startswith("baseline"):
+                study_sps, study_bound = figures["study profile", mem]
+                ratio = f"study {study_sps / sps:.2f}x (bound {study_bound / bound:.2f}x)"
+            tab.add_row(
+                _profile_label(label, c),
+                f"{sps:,.0f}",
+                f"{bound:,.0f} (serial {serial:,.0f})",
+                f"{sps / bound:.0%}",
+                ratio,
+            )
     con.print(tab)
     con.print(
         "bound = min(acting, updates/s × train_every); serial = both times added, the "

@@ -251,11 +251,16 @@ def bench(
     num_envs: Annotated[int, typer.Option(help="games stepped together")] = 8,
     seconds: Annotated[float, typer.Option(help="seconds per measurement")] = 5.0,
     set_: SetOpt = None,
+    baseline: Annotated[
+        str | None,
+        typer.Option(help="another study file whose end-to-end figures are measured beside"),
+    ] = None,
 ) -> None:
     """Print steps/s of the env, the acting path, updates and end-to-end training."""
     from pongexp.bench import run_bench
 
-    run_bench(load_study(study), _overrides(set_), num_envs, seconds)
+    base = load_study(baseline) if baseline else None
+    run_bench(load_study(study), _overrides(set_), num_envs, seconds, base)
 
 
 def main() -> None:  # pragma: no cover - console entry point
