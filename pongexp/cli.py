@@ -160,8 +160,15 @@ def worker(
         raise ConfigError(f"--threads: {threads} is out of range (must be >= 0)")
     load_queue(storage, study)  # the grid must have been queued: a typo is an error
     init_store(tracking_uri)
-    n = run_worker(storage, study, tracking_uri, threads)
-    typer.echo(f"worker {os.getpid()}: ran {n} cell(s); queue empty")
+    ran, failed = run_worker(storage, study, tracking_uri, threads)
+    if failed:
+        typer.echo(
+            f"error: worker {os.getpid()}: {failed} of {ran} cell(s) failed "
+            f"(reasons: pongexp grid STUDY_FILE --status); queue empty",
+            err=True,
+        )
+        raise typer.Exit(1)
+    typer.echo(f"worker {os.getpid()}: ran {ran} cell(s); queue empty")
 
 
 @app.command()

@@ -62,8 +62,10 @@ def prepare(study: StudyConfig, storage: str | None, tracking_uri: str | None):
     return q, queue.enqueue_missing(q, cells), recovered
 
 
-def run_worker(storage: str | None, study: str, tracking_uri: str | None, threads: int = 0) -> int:
-    """Take cells until none is waiting; returns the number of cells this worker ran."""
+def run_worker(
+    storage: str | None, study: str, tracking_uri: str | None, threads: int = 0
+) -> tuple[int, int]:
+    """Take cells until none is waiting; returns (cells this worker ran, of which failed)."""
     import optuna
 
     from pongexp.tracking import RunTracker
@@ -71,18 +73,16 @@ def run_worker(storage: str | None, study: str, tracking_uri: str | None, thread
 
     q = open_queue(storage, study)
     uri = resolve_uri(tracking_uri)
-    done = 0
+    done = failed = 0
 
     def objective(trial: optuna.Trial) -> float:
+        nonlocal failed
         attrs = trial.user_attrs
         if "cell" not in attrs:  # the queue emptied between our check and our ask
             trial.set_user_attr("empty", True)
             raise optuna.TrialPruned()
         for k, v in queue.worker_identity().items():
             trial.set_user_attr(k, v)
-        cfg = make_config(json.loads(attrs["config"]))
-        if threads:
-            cfg = cfg.replace(torch_threads=threads)
         last = [0.0]
 
         def on_episode(i: int, rewards: list[float]) -> None:
@@ -90,10 +90,14 @@ def run_worker(storage: str | None, study: str, tracking_uri: str | None, thread
                 last[0] = time.monotonic()
                 trial.set_user_attr("progress", {"episode": i + 1, "ewma": _ewma(rewards)})
 
-        tracker = RunTracker(cfg, uri, extra_tags={"pongexp.trial": trial.number})
-        try:
+        try:  # any failure, its config or store included, is the reason --status shows
+            cfg = make_config(json.loads(attrs["config"]))
+            if threads:
+                cfg = cfg.replace(torch_threads=threads)
+            tracker = RunTracker(cfg, uri, extra_tags={"pongexp.trial": trial.number})
             res = Trainer(cfg, tracker=tracker, progress=False, on_episode=on_episode).run()
         except Exception as e:
+            failed += 1
             trial.set_user_attr("error", f"{type(e).__name__}: {e}"[:500])
             raise
         trial.set_user_attr("run_id", res.run_id)
@@ -106,7 +110,7 @@ def run_worker(storage: str | None, study: str, tracking_uri: str | None, thread
     while queue.has_waiting(q):
         q.optimize(objective, n_trials=1, catch=(Exception,))
         done += 1
-    return done
+    return done, failed
 
 
 def _ewma(x: list[float], alpha: float = 0.1) -> float:

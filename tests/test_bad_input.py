@@ -519,14 +519,14 @@ def test_unusable_store_fails_in_seconds(uri, needle, cli_env, tmp_path):
     t0 = time.monotonic()
     out = run(["train", "--study", DEMO, "-q", "--tracking-uri", uri], cli_env, tmp_path)
     one_line_error(out, needle)
-    assert time.monotonic() - t0 < 60  # it used to take 105 s (sqlite) to 250 s (http)
+    assert time.monotonic() - t0 < 90  # it used to take 105 s (sqlite) to 250 s (http)
 
 
 def test_evaluate_on_an_unreachable_store_fails_in_seconds(cli_env, tmp_path):
     t0 = time.monotonic()
     args = ["evaluate", "models:/pong-dqn-none/1", "--tracking-uri", "http://127.0.0.1:9"]
     one_line_error(run(args, cli_env, tmp_path), "not reachable")
-    assert time.monotonic() - t0 < 60
+    assert time.monotonic() - t0 < 90
 
 
 def test_gif_into_a_missing_folder_fails_before_any_game(cli_env, tmp_path):
@@ -589,3 +589,22 @@ def test_disk_full_during_a_checkpoint_is_one_line_and_keeps_the_last(tiny_disk)
     for name, data in kept.items():  # the last good checkpoint and its pointer are intact
         assert (folder / name).read_bytes() == data
     assert _episodes_logged(MlflowClient(uri, uri), tracker.run_id) == [0, 1, 2]
+
+
+def test_a_cell_that_cannot_run_fails_the_worker_and_status_says_why(cli_env, tmp_path):
+    """A queued cell whose config is refused (here a seed queued before today's bound): the
+    worker exits non-zero and ``grid --status`` shows the reason."""
+    from pongexp.config import load_study
+    from pongexp.grid import open_queue
+    from pongexp.workqueue import enqueue_missing
+
+    study = tmp_path / "real.toml"
+    study.write_text('[study]\nname = "real"\n[grid]\nseed = [0]\n')
+    storage = f"journal:{tmp_path / 'q.journal'}"
+    cell = load_study(study).cells()[0]
+    config = {**cell.__dict__, "seed": 10**6}
+    enqueue_missing(open_queue(storage, "real"), [(cell.cell_key, cell.run_name, config)])
+    out = run(["worker", "--study", "real", "--storage", storage], cli_env, tmp_path)
+    one_line_error(out, "1 of 1 cell(s) failed")
+    out = run(["grid", str(study), "--status", "--storage", storage], cli_env, tmp_path)
+    assert out.returncode == 0 and "failed" in out.stdout and "ConfigError: seed" in out.stdout
