@@ -94,4 +94,12 @@ def check_training_state(data: dict, name: str) -> dict:
             raise CheckpointError(f"checkpoint {name!r} has no {key!r} (incomplete or foreign)")
         if not isinstance(data[key], kind) or isinstance(data[key], bool):
             raise CheckpointError(f"checkpoint {name!r}: {key!r} is not a {kind.__name__}")
+    parts = {
+        "counters": ("steps", "episodes", "updates", "wall_seconds", "update_credit", "next_sync"),
+        "rng": ("numpy", "torch", "learner"),
+    }
+    for key, subkeys in parts.items():
+        for sub in subkeys:
+            if sub not in data[key]:
+                raise CheckpointError(f"checkpoint {name!r} has no {key}.{sub} (incomplete)")
     return data

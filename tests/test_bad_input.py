@@ -307,18 +307,26 @@ def test_pointer_to_a_valid_checkpoint_outside_the_run_is_not_read(interrupted_r
     assert c.get_run(run_id).info.status == "FAILED"
 
 
-def test_checkpoint_without_replay_is_one_line(interrupted_run):
+@pytest.mark.parametrize(
+    "part, needle", [(("replay",), "has no 'replay'"), (("counters", "steps"), "counters.steps")]
+)
+def test_checkpoint_without_replay_is_one_line(part, needle, interrupted_run):
+    """A checkpoint with a valid pointer and checksum that lacks part of the training state
+    (written by another tool, or crafted) is refused before anything is restored."""
     from pongexp.checkpoint import CheckpointError
 
     cfg, c, run_id, folder = interrupted_run
     ckpt = next(folder.glob("ckpt-*.pt"))
     data = torch.load(ckpt, weights_only=True)
-    del data["replay"]
+    holder = data
+    for key in part[:-1]:
+        holder = holder[key]
+    del holder[part[-1]]
     torch.save(data, ckpt)
     pointer = json.loads((folder / "latest.json").read_text())
     pointer["sha256"] = hashlib.sha256(ckpt.read_bytes()).hexdigest()
     (folder / "latest.json").write_text(json.dumps(pointer))
-    with pytest.raises(CheckpointError, match="has no 'replay'") as err:
+    with pytest.raises(CheckpointError, match=needle) as err:
         _train(cfg, c.tracking_uri)
     assert "\n" not in str(err.value)
     assert c.get_run(run_id).info.status == "FAILED"
