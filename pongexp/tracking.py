@@ -116,8 +116,15 @@ def _ping_server(uri: str, timeout: float = 10.0) -> None:
     import urllib.error
     import urllib.request
 
+    context = None
+    if os.environ.get("MLFLOW_TRACKING_INSECURE_TLS", "").lower() == "true":
+        import ssl
+
+        context = ssl.create_default_context()  # unverified, as MLflow's own client then is
+        context.check_hostname = False
+        context.verify_mode = ssl.CERT_NONE
     try:
-        with urllib.request.urlopen(uri.rstrip("/") + "/health", timeout=timeout):
+        with urllib.request.urlopen(uri.rstrip("/") + "/health", timeout=timeout, context=context):
             pass
     except urllib.error.HTTPError:
         pass  # it answered: MLflow's own calls tell whether it is an MLflow server
