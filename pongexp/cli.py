@@ -162,9 +162,10 @@ def worker(
     init_store(tracking_uri)
     ran, failed = run_worker(storage, study, tracking_uri, threads)
     if failed:
+        first = failed[0].splitlines()[0][:200]
         typer.echo(
-            f"error: worker {os.getpid()}: {failed} of {ran} cell(s) failed "
-            f"(reasons: pongexp grid STUDY_FILE --status); queue empty",
+            f"error: worker {os.getpid()}: {len(failed)} of {ran} cell(s) failed, first "
+            f"{first} (every reason: pongexp grid STUDY_FILE --status); queue empty",
             err=True,
         )
         raise typer.Exit(1)

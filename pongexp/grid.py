@@ -64,8 +64,10 @@ def prepare(study: StudyConfig, storage: str | None, tracking_uri: str | None):
 
 def run_worker(
     storage: str | None, study: str, tracking_uri: str | None, threads: int = 0
-) -> tuple[int, int]:
-    """Take cells until none is waiting; returns (cells this worker ran, of which failed)."""
+) -> tuple[int, list[str]]:
+    """Take cells until none is waiting; returns (how many cells this worker ran, the failed
+    ones as ``name: reason``). A failure is recorded on its trial (``grid --status``), not
+    logged: the caller reports it in one line."""
     import optuna
 
     from pongexp.tracking import RunTracker
@@ -73,10 +75,10 @@ def run_worker(
 
     q = open_queue(storage, study)
     uri = resolve_uri(tracking_uri)
-    done = failed = 0
+    done, failed = 0, []
+    optuna.logging.set_verbosity(optuna.logging.ERROR)  # no traceback per failed trial
 
     def objective(trial: optuna.Trial) -> float:
-        nonlocal failed
         attrs = trial.user_attrs
         if "cell" not in attrs:  # the queue emptied between our check and our ask
             trial.set_user_attr("empty", True)
@@ -97,8 +99,9 @@ def run_worker(
             tracker = RunTracker(cfg, uri, extra_tags={"pongexp.trial": trial.number})
             res = Trainer(cfg, tracker=tracker, progress=False, on_episode=on_episode).run()
         except Exception as e:
-            failed += 1
-            trial.set_user_attr("error", f"{type(e).__name__}: {e}"[:500])
+            reason = f"{type(e).__name__}: {e}"[:500]
+            failed.append(f"{attrs.get('name', attrs['cell'])}: {reason}")
+            trial.set_user_attr("error", reason)
             raise
         trial.set_user_attr("run_id", res.run_id)
         trial.set_user_attr(

@@ -613,6 +613,6 @@ def test_a_cell_that_cannot_run_fails_the_worker_and_status_says_why(cli_env, tm
     config = {**cell.__dict__, "seed": 10**6}
     enqueue_missing(open_queue(storage, "real"), [(cell.cell_key, cell.run_name, config)])
     out = run(["worker", "--study", "real", "--storage", storage], cli_env, tmp_path)
-    one_line_error(out, "1 of 1 cell(s) failed")
+    one_line_error(out, "1 of 1 cell(s) failed, first dqn-none-s0: ConfigError: seed")
     out = run(["grid", str(study), "--status", "--storage", storage], cli_env, tmp_path)
     assert out.returncode == 0 and "failed" in out.stdout and "ConfigError: seed" in out.stdout
