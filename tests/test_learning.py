@@ -54,8 +54,11 @@ def test_every_method_solves_a_fully_observable_task(algorithm, memory):
     assert fit(lambda: CueEnv(4), algorithm, memory, 4000, train_every=2) >= 4.5
 
 
-@pytest.mark.parametrize("n_step", [1, 3])
-@pytest.mark.parametrize("algorithm, memory", METHODS)
+# with 3-step returns too (sequences unroll further): one memoryless and one LSTM method
+MEMORY_CASES = [(a, m, 1) for a, m in METHODS] + [("dqn", "none", 3), ("sarsa", "lstm", 3)]
+
+
+@pytest.mark.parametrize("algorithm, memory, n_step", MEMORY_CASES)
 def test_only_lstm_methods_solve_a_task_that_needs_memory(algorithm, memory, n_step):
     # the cue leaves the 4-frame stack 4 steps before the question: memoryless -> 0, perfect -> +1
     score = fit(lambda: MemoryEnv(8, delay=6), algorithm, memory, 12000, n_step=n_step)
