@@ -6,6 +6,7 @@ from conftest import REPO
 
 from pongexp.bench import run_bench
 from pongexp.config import load_study
+from pongexp.train import Trainer
 
 S = r"[\s│]+"  # between two cells
 E2E = S + r"[\d,]+" + S + r"[\d,]+ \(serial [\d,]+\)" + S + r"\d+%"  # steps/s, bound, of bound
@@ -15,6 +16,11 @@ RATIO = S + r"study [\d.]+x \(bound [\d.]+x\)"
 def test_bench_prints_every_figure_for_the_fast_profile_beside_its_baseline(capsys, monkeypatch):
     # the fast profile's 10-step returns once crashed bench's end-to-end run (learning from step 0)
     monkeypatch.setenv("COLUMNS", "250")  # one table row per line
+
+    def no_games(self, ts):  # evaluation games would be timed as training (fast.toml has them)
+        raise AssertionError("bench played evaluation games inside its timed training")
+
+    monkeypatch.setattr(Trainer, "evaluate", no_games)
     study = load_study(str(REPO / "studies" / "fast.toml"))
     baseline = load_study(str(REPO / "studies" / "fast-batch64.toml"))
     run_bench(study, {"num_envs": 2}, num_envs=2, seconds=0.1, baseline=baseline)
