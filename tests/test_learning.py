@@ -54,8 +54,9 @@ def test_every_method_solves_a_fully_observable_task(algorithm, memory):
     assert fit(lambda: CueEnv(4), algorithm, memory, 4000, train_every=2) >= 4.5
 
 
-# with 3-step returns too (sequences unroll further): one memoryless and one LSTM method
-MEMORY_CASES = [(a, m, 1) for a, m in METHODS] + [("dqn", "none", 3), ("sarsa", "lstm", 3)]
+# Each algorithm on each side of the task, each side with 1-step and with 3-step returns
+# (sequences unroll further): that LSTM methods learn at all is the fully observable test's job.
+MEMORY_CASES = [("dqn", "lstm", 1), ("sarsa", "lstm", 3), ("sarsa", "none", 1), ("dqn", "none", 3)]
 
 
 @pytest.mark.parametrize("algorithm, memory, n_step", MEMORY_CASES)
