@@ -22,7 +22,7 @@ def test_bench_prints_every_figure_for_the_fast_profile_beside_its_baseline(caps
 
     monkeypatch.setattr(Trainer, "evaluate", no_games)
     study = load_study(str(REPO / "studies" / "fast.toml"))
-    baseline = load_study(str(REPO / "studies" / "fast-batch64.toml"))
+    baseline = load_study(str(REPO / "studies" / "fast-batch32.toml"))
     run_bench(study, {"num_envs": 2}, num_envs=2, seconds=0.1, baseline=baseline)
     out = capsys.readouterr().out
     for row in (
@@ -30,12 +30,12 @@ def test_bench_prints_every_figure_for_the_fast_profile_beside_its_baseline(caps
         r"acting path \(none\), 2 games" + S + r"[\d,]+ steps/s",
         r"acting path \(lstm\), 2 games" + S + r"[\d,]+ steps/s",
         r"network forward \(none, bf16\), 2 obs" + S + r"[\d.]+ ms",
-        r"updates \(none, fp32\), batch 32" + S + r"[\d,.]+ updates/s",
-        r"updates \(lstm, bf16\), batch 32" + S + r"[\d,.]+ updates/s",
-        r"study profile \(none, bf16, 2 games, 32 every 2 steps\)" + E2E,
-        r"study profile \(lstm, bf16, 2 games, 32 every 2 steps\)" + E2E,
-        r"baseline fast-batch64 \(none, bf16, 2 games, 64 every 4 steps\)" + E2E + RATIO,
-        r"baseline fast-batch64 \(lstm, bf16, 2 games, 64 every 4 steps\)" + E2E + RATIO,
+        r"updates \(none, fp32\), batch 64" + S + r"[\d,.]+ updates/s",
+        r"updates \(lstm, bf16\), batch 64" + S + r"[\d,.]+ updates/s",
+        r"study profile \(none, bf16, 2 games, 64 every 4 steps\)" + E2E,
+        r"study profile \(lstm, bf16, 2 games, 64 every 4 steps\)" + E2E,
+        r"baseline fast-batch32 \(none, bf16, 2 games, 32 every 2 steps\)" + E2E + RATIO,
+        r"baseline fast-batch32 \(lstm, bf16, 2 games, 32 every 2 steps\)" + E2E + RATIO,
         r"paper profile \(none, fp32, 1 games, 128 every 1 steps\)" + E2E,
         r"paper profile \(lstm, fp32, 1 games, 128 every 1 steps\)" + E2E,
     ):
