@@ -51,7 +51,7 @@ def fit(make_env, algorithm, memory, steps, **kw):
 @pytest.mark.parametrize("algorithm, memory", METHODS)
 def test_every_method_solves_a_fully_observable_task(algorithm, memory):
     # optimum 5 per game, uniform random 5/3
-    assert fit(lambda: CueEnv(4), algorithm, memory, 4000, train_every=2) >= 4.5
+    assert fit(lambda: CueEnv(4), algorithm, memory, 2500, train_every=2) >= 4.5
 
 
 # Each algorithm on each side of the task, each side with 1-step and with 3-step returns
@@ -62,7 +62,7 @@ MEMORY_CASES = [("dqn", "lstm", 1), ("sarsa", "lstm", 3), ("sarsa", "none", 1), 
 @pytest.mark.parametrize("algorithm, memory, n_step", MEMORY_CASES)
 def test_only_lstm_methods_solve_a_task_that_needs_memory(algorithm, memory, n_step):
     # the cue leaves the 4-frame stack 4 steps before the question: memoryless -> 0, perfect -> +1
-    score = fit(lambda: MemoryEnv(8, delay=6), algorithm, memory, 12000, n_step=n_step)
+    score = fit(lambda: MemoryEnv(8, delay=6), algorithm, memory, 8000, n_step=n_step)
     if memory == "lstm":
         assert score >= 0.8
     else:
@@ -94,9 +94,9 @@ def test_a_run_ends_once_its_recent_mean_reward_reaches_stop_reward():
 def test_evaluations_are_logged_by_step_and_best_registers_the_best_snapshot(store, register):
     # learn CueEnv, then break the net at the very end (all Q = 0: always action 0, 5/3 per
     # game): the final net plays badly, the best-evaluated snapshot well
-    env, total = CueEnv(4), 4000
+    env, total = CueEnv(4), 2500
     cfg = small_task_config(
-        env, "dqn", "none", total, train_every=2, eval_every=1000, eval_games=40, register=register
+        env, "dqn", "none", total, train_every=2, eval_every=500, eval_games=40, register=register
     )
     trainer = Trainer(
         cfg, env=env, tracker=RunTracker(cfg, store), progress=False, eval_env=CueEnv(8)
@@ -112,9 +112,9 @@ def test_evaluations_are_logged_by_step_and_best_registers_the_best_snapshot(sto
     res = trainer.run()
     client = MlflowClient(store, store)
     evals = sorted(client.get_metric_history(res.run_id, "eval_reward_mean"), key=lambda m: m.step)
-    assert [m.step for m in evals] == [1000, 2000, 3000, 4000]  # by agent step, the final too
+    assert [m.step for m in evals] == [500, 1000, 1500, 2000, 2500]  # by step, the final too
     assert max(m.value for m in evals[:-1]) >= 4.5 and evals[-1].value <= 2.5
-    assert len(client.get_metric_history(res.run_id, "eval_reward_iqm")) == 4
+    assert len(client.get_metric_history(res.run_id, "eval_reward_iqm")) == 5
     policy = load_policy(f"models:/{cfg.registered_model_name}/{res.model_version}", store)
     score = play(policy.module, CueEnv(4), 200, seed=7)[0].mean()
     if register == "best":
