@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -16,6 +17,26 @@ from pongexp.nets import HIDDEN
 EVAL_THREADS = 1
 
 
+@dataclass
+class ActionStats:
+    """How a policy played, per game in game order: ``steps`` (agent steps), ``changes``
+    (steps whose action differs from the previous step's) and ``counts`` [games, actions]."""
+
+    steps: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    changes: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    counts: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), dtype=np.int64))
+
+    @property
+    def change_rate(self) -> np.ndarray:
+        """Action changes per step of each game (0: one action throughout)."""
+        return self.changes / np.maximum(self.steps - 1, 1)
+
+    @property
+    def shares(self) -> np.ndarray:
+        """The share of each action over all games' steps [actions]."""
+        return self.counts.sum(0) / max(int(self.counts.sum()), 1)
+
+
 def play(
     policy,
     env,
@@ -24,16 +45,23 @@ def play(
     frame_stack: int = 4,
     epsilon: float = 0.0,
     record: bool = False,
+    actions: ActionStats | None = None,
 ) -> tuple[np.ndarray, list[np.ndarray]]:
     """Play ``games`` games; returns (rewards in game order, frames of game 0 if ``record``).
 
     ``policy(obs[B,K,H,W] uint8, h, c) -> (q, h, c)`` is an ``ExportedPolicy`` (a registered
     model loads as one, ``model_io.load_policy``). Game ``g`` is played by env ``g % num_envs``, so
     which games are kept does not depend on how long they last (no bias to short games).
+    An ``ActionStats`` passed as ``actions`` is filled with the games' action statistics.
     """
     n = env.num_envs
     quota = np.array([len(range(e, games, n)) for e in range(n)])
     results: list[list[float]] = [[] for _ in range(n)]
+    played: list[list[tuple[int, int, np.ndarray]]] = [[] for _ in range(n)]
+    steps = np.zeros(n, dtype=np.int64)
+    changes = np.zeros(n, dtype=np.int64)
+    counts: np.ndarray | None = None
+    previous = np.full(n, -1)  # compared only within a game (never at its first step)
     rng = np.random.default_rng(seed)
     frames = env.reset(seed=seed)
     first = np.ones(n, dtype=bool)
@@ -50,20 +78,34 @@ def play(
                 movie.append(frames[0].copy())
             keep = torch.from_numpy(~first).float().view(1, n, 1)
             q, h, c = policy(torch.from_numpy(stack), h * keep, c * keep)
-            actions = q.argmax(1).numpy()
+            chosen = q.argmax(1).numpy()
             if epsilon > 0:
                 explore = rng.random(n) < epsilon
-                actions[explore] = rng.integers(0, q.shape[1], int(explore.sum()))
-            frames, rew, term, trunc = env.step(actions)
+                chosen[explore] = rng.integers(0, q.shape[1], int(explore.sum()))
+            if counts is None:
+                counts = np.zeros((n, q.shape[1]), dtype=np.int64)
+            # has_action is False on the step after a game's end: it does not act (autoreset)
+            changes += has_action & ~first & (chosen != previous)
+            steps += has_action
+            counts[np.flatnonzero(has_action), chosen[has_action]] += 1
+            previous = chosen
+            frames, rew, term, trunc = env.step(chosen)
             ret += rew * has_action
             done = (term | trunc) & has_action
             for e in np.flatnonzero(done):
                 if len(results[e]) < quota[e]:
                     results[e].append(float(ret[e]))
+                    played[e].append((int(steps[e]), int(changes[e]), counts[e].copy()))
                 ret[e] = 0.0
+                steps[e], changes[e], counts[e] = 0, 0, 0
             first = ~has_action
             has_action = ~done
     ordered = [results[g % n][g // n] for g in range(games)]
+    if actions is not None:
+        games_played = [played[g % n][g // n] for g in range(games)]
+        actions.steps = np.array([p[0] for p in games_played])
+        actions.changes = np.array([p[1] for p in games_played])
+        actions.counts = np.array([p[2] for p in games_played])
     return np.array(ordered), movie
 
 
