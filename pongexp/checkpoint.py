@@ -1,23 +1,33 @@
-"""Reading checkpoints safely: ``torch.load(weights_only=True)`` and a clear error.
+"""Checkpoints of a training run: schema and version, atomic save, pointer, pruning, verified load.
 
 A run's checkpoints live in its artifacts as ``checkpoints/ckpt-NNNNNN.pt`` plus the pointer
-``checkpoints/latest.json`` (``{"file": ..., "sha256": ..., "episodes": ...}``). Both are
-untrusted input when read: the pointer may only name a ``ckpt-*.pt`` file of the same folder,
-and a checkpoint is loaded with ``weights_only=True`` and must hold every part of the
-training state.
+``checkpoints/latest.json`` (``{"file": ..., "sha256": ..., "episodes": ...}``), written after
+the file, so a kill during a save leaves the pointer on the previous complete checkpoint. Both
+are untrusted input when read: the pointer may only name a ``ckpt-*.pt`` file the run holds,
+and a checkpoint is loaded with ``torch.load(weights_only=True)`` and must hold every part of
+the training state, written by this version for the same config.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import logging
+import os
 import re
+import tempfile
 from pathlib import Path
+from typing import Any
 
+from pongexp.tracking import TrackingError, first_line
+from pongexp.untrusted import read_json
+
+VERSION = 1
+FOLDER = "checkpoints"
 POINTER = "latest.json"
 CKPT_FILE = re.compile(r"ckpt-[0-9]{1,12}\.pt")
 MAX_POINTER_BYTES = 64 * 1024
-# what Trainer._restore reads; each value's type
+# the training state a checkpoint holds (what Trainer restores), each part's type
 TRAINING_STATE = {
     "version": int,
     "config_hash": str,
@@ -29,7 +39,15 @@ TRAINING_STATE = {
     "replay": dict,
     "rewards": list,
     "pending": list,
+    "best": dict,
 }
+PARTS = {
+    "counters": ("steps", "episodes", "updates", "wall_seconds", "update_credit", "next_sync"),
+    "rng": ("numpy", "torch", "learner"),
+}
+OPTIONAL = ("best",)  # absent from checkpoints written before register = "best"
+
+log = logging.getLogger(__name__)
 
 
 class CheckpointError(RuntimeError):
@@ -41,19 +59,80 @@ def checkpoint_name(episodes: int) -> str:
     return f"ckpt-{episodes:06d}.pt"
 
 
+def training_state(config_hash: str, **parts: Any) -> dict:
+    """The checkpoint of a run with config ``config_hash``: ``parts`` are the training state
+    (every key of TRAINING_STATE but version and config_hash), checked against the schema."""
+    state = check_training_state({"version": VERSION, "config_hash": config_hash, **parts})
+    extra = sorted(set(state) - set(TRAINING_STATE))
+    if extra:
+        raise ValueError(f"training state has no part {extra[0]!r} (add it to TRAINING_STATE)")
+    return state
+
+
+def check_training_state(data: dict, name: str = "") -> dict:
+    """``data`` if it holds every part of the training state a resume needs, else a one-line
+    CheckpointError naming the first part missing (e.g. a checkpoint without ``replay``)."""
+    for key, kind in TRAINING_STATE.items():
+        if key not in data:
+            if key in OPTIONAL:
+                continue
+            raise CheckpointError(f"checkpoint {name!r} has no {key!r} (incomplete or foreign)")
+        if not isinstance(data[key], kind) or isinstance(data[key], bool):
+            raise CheckpointError(f"checkpoint {name!r}: {key!r} is not a {kind.__name__}")
+    for key, subkeys in PARTS.items():
+        for sub in subkeys:
+            if sub not in data[key]:
+                raise CheckpointError(f"checkpoint {name!r} has no {key}.{sub} (incomplete)")
+    return data
+
+
+# --- save ------------------------------------------------------------------------------------
+def save(client, run_id: str, state: dict, episodes: int) -> None:
+    """Write ``state`` atomically as ``checkpoints/ckpt-EPISODES.pt`` of run ``run_id``, then
+    point ``checkpoints/latest.json`` at it and delete the older ones. Raises TrackingError
+    (one line) when the store cannot take it (a full disk): the old pointer holds."""
+    import torch
+
+    name = checkpoint_name(episodes)
+    try:
+        with tempfile.TemporaryDirectory() as tmp:
+            path = Path(tmp) / name
+            torch.save(state, path.with_suffix(".part"))
+            os.replace(path.with_suffix(".part"), path)
+            digest = hashlib.sha256(path.read_bytes()).hexdigest()
+            client.log_artifact(run_id, str(path), FOLDER)
+            pointer = Path(tmp) / POINTER
+            pointer.write_text(json.dumps({"file": name, "sha256": digest, "episodes": episodes}))
+            client.log_artifact(run_id, str(pointer), FOLDER)
+    except (OSError, RuntimeError) as e:  # disk full, store gone: the old pointer holds
+        why = getattr(e, "strerror", None) or first_line(e)
+        raise TrackingError(
+            f"cannot write checkpoint {name} of run {run_id}: {why[:200]}; the run keeps its "
+            "previous checkpoint (free space, then run the command again)"
+        ) from None
+    _prune(client, run_id, keep=name)
+
+
+def _prune(client, run_id: str, keep: str) -> None:
+    """Delete older checkpoint files where the artifact store allows it (best effort)."""
+    from mlflow.store.artifact.artifact_repository_registry import get_artifact_repository
+
+    try:
+        repo = get_artifact_repository(client.get_run(run_id).info.artifact_uri)
+        for f in repo.list_artifacts(FOLDER):
+            base = f.path.rsplit("/", 1)[-1]
+            if base.startswith("ckpt-") and base != keep:
+                repo.delete_artifacts(f.path)
+    except Exception as e:  # noqa: BLE001 - pruning is best effort
+        log.debug("could not prune checkpoints: %s", e)
+
+
+# --- load ------------------------------------------------------------------------------------
 def parse_pointer(path: str | Path, where: str = "") -> dict:
     """The checked content of a ``latest.json``: ``file`` (a bare ``ckpt-N.pt`` name),
     ``sha256`` and ``episodes``. Raises CheckpointError (one line) for anything else."""
-    p = Path(path)
     label = f"checkpoint pointer {where + '/' if where else ''}{POINTER}"
-    if not p.is_file():
-        raise CheckpointError(f"{label} is missing")
-    if p.stat().st_size > MAX_POINTER_BYTES:
-        raise CheckpointError(f"{label} is too large to be a pointer")
-    try:
-        data = json.loads(p.read_text(encoding="utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError):
-        raise CheckpointError(f"{label} is not valid JSON (damaged)") from None
+    data = read_json(path, label, MAX_POINTER_BYTES, CheckpointError)
     if not isinstance(data, dict):
         raise CheckpointError(f"{label} is not a JSON object (damaged)")
     name = data.get("file")
@@ -69,7 +148,7 @@ def parse_pointer(path: str | Path, where: str = "") -> dict:
 
 
 def read_checkpoint(path: str | Path, sha256: str | None = None) -> dict:
-    """Load a checkpoint written by the trainer; raise CheckpointError if it is damaged."""
+    """Load a checkpoint file with ``weights_only=True``; CheckpointError if it is damaged."""
     import torch
 
     p = Path(path)
@@ -86,20 +165,44 @@ def read_checkpoint(path: str | Path, sha256: str | None = None) -> dict:
     return data
 
 
-def check_training_state(data: dict, name: str) -> dict:
-    """``data`` if it holds every part of the training state a resume needs, else a one-line
-    CheckpointError naming the first part missing (e.g. a checkpoint without ``replay``)."""
-    for key, kind in TRAINING_STATE.items():
-        if key not in data:
-            raise CheckpointError(f"checkpoint {name!r} has no {key!r} (incomplete or foreign)")
-        if not isinstance(data[key], kind) or isinstance(data[key], bool):
-            raise CheckpointError(f"checkpoint {name!r}: {key!r} is not a {kind.__name__}")
-    parts = {
-        "counters": ("steps", "episodes", "updates", "wall_seconds", "update_credit", "next_sync"),
-        "rng": ("numpy", "torch", "learner"),
-    }
-    for key, subkeys in parts.items():
-        for sub in subkeys:
-            if sub not in data[key]:
-                raise CheckpointError(f"checkpoint {name!r} has no {key}.{sub} (incomplete)")
-    return data
+def _store_error(run_id: str, what: str, e: Exception) -> TrackingError:
+    return TrackingError(
+        f"cannot read {what} of run {run_id}: {first_line(e)}; the run and its checkpoints "
+        "are left as they were (run the command again once the store answers)"
+    )
+
+
+def load(client, run_id: str, config_hash: str | None = None) -> dict | None:
+    """The latest checkpoint of run ``run_id``, verified; None if it has none (no pointer).
+
+    Raises CheckpointError (one line) for a damaged or foreign pointer or checkpoint (or one
+    of another config, when ``config_hash`` is given), TrackingError when the store cannot be
+    read: a resume never silently starts over. Only the run's own ``checkpoints/ckpt-N.pt``
+    files are read."""
+    try:
+        held = {f.path.rsplit("/", 1)[-1] for f in client.list_artifacts(run_id, FOLDER)}
+    except Exception as e:  # noqa: BLE001 - the store did not answer
+        raise _store_error(run_id, f"{FOLDER}/", e) from None
+    if POINTER not in held:
+        return None  # never checkpointed: the run starts from episode 0
+    with tempfile.TemporaryDirectory() as tmp:
+        try:
+            pointer = client.download_artifacts(run_id, f"{FOLDER}/{POINTER}", tmp)
+        except Exception as e:  # noqa: BLE001
+            raise _store_error(run_id, f"{FOLDER}/{POINTER}", e) from None
+        meta = parse_pointer(pointer, FOLDER)
+        name = meta["file"]
+        if name not in held:
+            raise CheckpointError(
+                f"{FOLDER}/{POINTER} names {name!r}, which run {run_id} does not hold"
+            )
+        try:
+            path = client.download_artifacts(run_id, f"{FOLDER}/{name}", tmp)
+        except Exception as e:  # noqa: BLE001
+            raise _store_error(run_id, f"{FOLDER}/{name}", e) from None
+        if not Path(path).resolve().is_relative_to(Path(tmp).resolve()):  # pragma: no cover
+            raise CheckpointError(f"checkpoint {name!r} was not read from the run")
+        state = check_training_state(read_checkpoint(path, meta["sha256"]), name)
+    if state["version"] != VERSION or (config_hash and state["config_hash"] != config_hash):
+        raise CheckpointError("checkpoint was written by another config or version")
+    return state

@@ -147,17 +147,37 @@ def grid(
 @app.command()
 @one_line_errors
 def worker(
-    study: Annotated[str, typer.Option("--study", help="study name (its queue is NAME:grid)")],
+    study: Annotated[
+        str, typer.Option("--study", help="study name (its queue is NAME:grid, or NAME:tune:*)")
+    ],
+    tune: Annotated[
+        bool,
+        typer.Option(
+            "--tune",
+            help="serve the study's tuning queues (queued by pongexp tune) instead of its grid",
+        ),
+    ] = False,
     storage: StorageOpt = None,
     tracking_uri: UriOpt = None,
     threads: Annotated[int, typer.Option(help="torch threads (0 = all cores)")] = 0,
+    worker_index: Annotated[
+        int, typer.Option(help="--tune: seeds this worker's sampler apart from the others'")
+    ] = 0,
 ) -> None:
-    """Join a grid from any machine: take queued cells until none is left."""
-    from pongexp.grid import load_queue, run_worker
+    """Join a grid or a tuning study from any machine: take queued cells or trials until none
+    is left."""
     from pongexp.tracking import init_store
 
     if threads < 0:
         raise ConfigError(f"--threads: {threads} is out of range (must be >= 0)")
+    if tune:
+        from pongexp.tune import serve_tuning
+
+        ran = serve_tuning(study, storage, tracking_uri, threads, worker_index)
+        typer.echo(f"tune worker {os.getpid()}: ran {ran} trial(s)")
+        return
+    from pongexp.grid import load_queue, run_worker
+
     load_queue(storage, study)  # the grid must have been queued: a typo is an error
     init_store(tracking_uri)
     ran, failed = run_worker(storage, study, tracking_uri, threads)

@@ -130,8 +130,10 @@ class RunConfig:
         return {k: str(v) for k, v in dataclasses.asdict(self).items()}
 
     def replace(self, **changes: Any) -> RunConfig:
-        """A validated copy with ``changes`` applied."""
-        return make_config({**dataclasses.asdict(self), **changes})
+        """A validated copy with ``changes`` applied, of the same class (a tuning trial's
+        config stays one, keeping its own cell keys)."""
+        checked = make_config({**dataclasses.asdict(self), **changes})
+        return dataclasses.replace(self, **dataclasses.asdict(checked))
 
 
 FIELDS = {f.name: f for f in fields(RunConfig)}

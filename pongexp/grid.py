@@ -1,19 +1,21 @@
-"""Grids: every cell of a study, run by crash-safe workers over the Optuna queue (queue.py)."""
+"""Grids: every cell of a study, run by crash-safe workers over the Optuna queue (workqueue)."""
 
 from __future__ import annotations
 
 import dataclasses
 import json
-import subprocess
-import sys
+import math
 import time
 from collections import Counter
 
-from pongexp import workqueue as queue
+from pongexp import workqueue
+from pongexp.campaign import claim, failure_reason, open_stores, run_cell, serve, spawn, watch
 from pongexp.config import StudyConfig, make_config
-from pongexp.tracking import experiment_id, init_store, resolve_uri
+from pongexp.stats import recent_mean, smoothed
+from pongexp.tracking import resolve_uri
 
 PROGRESS_EVERY_S = 5.0
+VALUE_EPISODES = 20  # a finished cell's trial value: its mean reward over the last 20 episodes
 
 
 def queue_name(study: str) -> str:
@@ -26,7 +28,7 @@ def open_queue(storage: str | None, study: str):
 
     return optuna.create_study(
         study_name=queue_name(study),
-        storage=queue.open_storage(storage),
+        storage=workqueue.open_storage(storage),
         load_if_exists=True,
         direction="maximize",
     )
@@ -37,12 +39,12 @@ def load_queue(storage: str | None, study: str):
     name was ever queued in ``storage`` (``pongexp grid STUDY`` queues it)."""
     import optuna
 
-    backend = queue.open_storage(storage, read_only=True)
+    backend = workqueue.open_storage(storage, read_only=True)
     try:
         return optuna.load_study(study_name=queue_name(study), storage=backend)
     except KeyError:
-        raise queue.StorageError(
-            f"no grid named {study!r} in storage {queue.resolve_storage(storage)!r} "
+        raise workqueue.StorageError(
+            f"no grid named {study!r} in storage {workqueue.resolve_storage(storage)!r} "
             "(queue it first with `pongexp grid STUDY_FILE`)"
         ) from None
 
@@ -50,16 +52,12 @@ def load_queue(storage: str | None, study: str):
 def prepare(study: StudyConfig, storage: str | None, tracking_uri: str | None):
     """Check both stores, create the MLflow store and experiment once, queue missing cells.
 
-    Returns (optuna study, number newly queued, cells recovered from dead workers)."""
-    from pongexp.tracking import client
-
-    queue.open_storage(storage)  # fails first if unreachable: nothing written anywhere
-    uri = init_store(tracking_uri)
-    experiment_id(client(uri), study.name, uri)
-    q = open_queue(storage, study.name)
-    recovered = queue.recover_dead_local(q)
+    Returns (the cell queue, number newly queued, cells recovered from dead workers)."""
+    open_stores(storage, tracking_uri, study.name)
+    cell_queue = open_queue(storage, study.name)
+    recovered = workqueue.recover_dead_local(cell_queue)
     cells = [(c.cell_key, c.run_name, dataclasses.asdict(c)) for c in study.cells()]
-    return q, queue.enqueue_missing(q, cells), recovered
+    return cell_queue, workqueue.enqueue_missing(cell_queue, cells), recovered
 
 
 def run_worker(
@@ -73,73 +71,69 @@ def run_worker(
     from pongexp.tracking import RunTracker
     from pongexp.train import Trainer
 
-    q = open_queue(storage, study)
+    cell_queue = open_queue(storage, study)
     uri = resolve_uri(tracking_uri)
-    done, failed = 0, []
-    optuna.logging.set_verbosity(optuna.logging.ERROR)  # no traceback per failed trial
+    failed: list[str] = []
 
     def objective(trial: optuna.Trial) -> float:
         attrs = trial.user_attrs
         if "cell" not in attrs:  # the queue emptied between our check and our ask
             trial.set_user_attr("empty", True)
             raise optuna.TrialPruned()
-        for k, v in queue.worker_identity().items():
-            trial.set_user_attr(k, v)
-        last = [0.0]
+        claim(trial)
+        last_shown = [0.0]
 
-        def on_episode(i: int, rewards: list[float]) -> None:
-            if time.monotonic() - last[0] > PROGRESS_EVERY_S:
-                last[0] = time.monotonic()
-                trial.set_user_attr("progress", {"episode": i + 1, "ewma": _ewma(rewards)})
+        def on_episode(index: int, rewards: list[float]) -> None:
+            if time.monotonic() - last_shown[0] > PROGRESS_EVERY_S:
+                last_shown[0] = time.monotonic()
+                trial.set_user_attr("progress", _progress(index + 1, rewards))
 
-        try:  # any failure, its config or store included, is the reason --status shows
+        try:  # its config or its store: the reason --status shows
             cfg = make_config(json.loads(attrs["config"]))
             if threads:
                 cfg = cfg.replace(torch_threads=threads)
             tracker = RunTracker(cfg, uri, extra_tags={"pongexp.trial": trial.number})
-            res = Trainer(cfg, tracker=tracker, progress=False, on_episode=on_episode).run()
+            trainer = Trainer(cfg, tracker=tracker, progress=False, on_episode=on_episode)
         except Exception as e:
-            reason = f"{type(e).__name__}: {e}"[:500]
-            failed.append(f"{attrs.get('name', attrs['cell'])}: {reason}")
-            trial.set_user_attr("error", reason)
+            trial.set_user_attr("error", failure_reason(e))
             raise
-        trial.set_user_attr("run_id", res.run_id)
-        trial.set_user_attr(
-            "progress", {"episode": res.episodes or cfg.episodes, "ewma": _ewma(res.rewards)}
-        )
-        tail = res.rewards[-20:]
-        return float(sum(tail) / len(tail)) if tail else 0.0
+        result = run_cell(trial, trainer)
+        trial.set_user_attr("progress", _progress(result.episodes or cfg.episodes, result.rewards))
+        value = recent_mean(result.rewards, VALUE_EPISODES)
+        return value if math.isfinite(value) else 0.0
 
-    while queue.has_waiting(q):
-        q.optimize(objective, n_trials=1, catch=(Exception,))
-        done += 1
-    return done, failed
+    def record_failure(_, trial) -> None:
+        if trial.state.name == "FAIL" and "error" in trial.user_attrs:
+            name = trial.user_attrs.get("name", trial.user_attrs.get("cell"))
+            failed.append(f"{name}: {trial.user_attrs['error']}")
 
-
-def _ewma(x: list[float], alpha: float = 0.1) -> float:
-    from pongexp.train import _ewma as ewma
-
-    v = ewma(x, alpha)
-    return round(v, 2) if v == v else 0.0
+    more = lambda: workqueue.has_waiting(cell_queue)  # noqa: E731
+    ran = serve(cell_queue, objective, more=more, callbacks=[record_failure])
+    return ran, failed
 
 
-def status_table(q) -> tuple[str, Counter]:
+def _progress(episode: int, rewards: list[float]) -> dict:
+    """A running cell's progress as ``grid --status`` shows it: episode and smoothed reward."""
+    value = smoothed(rewards)
+    return {"episode": episode, "ewma": round(value, 2) if math.isfinite(value) else 0.0}
+
+
+def status_table(cell_queue) -> tuple[str, Counter]:
     """A text table of the cells and the count per state."""
-    cells = queue.cell_states(q)
-    count = Counter(c.state for c in cells)
+    cells = workqueue.cell_states(cell_queue)
+    count = Counter(cell.state for cell in cells)
     lines = [
         f"cells: {count['done']} done, {count['running']} running, {count['waiting']} waiting, "
         f"{count['failed']} failed (of {len(cells)})"
     ]
-    for c in cells:
-        if c.state == "running":
-            p = c.progress
-            ewma = f"{p['ewma']:+6.2f}" if "ewma" in p else "     -"  # no episode ended yet
-            lines.append(
-                f"  running  {c.name:<18} episode {p.get('episode', 0):>4}  reward(ewma) {ewma}"
-            )
-        elif c.state == "failed":
-            lines.append(f"  failed   {c.name:<18} {c.error[:80]}")
+    for cell in cells:
+        if cell.state == "running":
+            progress = cell.progress
+            ewma = f"{progress['ewma']:+6.2f}" if "ewma" in progress else "     -"  # none yet
+            episode = progress.get("episode", 0)
+            lines.append(f"  running  {cell.name:<18} episode {episode:>4}  reward(ewma) {ewma}")
+        elif cell.state == "failed":
+            lines.append(f"  failed   {cell.name:<18} {cell.error[:80]}")
     return "\n".join(lines), count
 
 
@@ -156,8 +150,8 @@ def launch(
 
     for cell in study.cells():  # local workers run every cell on this machine
         check_cell(cell)
-    q, queued, recovered = prepare(study, storage, tracking_uri)
-    _, count = status_table(q)
+    cell_queue, queued, recovered = prepare(study, storage, tracking_uri)
+    _, count = status_table(cell_queue)
     total = len(study.cells())
     if recovered:
         print(f"re-queued {len(recovered)} cell(s) of dead workers: {', '.join(recovered)}")
@@ -169,53 +163,17 @@ def launch(
         f"starting {workers} worker(s)",
         flush=True,
     )
-    threads, env = queue.worker_threads(workers)
-    args = [
-        sys.executable,
-        "-m",
-        "pongexp.cli",
-        "worker",
-        "--study",
-        study.name,
-        "--storage",
-        queue.resolve_storage(storage),
-        "--tracking-uri",
-        resolve_uri(tracking_uri),
-        "--threads",
-        str(threads),
-    ]
-    procs = [subprocess.Popen(args, env=env) for _ in range(workers)]
+    args = ["--study", study.name, "--storage", workqueue.resolve_storage(storage)]
+    procs = spawn(workers, [*args, "--tracking-uri", resolve_uri(tracking_uri)])
     try:
-        _watch(q, procs)
+        watch(procs, lambda: status_table(cell_queue)[0])
     except KeyboardInterrupt:
-        for p in procs:
-            p.terminate()
-        for p in procs:
-            p.wait()
         print("grid interrupted: run the same command again to finish what is left")
         return 130
-    text, count = status_table(q)
+    text, count = status_table(cell_queue)
     print(text)
     if count["done"] == total:
         print(f"{study.name}: all {total} cells are done")
         return 0
     print(f"{study.name}: {total - count['done']} cell(s) not done; run the command again")
     return 1
-
-
-def _watch(q, procs: list[subprocess.Popen]) -> None:
-    tty = sys.stdout.isatty()
-    last = 0.0
-    if tty:
-        from rich.live import Live
-
-        with Live(refresh_per_second=1) as live:
-            while any(p.poll() is None for p in procs):
-                live.update(status_table(q)[0])
-                time.sleep(2)
-        return
-    while any(p.poll() is None for p in procs):
-        if time.monotonic() - last > 30:
-            last = time.monotonic()
-            print(status_table(q)[0], flush=True)
-        time.sleep(1)

@@ -150,8 +150,9 @@ class Learner:
             return self._q_sequences(batch, epsilon)
         return self._q_transitions(batch, epsilon)
 
-    def update(self, batch: Batch | SequenceBatch, epsilon: float) -> tuple[float, float]:
-        """One gradient step; returns (loss, mean Q of the taken actions)."""
+    def update(self, batch: Batch | SequenceBatch, epsilon: float) -> dict[str, float]:
+        """One gradient step; returns what it measured by name: ``loss`` and ``q_mean`` (the
+        mean Q of the taken actions)."""
         q_sa, y, mask = self.q_and_targets(_to_device(batch, self.device), epsilon)
         loss = td_loss(q_sa, y, mask, self.cfg.loss)
         self.opt.zero_grad(set_to_none=True)
@@ -160,7 +161,7 @@ class Learner:
             torch.nn.utils.clip_grad_norm_(self.net.parameters(), self.cfg.grad_clip)
         self.opt.step()
         self.updates += 1
-        return loss.item(), q_sa.detach().mean().item()
+        return {"loss": loss.item(), "q_mean": q_sa.detach().mean().item()}
 
 
 def _to_device(b, device: torch.device):

@@ -30,6 +30,8 @@ from typing import Any
 import torch
 
 from pongexp.nets import ExportedPolicy, QNetwork
+from pongexp.tracking import TrackingError, first_line, init_store, quiet_mlflow, resolve_uri
+from pongexp.untrusted import read_json
 
 FORMAT = "pongexp-policy"
 FORMAT_VERSION = 1
@@ -89,41 +91,63 @@ def save_model(path: str, mlflow_model, net: QNetwork, meta: dict[str, Any], **_
 
 
 def log_policy(tracker, net: QNetwork, meta: dict[str, Any]) -> str:
-    """Log ``net`` as a model of the tracker's run and register it as a version of
-    ``pong-{algorithm}-{memory}`` with the pongexp version tags; returns the version number."""
-    import sys
-
-    import mlflow
+    """Log ``net`` as the model of the tracker's run and register it as a version of
+    ``pong-{algorithm}-{memory}``, tagged with the cell (study, seed, ...) and the run id;
+    returns the version number. A run registers once: a version of the run that exists (made
+    before a crash) is returned as it is. Only the tracker's client is used (no global state)."""
+    from mlflow.entities import LoggedModelOutput
+    from mlflow.exceptions import MlflowException
     from mlflow.models import Model
 
-    cfg = tracker.cfg
-    mlflow.set_tracking_uri(tracker.uri)
-    mlflow.set_registry_uri(tracker.uri)
-    cpu = copy.deepcopy(net).cpu().float().eval()
-    with mlflow.start_run(run_id=tracker.run_id):  # the model belongs to the run's experiment
-        info = Model.log(
-            artifact_path=None,  # deprecated in MLflow 3, still a required positional
-            name="model",
-            flavor=sys.modules[__name__],
-            registered_model_name=cfg.registered_model_name,
-            await_registration_for=60,
-            metadata=meta,
-            run_id=tracker.run_id,
-            net=cpu,
-            meta=meta,
-        )
-    version = str(info.registered_model_version)
-    tags = {
-        "pongexp.study": cfg.study,
-        "pongexp.seed": str(cfg.seed),
-        "pongexp.algorithm": cfg.algorithm,
-        "pongexp.memory": cfg.memory,
-        "pongexp.run_id": tracker.run_id,
-        "pongexp.cell": cfg.cell_key,
-    }
-    for k, v in tags.items():
-        tracker.c.set_model_version_tag(cfg.registered_model_name, version, k, v)
-    return version
+    from pongexp.tracking import cell_tags
+
+    client, run_id = tracker.client, tracker.run_id
+    name = tracker.cfg.registered_model_name
+    for version in client.search_model_versions(f"name = '{name}'"):
+        if version.run_id == run_id:
+            return version.version
+    logged = client.create_logged_model(
+        tracker.exp_id, name="model", source_run_id=run_id, model_type=FLAVOR_NAME
+    )
+    client.log_outputs(run_id, [LoggedModelOutput(logged.model_id, step=0)])
+    mlflow_model = Model(
+        artifact_path=logged.artifact_location,
+        model_uuid=logged.model_id,
+        run_id=run_id,
+        metadata=meta,
+        model_id=logged.model_id,
+    )
+    with tempfile.TemporaryDirectory() as tmp:
+        cpu = copy.deepcopy(net).cpu().float().eval()
+        save_model(str(Path(tmp) / "model"), mlflow_model, cpu, meta)
+        client.log_model_artifacts(logged.model_id, str(Path(tmp) / "model"))
+    try:
+        client.create_registered_model(name)
+    except MlflowException as e:
+        if e.error_code not in ("RESOURCE_ALREADY_EXISTS", "ALREADY_EXISTS"):
+            raise
+    tags = {**cell_tags(tracker.cfg), "pongexp.run_id": run_id}
+    version = client.create_model_version(
+        name,
+        f"models:/{logged.model_id}",
+        run_id=run_id,
+        tags=tags,
+        await_creation_for=60,
+        model_id=logged.model_id,
+    )
+    return str(version.version)
+
+
+def find_study_models(client, study: str, methods: list[tuple[str, str]]) -> list[tuple]:
+    """(method, model version) for every registered version of ``pong-{algorithm}-{memory}``
+    tagged with ``study``, for each method in ``methods``."""
+    out = []
+    for algorithm, memory in methods:
+        name = f"pong-{algorithm}-{memory}"
+        for version in client.search_model_versions(f"name = '{name}'"):
+            if version.tags.get("pongexp.study") == study:
+                out.append(((algorithm, memory), version))
+    return out
 
 
 # --- reading -----------------------------------------------------------------------------------
@@ -137,10 +161,6 @@ class Policy:
     @property
     def recurrent(self) -> bool:
         return self.meta.get("memory") == "lstm"
-
-
-def _first_line(e: BaseException) -> str:
-    return (str(e).strip().splitlines() or [type(e).__name__])[0][:200]
 
 
 def _is_local(model_uri: str) -> bool:
@@ -172,9 +192,9 @@ def _fetch(model_uri: str, name: str, dst: str, tracking_uri: str) -> Path:
                     tracking_uri=tracking_uri,
                 )
             except Exception:  # noqa: BLE001
-                raise ModelLoadError(f"cannot load model {model_uri!r}: {_first_line(e)}") from None
+                raise ModelLoadError(f"cannot load model {model_uri!r}: {first_line(e)}") from None
             return Path(dst) / POLICY_FILE  # absent: reported by the caller
-        raise ModelLoadError(f"cannot load model {model_uri!r}: {_first_line(e)}") from None
+        raise ModelLoadError(f"cannot load model {model_uri!r}: {first_line(e)}") from None
 
 
 def _check_policy(model_uri: str, path: Path) -> dict[str, Any]:
@@ -184,12 +204,7 @@ def _check_policy(model_uri: str, path: Path) -> dict[str, Any]:
             f"{bad}: it has no {POLICY_FILE}, so it is not a pongexp policy (models of the "
             "earlier TorchScript format are refused: loading them would unpickle code)"
         )
-    if path.stat().st_size > MAX_POLICY_BYTES:
-        raise ModelLoadError(f"{bad}: {POLICY_FILE} is too large")
-    try:
-        policy = json.loads(path.read_text(encoding="utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError):
-        raise ModelLoadError(f"{bad}: {POLICY_FILE} is not valid JSON") from None
+    policy = read_json(path, f"{bad}: {POLICY_FILE}", MAX_POLICY_BYTES, ModelLoadError)
     if not isinstance(policy, dict) or policy.get("format") != FORMAT:
         raise ModelLoadError(f"{bad}: {POLICY_FILE} is not a pongexp policy")
     if policy.get("format_version") != FORMAT_VERSION:
@@ -244,7 +259,7 @@ def _load_weights(model_uri: str, path: Path, policy: dict[str, Any]) -> QNetwor
     try:
         net.load_state_dict(state, strict=True)
     except RuntimeError as e:
-        raise ModelLoadError(f"{bad}: weights do not fit the network: {_first_line(e)}") from None
+        raise ModelLoadError(f"{bad}: weights do not fit the network: {first_line(e)}") from None
     return net.eval()
 
 
@@ -252,9 +267,7 @@ def load_policy(model_uri: str, tracking_uri: str | None = None) -> Policy:
     """Load ``models:/NAME/VERSION`` (or ``models:/NAME@ALIAS``), ``runs:/ID/model`` or a
     local policy folder as a Policy. Nothing in the files is unpickled as code; any problem is a
     one-line ModelLoadError."""
-    from pongexp.tracking import TrackingError, _quiet, init_store, resolve_uri
-
-    _quiet()
+    quiet_mlflow()
     uri = resolve_uri(tracking_uri)
     if not _is_local(model_uri) and model_uri.startswith(("models:", "runs:")):
         try:  # an unusable store fails in seconds here, not after MLflow's retries

@@ -20,15 +20,22 @@ import numpy as np
 import pandas as pd
 
 from pongexp import stats
-from pongexp.tracking import client, init_store
+from pongexp.config import FIELDS
+from pongexp.tracking import init_store, mlflow_client
 
-METHODS = [("dqn", "none"), ("dqn", "lstm"), ("sarsa", "none"), ("sarsa", "lstm")]
-LABELS = {
-    ("dqn", "none"): "DQN",
-    ("dqn", "lstm"): "DQN+LSTM",
-    ("sarsa", "none"): "SARSA",
-    ("sarsa", "lstm"): "SARSA+LSTM",
-}
+
+def method_label(algorithm: str, memory: str) -> str:
+    """A method's name in tables and figures: ``DQN``, ``SARSA+LSTM``, ..."""
+    return algorithm.upper() + ("" if memory == "none" else f"+{memory.upper()}")
+
+
+# every method the config allows (algorithm × memory), in the order of its choices
+METHODS = [
+    (algorithm, memory)
+    for algorithm in FIELDS["algorithm"].metadata["choices"]
+    for memory in FIELDS["memory"].metadata["choices"]
+]
+LABELS = {method: method_label(*method) for method in METHODS}
 
 
 class ReportError(RuntimeError):
@@ -48,28 +55,27 @@ class ModelEntry:
     eval_seconds: float | None = None  # None: read from the cache
 
 
-def find_models(c, study: str) -> list[ModelEntry]:
-    """Every registered version of the study's four model names, tagged with the study."""
-    out = []
-    for alg, mem in METHODS:
-        name = f"pong-{alg}-{mem}"
-        for mv in c.search_model_versions(f"name = '{name}'"):
-            if mv.tags.get("pongexp.study") != study:
-                continue
-            out.append(
-                ModelEntry(
-                    LABELS[alg, mem],
-                    name,
-                    mv.version,
-                    mv.run_id,
-                    int(mv.tags.get("pongexp.seed", 0)),
-                )
-            )
-    out.sort(key=lambda m: (list(LABELS.values()).index(m.method), m.seed, int(m.version)))
+def find_models(client, study: str) -> list[ModelEntry]:
+    """Every registered version of the study's models (``model_io.find_study_models``), in
+    the order of METHODS, then by seed and version."""
+    from pongexp.model_io import find_study_models
+
+    out = [
+        ModelEntry(
+            LABELS[method],
+            version.name,
+            version.version,
+            version.run_id,
+            int(version.tags.get("pongexp.seed", 0)),
+        )
+        for method, version in find_study_models(client, study, METHODS)
+    ]
+    order = list(LABELS.values())
+    out.sort(key=lambda m: (order.index(m.method), m.seed, int(m.version)))
     return out
 
 
-def test_rewards(c, m: ModelEntry, games: int, seed: int, uri: str, replay: bool) -> None:
+def test_rewards(client, m: ModelEntry, games: int, seed: int, uri: str, replay: bool) -> None:
     """Fill ``m.rewards``: from the run's cached artifact, else by playing ``games`` games."""
     from pongexp.evaluate import evaluate_model
 
@@ -77,7 +83,7 @@ def test_rewards(c, m: ModelEntry, games: int, seed: int, uri: str, replay: bool
     if not replay:
         with tempfile.TemporaryDirectory() as tmp:
             try:
-                path = c.download_artifacts(m.run_id, art, tmp)
+                path = client.download_artifacts(m.run_id, art, tmp)
                 m.rewards = np.array(json.loads(Path(path).read_text())["rewards"])
                 return
             except Exception:  # noqa: BLE001 - not cached yet
@@ -98,14 +104,14 @@ def test_rewards(c, m: ModelEntry, games: int, seed: int, uri: str, replay: bool
                 }
             )
         )
-        c.log_artifact(m.run_id, str(p), "eval")
+        client.log_artifact(m.run_id, str(p), "eval")
 
 
-def training_table(c, models: list[ModelEntry]) -> tuple[pd.DataFrame, pd.DataFrame]:
+def training_table(client, models: list[ModelEntry]) -> tuple[pd.DataFrame, pd.DataFrame]:
     """Table 1: steps, episodes and wall time per run, and their mean per method."""
     rows = []
     for m in models:
-        met = c.get_run(m.run_id).data.metrics
+        met = client.get_run(m.run_id).data.metrics
         rows.append(
             {
                 "method": m.method,
@@ -122,11 +128,11 @@ def training_table(c, models: list[ModelEntry]) -> tuple[pd.DataFrame, pd.DataFr
     return per_run, mean.reset_index()
 
 
-def training_curves(c, models: list[ModelEntry]) -> dict[str, list[np.ndarray]]:
+def training_curves(client, models: list[ModelEntry]) -> dict[str, list[np.ndarray]]:
     """Per method, the episode rewards of each seed's run in episode order."""
     out: dict[str, list[np.ndarray]] = {}
     for m in models:
-        hist = sorted(c.get_metric_history(m.run_id, "episode_reward"), key=lambda x: x.step)
+        hist = sorted(client.get_metric_history(m.run_id, "episode_reward"), key=lambda x: x.step)
         out.setdefault(m.method, []).append(np.array([h.value for h in hist]))
     return out
 
@@ -246,12 +252,12 @@ def build(
 ) -> Report:
     """Gather models, play (or reuse) test games and compute every table and figure."""
     uri = init_store(tracking_uri)
-    c = client(uri)
-    models = find_models(c, study)
+    client = mlflow_client(uri)
+    models = find_models(client, study)
     if not models:
         raise ReportError(f"no registered models are tagged with study {study!r}")
     for i, m in enumerate(models, 1):
-        test_rewards(c, m, games, seed, uri, replay)
+        test_rewards(client, m, games, seed, uri, replay)
         how = "cached" if m.eval_seconds is None else f"played in {m.eval_seconds:.1f} s"
         progress(
             f"[{i}/{len(models)}] {m.method} seed {m.seed} (v{m.version}): "
@@ -274,9 +280,9 @@ def build(
         notes.append(
             f"Tests on per-seed means need >= 5 seeds per method (fewest: {fewest}); skipped."
         )
-    t1, t1m = training_table(c, models)
+    t1, t1m = training_table(client, models)
     figures = {
-        "fig_training.png": plot_training(training_curves(c, models), ewma_alpha),
+        "fig_training.png": plot_training(training_curves(client, models), ewma_alpha),
         "fig_test_hist.png": plot_histograms(samples),
     }
     movies = {}
@@ -477,15 +483,15 @@ def log_report_run(r: Report, out: Path, tracking_uri: str | None) -> str:
     from pongexp.tracking import experiment_id
 
     uri = init_store(tracking_uri)
-    c = client(uri)
-    run = c.create_run(
-        experiment_id(c, r.study, uri),
+    client = mlflow_client(uri)
+    run = client.create_run(
+        experiment_id(client, r.study, uri),
         run_name="report",
         tags={"pongexp.study": r.study, "pongexp.report": "true"},
     )
-    c.log_param(run.info.run_id, "games", r.games)
-    c.log_artifacts(run.info.run_id, str(out))
-    c.set_terminated(run.info.run_id)
+    client.log_param(run.info.run_id, "games", r.games)
+    client.log_artifacts(run.info.run_id, str(out))
+    client.set_terminated(run.info.run_id)
     return run.info.run_id
 
 

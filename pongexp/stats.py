@@ -165,6 +165,18 @@ def ewma(x: Any, alpha: float, adjust: bool = False) -> np.ndarray:
     return out
 
 
+def smoothed(x: Sequence[float], alpha: float = 0.1) -> float:
+    """The last value of ``ewma(x, alpha)``: the smoothed reward shown while training; NaN
+    when ``x`` is empty."""
+    return float(ewma(x, alpha)[-1]) if len(x) else float("nan")
+
+
+def recent_mean(x: Sequence[float], k: int) -> float:
+    """The mean of the last ``k`` values of ``x``; NaN when ``x`` is empty."""
+    tail = list(x[-k:])
+    return float(sum(tail) / len(tail)) if tail else float("nan")
+
+
 def iqm(x: Any) -> float:
     """Interquartile mean: the mean of the middle 50% (``trim_mean(x, 0.25)``, flattened)."""
     return float(sps.trim_mean(_as_1d(x), 0.25))

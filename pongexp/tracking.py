@@ -1,17 +1,16 @@
-"""MLflow glue: find-or-create a run by cell key, batched metrics, checkpoints, registry.
+"""The MLflow boundary: the store (URIs, client, experiment, tags) and a cell's run.
 
-All calls go through ``MlflowClient`` with explicit run ids, so several runs can be tracked
-from one process and nothing depends on mlflow's global "active run".
+All calls go through an ``MlflowClient`` made for an explicit URI, with explicit run ids:
+several runs can be tracked from one process, and nothing sets or reads MLflow's global
+tracking URI or "active run". Checkpoints are ``checkpoint``'s, the registry ``model_io``'s;
+both stand on this module, which imports neither.
 """
 
 from __future__ import annotations
 
-import hashlib
-import json
 import logging
 import os
 import subprocess
-import tempfile
 import time
 import warnings
 from pathlib import Path
@@ -20,17 +19,15 @@ from typing import Any
 from pongexp.config import RunConfig
 
 DEFAULT_TRACKING_URI = "sqlite:///mlflow.db"
-CKPT_DIR = "checkpoints"
 TAG = "pongexp."
-
-log = logging.getLogger(__name__)
 
 
 class TrackingError(RuntimeError):
     """The tracking store cannot be used; the message is one line."""
 
 
-def _quiet() -> None:
+def quiet_mlflow() -> None:
+    """Keep MLflow, alembic and urllib3 to warnings; no progress bars."""
     os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
     os.environ.setdefault("GIT_PYTHON_REFRESH", "quiet")
     for name in ("mlflow", "alembic", "urllib3"):
@@ -44,9 +41,9 @@ def resolve_uri(uri: str | None) -> str:
     return uri or os.environ.get("MLFLOW_TRACKING_URI") or DEFAULT_TRACKING_URI
 
 
-def client(uri: str | None = None):
+def mlflow_client(uri: str | None = None):
     """An MlflowClient on ``uri`` (tracking and registry on the same store)."""
-    _quiet()
+    quiet_mlflow()
     from mlflow.tracking import MlflowClient
 
     uri = resolve_uri(uri)
@@ -71,10 +68,9 @@ def init_store(uri: str | None = None) -> str:
             _ping_server(uri)  # MLflow itself retries an unreachable server for minutes
         elif not uri.startswith("sqlite:"):
             _ping_database(uri)  # MLflow itself retries a dead database for many seconds
-        client(uri).search_experiments(max_results=1)
+        mlflow_client(uri).search_experiments(max_results=1)
     except Exception as e:  # noqa: BLE001 - any failure here means "store unusable"
-        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        raise TrackingError(f"tracking store {uri!r} is not reachable: {first[:200]}") from None
+        raise TrackingError(f"tracking store {uri!r} is not reachable: {first_line(e)}") from None
     return uri
 
 
@@ -157,25 +153,53 @@ def _artifact_root(uri: str, study: str) -> str | None:
     return root.as_uri()
 
 
-def experiment_id(c, study: str, uri: str) -> str:
+def experiment_id(client, study: str, uri: str) -> str:
     """Id of the experiment named ``study``, created if needed (safe under races)."""
-    exp = c.get_experiment_by_name(study)
+    exp = client.get_experiment_by_name(study)
     if exp is not None:
         return exp.experiment_id
     try:
-        return c.create_experiment(study, artifact_location=_artifact_root(uri, study))
+        return client.create_experiment(study, artifact_location=_artifact_root(uri, study))
     except Exception:  # noqa: BLE001 - another worker created it first
-        exp = c.get_experiment_by_name(study)
+        exp = client.get_experiment_by_name(study)
         if exp is None:
             raise
         return exp.experiment_id
 
 
-def find_run(c, exp_id: str, cell_key: str):
+def quoted(value: str) -> str:
+    """``value`` inside a single-quoted MLflow filter string."""
+    return value.replace("\\", "\\\\").replace("'", "\\'")
+
+
+def first_line(e: BaseException) -> str:
+    """The first line of an exception's message (its type's name if it has none), cut short."""
+    return (str(e).strip().splitlines() or [type(e).__name__])[0][:200]
+
+
+def log_tags(client, run_id: str, tags: dict[str, Any]) -> None:
+    """Set ``tags`` (values as strings) on run ``run_id`` in one call."""
+    from mlflow.entities import RunTag
+
+    client.log_batch(run_id, tags=[RunTag(k, str(v)) for k, v in tags.items()])
+
+
+def cell_tags(cfg: RunConfig) -> dict[str, str]:
+    """The tags naming a cell, on its run and on its registered model version."""
+    return {
+        f"{TAG}study": cfg.study,
+        f"{TAG}algorithm": cfg.algorithm,
+        f"{TAG}memory": cfg.memory,
+        f"{TAG}seed": str(cfg.seed),
+        f"{TAG}cell": cfg.cell_key,
+    }
+
+
+def find_run(client, exp_id: str, cell_key: str):
     """The newest run of ``cell_key`` in the experiment, or None."""
-    runs = c.search_runs(
+    runs = client.search_runs(
         [exp_id],
-        filter_string=f"tags.`{TAG}cell` = '{cell_key}'",
+        filter_string=f"tags.`{TAG}cell` = '{quoted(cell_key)}'",
         max_results=5,
         order_by=["attributes.start_time DESC"],
     )
@@ -197,42 +221,42 @@ def _git_commit() -> str | None:
 
 
 class RunTracker:
-    """One cell's MLflow run: open (new or resumed), metrics, checkpoints, finish."""
+    """One cell's MLflow run: find it, start it (new or resumed), metrics, end it."""
 
     def __init__(self, cfg: RunConfig, uri: str | None = None, extra_tags: dict | None = None):
         self.cfg = cfg
         self.uri = init_store(uri)
-        self.c = client(self.uri)
-        self.exp_id = experiment_id(self.c, cfg.study, self.uri)
+        self.client = mlflow_client(self.uri)
+        self.exp_id = experiment_id(self.client, cfg.study, self.uri)
         self.extra_tags = extra_tags or {}
         self.run_id: str = ""
         self.status = "new"
+        self._found = None
         self._last_step: dict[str, int] = {}
-        self._resume_checkpoint: dict | None = None  # read by open() for load_checkpoint()
 
-    def open(self) -> str:
-        """Find or create the cell's run. Returns "new", "resume" or "finished"."""
-        run = find_run(self.c, self.exp_id, self.cfg.cell_key)
-        if run is not None and run.info.status == "FINISHED":
-            self.run_id, self.status = run.info.run_id, "finished"
-            return self.status
-        if run is not None:
-            self.run_id, self.status = run.info.run_id, "resume"
-            # read and check the checkpoint before touching the run: a bad pointer or a store
-            # error leaves the run as it was
-            self._resume_checkpoint = self._read_checkpoint() or {}
-            self.c.update_run(self.run_id, status="RUNNING")
+    def find(self) -> str:
+        """Look for the cell's run, writing nothing. Returns "new", "resume" or "finished"."""
+        run = find_run(self.client, self.exp_id, self.cfg.cell_key)
+        self._found = run
+        if run is None:
+            self.run_id, self.status = "", "new"
+        else:
+            self.run_id = run.info.run_id
+            self.status = "finished" if run.info.status == "FINISHED" else "resume"
+        return self.status
+
+    def start(self) -> None:
+        """Mark the found run RUNNING again (clearing how it ended before), or create it with
+        the cell's tags and every config field as a param."""
+        if self.status == "resume":
+            self.client.update_run(self.run_id, status="RUNNING")
             for key in (f"{TAG}failure", f"{TAG}stopped"):  # how it ended before
-                if key in run.data.tags:
-                    self.c.delete_tag(self.run_id, key)
-            return self.status
+                if key in self._found.data.tags:
+                    self.client.delete_tag(self.run_id, key)
+            return
         cfg = self.cfg
         tags = {
-            f"{TAG}study": cfg.study,
-            f"{TAG}algorithm": cfg.algorithm,
-            f"{TAG}memory": cfg.memory,
-            f"{TAG}seed": str(cfg.seed),
-            f"{TAG}cell": cfg.cell_key,
+            **cell_tags(cfg),
             f"{TAG}config_hash": cfg.config_hash,
             "mlflow.runName": cfg.run_name,
             **{k: str(v) for k, v in self.extra_tags.items()},
@@ -240,20 +264,24 @@ class RunTracker:
         commit = _git_commit()
         if commit:
             tags["mlflow.source.git.commit"] = commit
-        run = self.c.create_run(self.exp_id, tags=tags, run_name=cfg.run_name)
+        run = self.client.create_run(self.exp_id, tags=tags, run_name=cfg.run_name)
         self.run_id = run.info.run_id
         from mlflow.entities import Param
 
         params = [Param(k, v) for k, v in cfg.to_params().items()]
         for i in range(0, len(params), 100):
-            self.c.log_batch(self.run_id, params=params[i : i + 100])
-        self.status = "new"
+            self.client.log_batch(self.run_id, params=params[i : i + 100])
+
+    def open(self) -> str:
+        """``find`` and, unless the run had finished, ``start``; returns what ``find`` said."""
+        if self.find() != "finished":
+            self.start()
         return self.status
 
     # --- metrics -----------------------------------------------------------------------
     def _logged_until(self, key: str) -> int:
         if key not in self._last_step:
-            hist = self.c.get_metric_history(self.run_id, key)
+            hist = self.client.get_metric_history(self.run_id, key)
             self._last_step[key] = max((m.step for m in hist), default=-1)
         return self._last_step[key]
 
@@ -266,145 +294,28 @@ class RunTracker:
         fresh = [r for r in records if r[2] > self._logged_until(r[0])]
         metrics = [Metric(k, float(v), int(ts), int(s)) for k, v, s, ts in fresh]
         for i in range(0, len(metrics), 1000):
-            self.c.log_batch(self.run_id, metrics=metrics[i : i + 1000])
+            self.client.log_batch(self.run_id, metrics=metrics[i : i + 1000])
         for k, _, s, _ in fresh:
             self._last_step[k] = max(self._last_step.get(k, -1), s)
 
     def set_tags(self, tags: dict[str, Any]) -> None:
-        from mlflow.entities import RunTag
-
-        self.c.log_batch(self.run_id, tags=[RunTag(k, str(v)) for k, v in tags.items()])
-
-    # --- checkpoints -------------------------------------------------------------------
-    def save_checkpoint(self, payload: dict, episodes: int) -> None:
-        """Write ``payload`` atomically as ``checkpoints/ckpt-EPISODES.pt`` of the run, then
-        point ``checkpoints/latest.json`` at it. A kill during the copy leaves the pointer on
-        the previous complete checkpoint."""
-        import torch
-
-        from pongexp.checkpoint import checkpoint_name
-
-        name = checkpoint_name(episodes)
-        try:
-            with tempfile.TemporaryDirectory() as tmp:
-                path = Path(tmp) / name
-                torch.save(payload, path.with_suffix(".part"))
-                os.replace(path.with_suffix(".part"), path)
-                digest = hashlib.sha256(path.read_bytes()).hexdigest()
-                self.c.log_artifact(self.run_id, str(path), CKPT_DIR)
-                pointer = Path(tmp) / "latest.json"
-                pointer.write_text(
-                    json.dumps({"file": name, "sha256": digest, "episodes": episodes})
-                )
-                self.c.log_artifact(self.run_id, str(pointer), CKPT_DIR)
-        except (OSError, RuntimeError) as e:  # disk full, store gone: the old pointer holds
-            why = getattr(e, "strerror", None) or (str(e).strip().splitlines() or [""])[0]
-            raise TrackingError(
-                f"cannot write checkpoint {name} of run {self.run_id}: {why[:200]}; the run "
-                "keeps its previous checkpoint (free space, then run the command again)"
-            ) from None
-        self._prune_checkpoints(keep=name)
-
-    def _prune_checkpoints(self, keep: str) -> None:
-        """Delete older checkpoint files where the artifact store allows it."""
-        try:
-            from mlflow.artifacts import get_artifact_repository  # type: ignore[attr-defined]
-        except ImportError:
-            from mlflow.store.artifact.artifact_repository_registry import (
-                get_artifact_repository,
-            )
-        try:
-            root = self.c.get_run(self.run_id).info.artifact_uri
-            repo = get_artifact_repository(root)
-            for f in repo.list_artifacts(CKPT_DIR):
-                base = f.path.rsplit("/", 1)[-1]
-                if base.startswith("ckpt-") and base != keep:
-                    repo.delete_artifacts(f.path)
-        except Exception as e:  # noqa: BLE001 - pruning is best effort
-            log.debug("could not prune checkpoints: %s", e)
-
-    def load_checkpoint(self) -> dict | None:
-        """The run's latest checkpoint, or None if the run has none (no ``latest.json``).
-
-        Raises CheckpointError (one line) for a damaged or foreign pointer or checkpoint, and
-        TrackingError when the store cannot be read: a resume never silently starts over.
-        Only ``checkpoints/ckpt-N.pt`` files of the run itself are ever read."""
-        if self._resume_checkpoint is not None:  # read (and checked) by open()
-            ck, self._resume_checkpoint = self._resume_checkpoint, None
-            return ck or None
-        return self._read_checkpoint()
-
-    def _store_error(self, what: str, e: Exception) -> TrackingError:
-        first = (str(e).strip().splitlines() or [type(e).__name__])[0][:200]
-        return TrackingError(
-            f"cannot read {what} of run {self.run_id}: {first}; the run and its checkpoints "
-            "are left as they were (run the command again once the store answers)"
-        )
-
-    def _read_checkpoint(self) -> dict | None:
-        from pongexp.checkpoint import (
-            POINTER,
-            CheckpointError,
-            check_training_state,
-            parse_pointer,
-            read_checkpoint,
-        )
-
-        try:
-            held = {f.path.rsplit("/", 1)[-1] for f in self.c.list_artifacts(self.run_id, CKPT_DIR)}
-        except Exception as e:  # noqa: BLE001 - the store did not answer
-            raise self._store_error(f"{CKPT_DIR}/", e) from None
-        if POINTER not in held:
-            return None  # never checkpointed: the run starts from episode 0
-        with tempfile.TemporaryDirectory() as tmp:
-            try:
-                pointer = self.c.download_artifacts(self.run_id, f"{CKPT_DIR}/{POINTER}", tmp)
-            except Exception as e:  # noqa: BLE001
-                raise self._store_error(f"{CKPT_DIR}/{POINTER}", e) from None
-            meta = parse_pointer(pointer, f"{CKPT_DIR}")
-            name = meta["file"]
-            if name not in held:
-                raise CheckpointError(
-                    f"{CKPT_DIR}/{POINTER} names {name!r}, which run {self.run_id} does not hold"
-                )
-            try:
-                path = self.c.download_artifacts(self.run_id, f"{CKPT_DIR}/{name}", tmp)
-            except Exception as e:  # noqa: BLE001
-                raise self._store_error(f"{CKPT_DIR}/{name}", e) from None
-            base = Path(tmp).resolve()
-            if not Path(path).resolve().is_relative_to(base):  # pragma: no cover - belt
-                raise CheckpointError(f"checkpoint {name!r} was not read from the run")
-            return check_training_state(read_checkpoint(path, meta["sha256"]), name)
+        log_tags(self.client, self.run_id, tags)
 
     # --- end ---------------------------------------------------------------------------
-    def finish(self, totals: dict[str, float], net, model_meta: dict[str, Any]) -> str | None:
-        """Final metrics, the model (registered when asked), status FINISHED.
-        Returns the registered model version, if any."""
+    def finish(self, totals: dict[str, float]) -> None:
+        """Final metrics (logged at step 0), status FINISHED."""
         now = int(time.time() * 1000)
         self.log_records([(k, v, 0, now) for k, v in totals.items()])
-        version = None
-        if self.cfg.register_model:
-            version = self._register(net, model_meta)
-        self.c.set_terminated(self.run_id, status="FINISHED")
-        return version
+        self.client.set_terminated(self.run_id, status="FINISHED")
 
     def fail(self, reason: str) -> None:
         """End the run FAILED, the reason as tag ``pongexp.failure``."""
         if self.run_id:
             self.set_tags({f"{TAG}failure": reason[:4000]})
-            self.c.set_terminated(self.run_id, status="FAILED")
+            self.client.set_terminated(self.run_id, status="FAILED")
 
     def stop(self, reason: str) -> None:
         """End the run KILLED (stopped on purpose), the reason as tag ``pongexp.stopped``."""
         if self.run_id:
             self.set_tags({f"{TAG}stopped": reason[:4000]})
-            self.c.set_terminated(self.run_id, status="KILLED")
-
-    def _register(self, net, meta: dict[str, Any]) -> str:
-        from pongexp.model_io import log_policy
-
-        name = self.cfg.registered_model_name
-        for mv in self.c.search_model_versions(f"name = '{name}'"):
-            if mv.run_id == self.run_id:
-                return mv.version  # registered before a crash: do not register twice
-        return log_policy(self, net, meta)
+            self.client.set_terminated(self.run_id, status="KILLED")

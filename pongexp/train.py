@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
+import signal
 import sys
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -12,14 +15,14 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from pongexp.checkpoint import CheckpointError
+from pongexp import checkpoint
 from pongexp.config import RunConfig
 from pongexp.env import FrameStacker, make_env
 from pongexp.learner import Learner, epsilon_at, epsilon_greedy
 from pongexp.nets import HIDDEN, QNetwork
 from pongexp.replay import ReplayBuffer
+from pongexp.stats import recent_mean, smoothed
 
-CKPT_VERSION = 1
 # Evaluation games during training are seeded apart from the training games and from the
 # report's test games (seeds from 0), so choosing the best snapshot never sees the test set.
 EVAL_SEED = 1 << 30
@@ -27,6 +30,29 @@ EVAL_SEED = 1 << 30
 
 class TrainingDiverged(RuntimeError):
     """The loss became NaN or infinite."""
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM reached a training run: it ends as an interrupt does (run KILLED, checkpoint
+    kept, a tuning trial re-queued)."""
+
+
+@contextlib.contextmanager
+def sigterm_interrupts():
+    """While inside, SIGTERM raises ``Terminated`` in the main thread (elsewhere: no change)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum, frame):
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)  # once: let the run end cleanly
+        raise Terminated("terminated (SIGTERM)")
+
+    previous = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 class StopTraining(Exception):
@@ -167,18 +193,16 @@ class Trainer:
         self.last_eval: float | None = None
         self._eval_env, self._made_eval_env = eval_env, False
         self.pending: list[list] = []  # metric records not yet confirmed in MLflow
-        self._loss_acc: list[float] = []
-        self._q_acc: list[float] = []
+        self._measured: dict[str, list[float]] = {}  # what updates measured since the last log
 
     # --- checkpoint --------------------------------------------------------------------
-    def _payload(self, wall: float) -> dict:
-        return {
-            "version": CKPT_VERSION,
-            "config_hash": self.cfg.config_hash,
-            "net": self.net.state_dict(),
-            "target": self.target.state_dict(),
-            "opt": self.learner.opt.state_dict(),
-            "counters": {
+    def _training_state(self, wall: float) -> dict:
+        return checkpoint.training_state(
+            self.cfg.config_hash,
+            net=self.net.state_dict(),
+            target=self.target.state_dict(),
+            opt=self.learner.opt.state_dict(),
+            counters={
                 "steps": self.steps,
                 "episodes": self.episodes,
                 "updates": self.learner.updates,
@@ -186,36 +210,35 @@ class Trainer:
                 "update_credit": self.update_credit,
                 "next_sync": self.next_sync,
             },
-            "rng": {
+            rng={
                 "numpy": json.dumps(self.rng.bit_generator.state),
                 "torch": torch.get_rng_state(),
                 "learner": self.learner.gen.get_state(),
             },
-            "replay": self.buffer.state_dict(),
-            "rewards": list(self.rewards),
-            "pending": list(self.pending),
-            "best": dict(self.best),
-        }
+            replay=self.buffer.state_dict(),
+            rewards=list(self.rewards),
+            pending=list(self.pending),
+            best=dict(self.best),
+        )
 
-    def _restore(self, ck: dict) -> None:
-        if ck.get("version") != CKPT_VERSION or ck.get("config_hash") != self.cfg.config_hash:
-            raise CheckpointError("checkpoint was written by another config or version")
-        self.net.load_state_dict(ck["net"])
-        self.target.load_state_dict(ck["target"])
-        self.learner.opt.load_state_dict(ck["opt"])
-        c = ck["counters"]
-        self.steps, self.episodes = int(c["steps"]), int(c["episodes"])
-        self.learner.updates = int(c["updates"])
-        self.wall_before = float(c["wall_seconds"])
-        self.update_credit = float(c["update_credit"])
-        self.next_sync = int(c["next_sync"])
-        self.rng.bit_generator.state = json.loads(ck["rng"]["numpy"])
-        torch.set_rng_state(ck["rng"]["torch"])
-        self.learner.gen.set_state(ck["rng"]["learner"])
-        self.buffer.load_state_dict(ck["replay"])
-        self.rewards = [float(r) for r in ck["rewards"]]
-        self.pending = [list(r) for r in ck["pending"]]
-        self.best = dict(ck.get("best") or {})
+    def _restore(self, state: dict) -> None:
+        """Continue from a verified checkpoint (``checkpoint.load``)."""
+        self.net.load_state_dict(state["net"])
+        self.target.load_state_dict(state["target"])
+        self.learner.opt.load_state_dict(state["opt"])
+        counters = state["counters"]
+        self.steps, self.episodes = int(counters["steps"]), int(counters["episodes"])
+        self.learner.updates = int(counters["updates"])
+        self.wall_before = float(counters["wall_seconds"])
+        self.update_credit = float(counters["update_credit"])
+        self.next_sync = int(counters["next_sync"])
+        self.rng.bit_generator.state = json.loads(state["rng"]["numpy"])
+        torch.set_rng_state(state["rng"]["torch"])
+        self.learner.gen.set_state(state["rng"]["learner"])
+        self.buffer.load_state_dict(state["replay"])
+        self.rewards = [float(r) for r in state["rewards"]]
+        self.pending = [list(r) for r in state["pending"]]
+        self.best = dict(state.get("best") or {})
 
     def flush_metrics(self) -> None:
         """Log the metric records held since the last checkpoint to the run."""
@@ -226,9 +249,10 @@ class Trainer:
     def _checkpoint(self, wall: float) -> None:
         if self.tracker is None:
             return
-        self.tracker.save_checkpoint(self._payload(wall), self.episodes)
+        state = self._training_state(wall)
+        checkpoint.save(self.tracker.client, self.tracker.run_id, state, self.episodes)
         self.flush_metrics()
-        smooth = _ewma(self.rewards)
+        smooth = smoothed(self.rewards)
         self.tracker.set_tags(
             {"pongexp.progress": f"episode {self.episodes}, reward(ewma) {smooth:+.2f}"}
         )
@@ -252,11 +276,11 @@ class Trainer:
         self.update_credit += n_new / cfg.train_every
         while self.update_credit >= 1.0:
             self.update_credit -= 1.0
-            loss, q = self.learner.update(sample_batch(self.buffer, cfg), eps)
-            if not math.isfinite(loss):
-                raise TrainingDiverged(f"loss became {loss} at step {self.steps}")
-            self._loss_acc.append(loss)
-            self._q_acc.append(q)
+            measured = self.learner.update(sample_batch(self.buffer, cfg), eps)
+            if not math.isfinite(measured["loss"]):
+                raise TrainingDiverged(f"loss became {measured['loss']} at step {self.steps}")
+            for key, value in measured.items():
+                self._measured.setdefault(key, []).append(value)
 
     # --- evaluation during training -----------------------------------------------------
     def evaluate(self, ts: int) -> float:
@@ -293,35 +317,48 @@ class Trainer:
 
     # --- the loop ----------------------------------------------------------------------
     def run(self) -> TrainResult:
-        """Train until the budget is spent; resume first if the cell's run has a checkpoint."""
-        result = TrainResult(status="finished")
-        if self.tracker is not None:
-            status = self.tracker.open()
-            result.run_id = self.tracker.run_id
-            if status == "finished":
-                result.status = "skipped"
+        """Train until the budget is spent; resume first if the cell's run has a checkpoint.
+
+        Ctrl-C and SIGTERM end the run KILLED (``pongexp.stopped``), a failure ends it FAILED
+        (``pongexp.failure``); either way its last checkpoint is kept for a resume."""
+        with sigterm_interrupts():
+            result = TrainResult(status="finished")
+            if self.tracker is not None and not self._open(result):
                 return result
-            if status == "resume":
-                ck = self.tracker.load_checkpoint()
-                if ck is not None:
-                    self._restore(ck)
-                    result.resumed_from = self.episodes
-        try:
-            self._loop(result)
-        except StopTraining as e:
-            self.flush_metrics()  # the run ends here for good: keep its curve
-            if self.tracker is not None:
-                self.tracker.stop(str(e))
-            raise
-        except KeyboardInterrupt:  # metrics since the checkpoint are redone on resume
-            if self.tracker is not None:
-                self.tracker.stop("interrupted")
-            raise
-        except Exception as e:
-            if self.tracker is not None:
-                self.tracker.fail(f"{type(e).__name__}: {e}")
-            raise
-        return result
+            try:
+                self._loop(result)
+            except StopTraining as e:
+                self.flush_metrics()  # the run ends here for good: keep its curve
+                if self.tracker is not None:
+                    self.tracker.stop(str(e))
+                raise
+            except KeyboardInterrupt as e:  # metrics since the checkpoint are redone on resume
+                if self.tracker is not None:
+                    self.tracker.stop(str(e) if isinstance(e, Terminated) else "interrupted")
+                raise
+            except Exception as e:
+                if self.tracker is not None:
+                    self.tracker.fail(f"{type(e).__name__}: {e}")
+                raise
+            return result
+
+    def _open(self, result: TrainResult) -> bool:
+        """Find the cell's run and start it, restored from its checkpoint when it has one
+        (read and verified before the run is touched). False if it had finished already."""
+        status = self.tracker.find()
+        result.run_id = self.tracker.run_id
+        if status == "finished":
+            result.status = "skipped"
+            return False
+        state = None
+        if status == "resume":
+            state = checkpoint.load(self.tracker.client, self.tracker.run_id, self.cfg.config_hash)
+        self.tracker.start()
+        result.run_id = self.tracker.run_id
+        if state is not None:
+            self._restore(state)
+            result.resumed_from = self.episodes
+        return True
 
     def _budget_left(self) -> bool:
         cfg = self.cfg
@@ -333,8 +370,11 @@ class Trainer:
 
     def reached_stop_reward(self) -> bool:
         """Whether the mean of the last ``stop_window`` episodes reached ``stop_reward``."""
-        w = self.cfg.stop_window
-        return len(self.rewards) >= w and sum(self.rewards[-w:]) / w >= self.cfg.stop_reward
+        window = self.cfg.stop_window
+        return (
+            len(self.rewards) >= window
+            and recent_mean(self.rewards, window) >= self.cfg.stop_reward
+        )
 
     def _loop(self, result: TrainResult) -> None:
         cfg, env, buf = self.cfg, self.env, self.buffer
@@ -392,7 +432,7 @@ class Trainer:
                     self._log_interval(eps, sps, ts_ms())
                     next_log = (self.steps // cfg.log_every + 1) * cfg.log_every
                     progress.update(
-                        self.episodes, _ewma(self.rewards), self.steps, sps, self.last_eval
+                        self.episodes, smoothed(self.rewards), self.steps, sps, self.last_eval
                     )
                 frames = next_frames
                 first = ~has_action  # a frame after an episode's last one starts a new one
@@ -425,8 +465,12 @@ class Trainer:
                 "study": cfg.study,
                 "seed": cfg.seed,
             }
-            net, snapshot = self._net_to_register()
-            result.model_version = self.tracker.finish(totals, net, {**meta, **snapshot})
+            if cfg.register_model:
+                from pongexp.model_io import log_policy
+
+                net, snapshot = self._net_to_register()
+                result.model_version = log_policy(self.tracker, net, {**meta, **snapshot})
+            self.tracker.finish(totals)
         result.episodes, result.steps = self.episodes, self.steps
         result.updates, result.wall_seconds = self.learner.updates, wall
         result.rewards = list(self.rewards)
@@ -450,23 +494,11 @@ class Trainer:
     def _log_interval(self, eps: float, sps: float, ts: int) -> None:
         s = self.steps
         recs = [["epsilon", eps, s, ts], ["steps_per_second", sps, s, ts]]
-        if self._loss_acc:
-            recs += [
-                ["loss", float(np.mean(self._loss_acc)), s, ts],
-                ["q_mean", float(np.mean(self._q_acc)), s, ts],
-                ["updates", self.learner.updates, s, ts],
-            ]
-            self._loss_acc, self._q_acc = [], []
+        if self._measured:  # each quantity the learner measured, averaged over the interval
+            recs += [[key, float(np.mean(v)), s, ts] for key, v in self._measured.items()]
+            recs.append(["updates", self.learner.updates, s, ts])
+            self._measured = {}
         self.pending += recs
-
-
-def _ewma(x: list[float], alpha: float = 0.1) -> float:
-    if not x:
-        return float("nan")
-    m = x[0]
-    for v in x[1:]:
-        m = alpha * v + (1 - alpha) * m
-    return m
 
 
 def train(cfg: RunConfig, tracking_uri: str | None = None, progress: bool = True, **kw):

@@ -13,7 +13,8 @@ from mlflow.tracking import MlflowClient
 from optuna.trial import TrialState
 
 from pongexp.config import ConfigError, load_study
-from pongexp.tune import optuna_study_name, parse_tune_table, tune
+from pongexp.tune import parse_tune_table, tune
+from pongexp.tune_study import optuna_study_name
 from pongexp.workqueue import open_storage
 
 pytestmark = pytest.mark.slow

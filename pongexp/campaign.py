@@ -1,0 +1,153 @@
+"""What grids and tuning both stand on: the store pre-flight, the worker loop, local workers.
+
+A campaign is a set of cells (grid cells, tuning trials) on an Optuna queue (``workqueue``).
+Each command first checks both stores (``open_stores``); a worker takes one trial at a time
+(``serve``) and runs its cell (``run_cell``); ``grid`` and ``tune`` start N local workers as
+``pongexp worker`` processes, show where they stand and stop them on Ctrl-C (``spawn``,
+``watch``, ``stop``).
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+from pongexp import workqueue
+from pongexp.tracking import experiment_id, init_store, mlflow_client
+
+WATCH_EVERY_S = 30.0  # a status line this often when stdout is not a terminal
+STOP_GRACE_S = 15.0  # what a worker gets to end its run and re-queue its trial
+
+
+@dataclass(frozen=True)
+class Stores:
+    """Both stores of a campaign, checked: the Optuna storage and the MLflow store."""
+
+    storage: Any  # an Optuna storage object
+    storage_url: str
+    tracking_uri: str
+    client: Any  # an MlflowClient on tracking_uri
+    experiment_id: str
+
+
+def open_stores(storage: str | None, tracking_uri: str | None, study: str) -> Stores:
+    """Check the Optuna storage first (an unreachable one fails before anything is written),
+    then create and migrate the MLflow store and the study's experiment, once, before any
+    worker starts. Raises StorageError / TrackingError (one line)."""
+    storage_obj = workqueue.open_storage(storage)
+    uri = init_store(tracking_uri)
+    client = mlflow_client(uri)
+    exp_id = experiment_id(client, study, uri)
+    return Stores(storage_obj, workqueue.resolve_storage(storage), uri, client, exp_id)
+
+
+# --- one worker ------------------------------------------------------------------------------
+def serve(
+    optuna_study,
+    objective: Callable,
+    *,
+    more: Callable[[], bool],
+    catch: tuple[type[Exception], ...] = (Exception,),
+    callbacks: Sequence[Callable] = (),
+) -> int:
+    """Take trials of ``optuna_study`` one at a time while ``more()``; returns how many.
+
+    ``optimize(n_trials=1)`` pops a waiting (enqueued) trial atomically, or asks the sampler
+    for a new one, and runs the heartbeat on RDB storages. A failure is recorded on its trial,
+    not logged (the caller says it in one line)."""
+    import optuna
+
+    optuna.logging.set_verbosity(optuna.logging.ERROR)
+    taken = 0
+    while more():
+        optuna_study.optimize(objective, n_trials=1, catch=catch, callbacks=list(callbacks))
+        taken += 1
+    return taken
+
+
+def claim(trial) -> None:
+    """Record on ``trial`` who runs it (host, pid, start time), so a dead worker is found."""
+    for key, value in workqueue.worker_identity().items():
+        trial.set_user_attr(key, value)
+
+
+def failure_reason(error: BaseException) -> str:
+    """The one-line reason a trial failed, as its ``error`` attribute holds it."""
+    return f"{type(error).__name__}: {error}"[:500]
+
+
+def run_cell(trial, trainer):
+    """Run ``trainer`` (one cell) as ``trial``'s work; returns its TrainResult.
+
+    A failure is recorded as the trial's ``error``; a stop on purpose (``StopTraining``, a
+    pruned trial) is not a failure. The run id is recorded once the run is known."""
+    from pongexp.train import StopTraining
+
+    try:
+        result = trainer.run()
+    except StopTraining:
+        raise
+    except Exception as e:
+        trial.set_user_attr("error", failure_reason(e))
+        raise
+    trial.set_user_attr("run_id", result.run_id)
+    return result
+
+
+# --- local workers ---------------------------------------------------------------------------
+def spawn(workers: int, args: list[str], per_worker: Callable[[int], list[str]] | None = None):
+    """Start ``workers`` local ``pongexp worker ARGS`` processes, each with ``cores / workers``
+    torch threads; ``per_worker(i)`` adds the arguments of worker i."""
+    threads, env = workqueue.worker_threads(workers)
+    base = [sys.executable, "-m", "pongexp.cli", "worker", *args, "--threads", str(threads)]
+    return [
+        subprocess.Popen([*base, *(per_worker(i) if per_worker else [])], env=env)
+        for i in range(workers)
+    ]
+
+
+def watch(procs: list[subprocess.Popen], status: Callable[[], str]) -> int:
+    """Show ``status()`` until every worker has exited: a live view on a terminal, else a line
+    every 30 s. Ctrl-C stops the workers (``stop``) and is raised again. Returns 0 when every
+    worker exited with 0, else 1."""
+    try:
+        if sys.stdout.isatty():
+            from rich.live import Live
+
+            with Live(refresh_per_second=1) as live:
+                while any(p.poll() is None for p in procs):
+                    live.update(status())
+                    time.sleep(2)
+        else:
+            last = time.monotonic()
+            while any(p.poll() is None for p in procs):
+                if time.monotonic() - last > WATCH_EVERY_S:
+                    last = time.monotonic()
+                    print(status(), flush=True)
+                time.sleep(1)
+    except KeyboardInterrupt:
+        stop(procs)
+        raise
+    return int(any(p.returncode != 0 for p in procs))
+
+
+def stop(procs: list[subprocess.Popen], grace_s: float = STOP_GRACE_S) -> None:
+    """Stop local workers: each had the Ctrl-C too (one process group) and gets ``grace_s`` to
+    end its run KILLED and re-queue its trial; one still running then gets SIGTERM, which
+    does the same, and is killed if it does not end within ``grace_s`` more."""
+    deadline = time.monotonic() + grace_s
+    for p in procs:
+        try:
+            p.wait(timeout=max(0.0, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            p.terminate()
+    for p in procs:
+        try:
+            p.wait(timeout=grace_s)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()

@@ -1,0 +1,153 @@
+"""The Optuna side of tuning: one study per method, its sampler and pruner, its trial counts.
+
+Each method (algorithm × memory) is tuned in the Optuna study ``{study}:tune:{algorithm}-
+{memory}`` (maximize). ``pongexp tune`` stores the study file's content and the trial count
+wanted as user attributes of each, so a worker on any machine needs only the storage URL and
+the study name (``pongexp worker --study NAME --tune``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass
+from typing import Any
+
+from pongexp.config import StudyConfig
+from pongexp.tune_config import TuneSpec
+from pongexp.workqueue import StorageError, open_storage, resolve_storage
+
+STUDY_ATTR = "study_config"  # the study file's tables, as JSON
+TARGET_ATTR = "target_trials"  # finished trials wanted per method
+
+
+def optuna_study_name(study: str, algorithm: str, memory: str) -> str:
+    """The Optuna study that tunes one method: ``{study}:tune:{algorithm}-{memory}``."""
+    return f"{study}:tune:{algorithm}-{memory}"
+
+
+def sampler(spec: TuneSpec, offset: int):
+    """The spec's TPE sampler, seeded with ``sampler_seed + offset``."""
+    import optuna
+
+    return optuna.samplers.TPESampler(
+        seed=spec.sampler_seed + offset, n_startup_trials=spec.sampler_startup_trials
+    )
+
+
+def pruner(spec: TuneSpec):
+    """The spec's pruner: median, hyperband (over the episode budget) or none."""
+    import optuna
+
+    if spec.pruner == "median":
+        return optuna.pruners.MedianPruner(
+            n_startup_trials=spec.pruner_startup_trials, n_warmup_steps=spec.pruner_warmup_steps
+        )
+    if spec.pruner == "hyperband":
+        episodes = dict(spec.budget).get("episodes", 0)
+        return optuna.pruners.HyperbandPruner(
+            min_resource=spec.pruner_min_resource,
+            max_resource=episodes if episodes else "auto",
+            reduction_factor=spec.pruner_reduction_factor,
+        )
+    return optuna.pruners.NopPruner()
+
+
+def open_method_study(storage, name: str, spec: TuneSpec):
+    """Create or load one method's Optuna study (maximize) with the spec's sampler and pruner."""
+    import optuna
+
+    return optuna.create_study(
+        study_name=name,
+        storage=storage,
+        load_if_exists=True,
+        direction="maximize",
+        sampler=sampler(spec, 0),
+        pruner=pruner(spec),
+    )
+
+
+def publish(method_study, study: StudyConfig, target: int) -> None:
+    """Store what a worker elsewhere needs on ``method_study``: the study's tables, the target."""
+    tables = dataclasses.asdict(study)
+    method_study.set_user_attr(STUDY_ATTR, json.dumps(tables, default=str))
+    method_study.set_user_attr(TARGET_ATTR, target)
+
+
+def published_study(storage: str | None, study: str) -> tuple[StudyConfig, int]:
+    """The study and target that ``pongexp tune`` stored for ``study``; a StorageError (one
+    line) if it never tuned a study of that name in ``storage``."""
+    import optuna
+
+    prefix = f"{study}:tune:"
+    summaries = optuna.get_all_study_summaries(
+        open_storage(storage, read_only=True), include_best_trial=False
+    )
+    for summary in summaries:
+        if summary.study_name.startswith(prefix) and STUDY_ATTR in summary.user_attrs:
+            tables = json.loads(summary.user_attrs[STUDY_ATTR])
+            return StudyConfig(**tables), int(summary.user_attrs[TARGET_ATTR])
+    raise StorageError(
+        f"no tuning study named {study!r} in storage {resolve_storage(storage)!r} "
+        "(queue it first with `pongexp tune STUDY_FILE`)"
+    )
+
+
+@dataclass
+class TrialCounts:
+    """Trials of one Optuna study by state."""
+
+    complete: int = 0
+    pruned: int = 0
+    failed: int = 0
+    running: int = 0
+    waiting: int = 0
+
+    @property
+    def finished(self) -> int:
+        return self.complete + self.pruned
+
+
+def count_trials(method_study) -> TrialCounts:
+    """How many trials of ``method_study`` are in each state (failed: FAIL with an ``error``;
+    a surplus or interrupted trial is not counted)."""
+    counts = TrialCounts()
+    for trial in method_study.get_trials(deepcopy=False):
+        state = trial.state.name
+        if state == "COMPLETE":
+            counts.complete += 1
+        elif state == "PRUNED":
+            counts.pruned += 1
+        elif state == "RUNNING":
+            counts.running += 1
+        elif state == "WAITING":
+            counts.waiting += 1
+        elif state == "FAIL" and "error" in trial.user_attrs:
+            counts.failed += 1
+    return counts
+
+
+def best_trial(method_study):
+    """The complete trial of highest value (the earlier one on ties), or None."""
+    done = [t for t in method_study.get_trials(deepcopy=False) if t.state.name == "COMPLETE"]
+    return max(done, key=lambda t: (t.value, -t.number)) if done else None
+
+
+def format_params(params: dict[str, Any]) -> str:
+    """``lr=0.0001, eps_end=0.02``: parameters in one line, floats to 3 digits."""
+    return ", ".join(
+        f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}" for k, v in params.items()
+    )
+
+
+def trial_line(trial) -> str:
+    """One line about a finished trial."""
+    params = format_params(trial.params)
+    if trial.state.name == "COMPLETE":
+        return f"trial {trial.number} complete, value {trial.value:+.2f} ({params})"
+    if trial.state.name == "PRUNED":
+        last = max(trial.intermediate_values, default=None)
+        at = f" after {last + 1} episode(s)" if last is not None else ""
+        return f"trial {trial.number} pruned{at} ({params})"
+    reason = trial.user_attrs.get("error", "interrupted")
+    return f"trial {trial.number} failed: {reason} ({params})"

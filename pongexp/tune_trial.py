@@ -1,0 +1,267 @@
+"""One tuning trial and the worker that runs them: sample, train, report, prune, record.
+
+A trial is a short training run (the ``[tune]`` budget) with sampled values, tracked as an
+MLflow run nested under its method's parent run (tags ``pongexp.trial``,
+``pongexp.optuna_study``). The training loop reports the objective every ``report_every``
+episodes; a pruned trial is PRUNED in Optuna and KILLED in MLflow (``pongexp.pruned``); a
+diverged one (NaN loss) or one without a value is FAIL, the reason in its ``error``.
+
+Crash safety: ``trials`` counts finished (COMPLETE + PRUNED) trials, so a worker runs only what
+is missing; a trial whose worker died on this host, or that was interrupted, is re-queued with
+the same params and resumes the same MLflow run (same cell key) from its checkpoint.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass
+from typing import Any
+
+from pongexp import workqueue
+from pongexp.campaign import Stores, claim, failure_reason, run_cell, serve
+from pongexp.config import ConfigError, RunConfig, StudyConfig
+from pongexp.stats import recent_mean
+from pongexp.tracking import TAG, RunTracker
+from pongexp.tune_config import TuneSpec
+from pongexp.tune_parent import log_parent, parent_run
+from pongexp.tune_study import (
+    count_trials,
+    open_method_study,
+    optuna_study_name,
+    sampler,
+    trial_line,
+)
+
+
+@dataclass(frozen=True)
+class TrialConfig(RunConfig):
+    """A RunConfig whose MLflow cell key is kept apart from the grid's: a trial that happens to
+    have a grid cell's exact values must never be taken for that cell's (registered) run."""
+
+    @property
+    def cell_key(self) -> str:
+        return f"tune-{super().cell_key}"
+
+
+def trial_config(
+    study: StudyConfig, spec: TuneSpec, method: tuple[str, str], params: dict[str, Any]
+) -> TrialConfig:
+    """The config of one trial: the study's values, the trial budget, the sampled params."""
+    algorithm, memory = method
+    values = {"algorithm": algorithm, "memory": memory, **dict(spec.budget), **params}
+    cfg = study.run_config({**values, "register_model": False})
+    return TrialConfig(**dataclasses.asdict(cfg))
+
+
+class TrialTracker(RunTracker):
+    """The trial's nested run; a resumed run is re-pointed at the trial that resumes it."""
+
+    def __init__(self, cfg: RunConfig, uri: str, trial, tags: dict[str, Any]):
+        super().__init__(cfg, uri, extra_tags=tags)
+        self.trial = trial
+
+    def start(self) -> None:
+        super().start()
+        if self.status != "new":  # a re-queued trial continues the run of an interrupted one
+            self.set_tags(self.extra_tags)
+        self.client.update_run(self.run_id, name=f"trial-{self.trial.number:03d}")
+        self.trial.set_user_attr("run_id", self.run_id)
+
+
+class Reporter:
+    """``Trainer(on_episode=...)``: report the training reward to the trial and prune."""
+
+    def __init__(self, trial, spec: TuneSpec):
+        self.trial, self.spec = trial, spec
+        self.pruned_at: int | None = None
+
+    def __call__(self, index: int, rewards: list[float]) -> None:
+        from pongexp.train import StopTraining
+
+        if (index + 1) % self.spec.report_every:
+            return
+        value = training_value(rewards, self.spec.last_k)
+        self.trial.report(value, step=index)
+        if self.trial.should_prune():
+            self.pruned_at = index
+            raise StopTraining(f"pruned at episode {index} (value {value:+.2f})")
+
+
+class NoResult(RuntimeError):
+    """A trial that cannot give a value (e.g. no episode finished); it ends FAIL."""
+
+
+class Surplus(RuntimeError):
+    """Another worker took the last trial wanted; this one ends FAIL without running."""
+
+
+def training_value(rewards: list[float], last_k: int) -> float:
+    """The ``train_reward`` objective: the mean of the last ``last_k`` training episodes."""
+    if not rewards:
+        raise NoResult("no training episode finished within the trial budget")
+    return recent_mean(rewards, last_k)
+
+
+def _is_surplus(trial, target: int) -> bool:
+    """Whether ``target`` trials numbered before ``trial`` are finished or running."""
+    ahead = [
+        t
+        for t in trial.study.get_trials(deepcopy=False)
+        if t.number < trial.number and t.state.name in ("COMPLETE", "PRUNED", "RUNNING")
+    ]
+    return len(ahead) >= target
+
+
+def evaluate_net(net, cfg: RunConfig, games: int, seed: int) -> float:
+    """Mean reward of ``games`` greedy Pong games played by ``net`` (a copy, on the CPU)."""
+    from pongexp.env import PongVecEnv
+    from pongexp.evaluate import play_net
+
+    env = PongVecEnv(cfg, min(games, max(cfg.num_envs, 1)))
+    try:
+        return float(play_net(net, env, games, seed).mean())
+    finally:
+        env.close()
+
+
+def _value_of_finished_run(trainer, tracker: RunTracker, spec: TuneSpec) -> float:
+    """The objective of a run that had finished before this trial (its worker died after
+    training): the logged value, else recomputed from its metrics or its final checkpoint."""
+    from pongexp import checkpoint
+
+    history = tracker.client.get_metric_history(tracker.run_id, "tune_objective")
+    if history:
+        return float(max(history, key=lambda m: m.timestamp).value)
+    if spec.objective == "train_reward":
+        episodes = tracker.client.get_metric_history(tracker.run_id, "episode_reward")
+        rewards = [m.value for m in sorted(episodes, key=lambda m: m.step)]
+        return training_value(rewards, spec.last_k)
+    state = checkpoint.load(tracker.client, tracker.run_id)
+    if state is None:
+        raise NoResult("the finished run has no checkpoint to evaluate")
+    trainer.net.load_state_dict(state["net"])
+    return evaluate_net(trainer.net, trainer.cfg, spec.eval_games, spec.eval_seed)
+
+
+def _objective(study, spec, method, stores: Stores, parent_id: str, threads: int, target: int):
+    import optuna
+
+    from pongexp.train import StopTraining, Trainer
+
+    name = optuna_study_name(study.name, *method)
+
+    def objective(trial: optuna.Trial) -> float:
+        if _is_surplus(trial, target):  # two workers asked for the last trial at once
+            fixed = trial.user_attrs.get(workqueue.QUEUED_PARAMS)
+            if fixed is not None:  # it was a queued trial: queue it again
+                trial.study.enqueue_trial(fixed, user_attrs=dict(trial.user_attrs))
+            trial.set_user_attr("surplus", True)
+            raise Surplus("the trial count was reached by other workers")
+        claim(trial)
+        params = {dim.name: dim.suggest(trial) for dim in spec.space}
+        try:
+            cfg = trial_config(study, spec, method, params)
+        except ConfigError as e:  # e.g. a sampled eps_end above a sampled eps_start
+            trial.set_user_attr("error", failure_reason(e))
+            raise NoResult(f"invalid parameter combination: {e}") from None
+        if threads:
+            cfg = cfg.replace(torch_threads=threads)
+        tags = {
+            "mlflow.parentRunId": parent_id,
+            f"{TAG}trial": trial.number,
+            f"{TAG}optuna_study": name,
+        }
+        tracker = TrialTracker(cfg, stores.tracking_uri, trial, tags)
+        reporter = Reporter(trial, spec)
+        trainer = Trainer(cfg, tracker=tracker, progress=False, on_episode=reporter)
+        trained = False
+        try:
+            result = run_cell(trial, trainer)
+            trained = True
+            if result.status == "skipped":
+                value = _value_of_finished_run(trainer, tracker, spec)
+            elif spec.objective == "eval":
+                value = evaluate_net(trainer.net, cfg, spec.eval_games, spec.eval_seed)
+            else:
+                value = training_value(result.rewards, spec.last_k)
+        except StopTraining as e:  # pruned: the trainer logged its curve and ended it KILLED
+            pruned = {f"{TAG}pruned": "true", f"{TAG}pruned_at_episode": reporter.pruned_at}
+            tracker.set_tags(pruned)
+            raise optuna.TrialPruned(str(e)) from None
+        except KeyboardInterrupt:  # keep the params: the next call resumes this run
+            trial.study.enqueue_trial(
+                trial.params,
+                user_attrs={"requeued_from": trial.number, workqueue.QUEUED_PARAMS: trial.params},
+            )
+            raise
+        except Exception as e:
+            trial.set_user_attr("error", failure_reason(e))
+            trainer.flush_metrics()
+            if trained:  # the trainer ended the run FINISHED, but the trial has no value
+                tracker.fail(failure_reason(e))
+            raise
+        tracker.log_records([("tune_objective", value, 0, int(time.time() * 1000))])
+        trial.set_user_attr("episodes", result.episodes)
+        trial.set_user_attr("steps", result.steps)
+        return value
+
+    return objective
+
+
+def prepare_method(stores: Stores, study: StudyConfig, spec: TuneSpec, method, target: int):
+    """The method's Optuna study (enqueued points added once) and its MLflow parent run."""
+    name = optuna_study_name(study.name, *method)
+    method_study = open_method_study(stores.storage, name, spec)
+    for point in spec.enqueue:
+        method_study.enqueue_trial(
+            dict(point), user_attrs={workqueue.QUEUED_PARAMS: dict(point)}, skip_if_exists=True
+        )
+    parent_id = parent_run(stores.client, stores.experiment_id, name, method, spec)
+    log_parent(stores.client, parent_id, method_study, target)
+    return method_study, parent_id
+
+
+def run_tune_worker(
+    study: StudyConfig, stores: Stores, target: int, threads: int = 0, worker_index: int = 0
+) -> int:
+    """Run trials of each method of ``study`` in turn until it has ``target`` finished ones.
+
+    Any number of these may run at once, on this machine (journal storage) or on many
+    (PostgreSQL). Returns the number of trials this worker ran."""
+    import optuna
+
+    from pongexp.train import TrainingDiverged
+    from pongexp.tune_config import parse_tune_table
+
+    spec = parse_tune_table(study)
+    max_failures = spec.max_failures or target
+    ran = 0
+    for method in spec.methods:
+        method_study, parent_id = prepare_method(stores, study, spec, method, target)
+        objective = _objective(study, spec, method, stores, parent_id, threads, target)
+        label = "-".join(method)
+
+        def after_trial(s, trial, parent_id=parent_id, label=label):
+            log_parent(stores.client, parent_id, s, target)
+            if not trial.user_attrs.get("surplus"):
+                print(f"{label}: {trial_line(trial)}", flush=True)
+
+        def more(method_study=method_study, label=label) -> bool:
+            optuna.storages.fail_stale_trials(method_study)  # RDB: dead workers' trials re-queued
+            workqueue.recover_dead_local(method_study)
+            counts = count_trials(method_study)
+            if counts.finished + counts.running >= target:
+                return False
+            if counts.failed >= max_failures:
+                print(f"{label}: {counts.failed} failed trials (max_failures); giving up")
+                return False
+            # seeded by history, so a resumed or repeated study samples reproducibly
+            history = len(method_study.get_trials(deepcopy=False))
+            method_study.sampler = sampler(spec, history + 7919 * worker_index)
+            return True
+
+        catch = (TrainingDiverged, NoResult, Surplus)
+        ran += serve(method_study, objective, more=more, catch=catch, callbacks=[after_trial])
+        log_parent(stores.client, parent_id, method_study, target)
+    return ran
