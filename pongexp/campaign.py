@@ -17,6 +17,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from pongexp import workqueue
+from pongexp.runtime import StopTraining
 from pongexp.tracking import experiment_id, init_store, mlflow_client
 
 WATCH_EVERY_S = 30.0  # a status line this often when stdout is not a terminal
@@ -85,8 +86,6 @@ def run_cell(trial, trainer):
 
     A failure is recorded as the trial's ``error``; a stop on purpose (``StopTraining``, a
     pruned trial) is not a failure. The run id is recorded once the run is known."""
-    from pongexp.train import StopTraining
-
     try:
         result = trainer.run()
     except StopTraining:

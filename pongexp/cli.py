@@ -7,6 +7,7 @@ print one line ``error: ...`` and exit with status 2.
 from __future__ import annotations
 
 import os
+import signal
 import sys
 from collections.abc import Callable
 from functools import wraps
@@ -16,6 +17,7 @@ import typer
 
 from pongexp.checkpoint import CheckpointError
 from pongexp.config import ConfigError, RunConfig, check_study_name, load_study, parse_override
+from pongexp.runtime import Terminated
 
 app = typer.Typer(
     add_completion=False,
@@ -48,9 +50,10 @@ def one_line_errors(fn: Callable) -> Callable:
         except _user_errors() as e:
             typer.echo(f"error: {e}", err=True)
             raise typer.Exit(2) from None
-        except KeyboardInterrupt:
+        except KeyboardInterrupt as e:  # Ctrl-C, or SIGTERM in a training run (Terminated)
             typer.echo("interrupted: progress up to the last checkpoint is kept", err=True)
-            raise typer.Exit(130) from None
+            code = signal.SIGTERM if isinstance(e, Terminated) else signal.SIGINT
+            raise typer.Exit(128 + code) from None
 
     return wrapper
 
@@ -259,16 +262,17 @@ def report(
     """Registered models -> test games -> the paper's tables, figures and better statistics."""
     from pathlib import Path
 
-    from pongexp import report as rep
+    from pongexp.report import build, log_report_run
+    from pongexp.report_files import check_out, print_tables, write
 
     _check_game_seed(seed)
     name = load_study(study).name if study.endswith(".toml") else check_study_name(study)
     folder = Path(out or f"reports/{name}")
-    rep.check_out(folder)  # before the games, not after them
-    r = rep.build(name, games, tracking_uri, seed, ewma, replay, gif)
-    rep.write(r, folder)
-    rep.print_tables(r)
-    run_id = rep.log_report_run(r, folder, tracking_uri)
+    check_out(folder)  # before the games, not after them
+    built = build(name, games, tracking_uri, seed, ewma, replay, gif)
+    write(built, folder)
+    print_tables(built)
+    run_id = log_report_run(built, folder, tracking_uri)
     typer.echo(f"report written to {folder}/report.html (and .md, CSVs, PNGs); run {run_id}")
 
 

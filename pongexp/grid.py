@@ -56,7 +56,7 @@ def prepare(study: StudyConfig, storage: str | None, tracking_uri: str | None):
     open_stores(storage, tracking_uri, study.name)
     cell_queue = open_queue(storage, study.name)
     recovered = workqueue.recover_dead_local(cell_queue)
-    cells = [(c.cell_key, c.run_name, dataclasses.asdict(c)) for c in study.cells()]
+    cells = [(cell.cell_key, cell.run_name, dataclasses.asdict(cell)) for cell in study.cells()]
     return cell_queue, workqueue.enqueue_missing(cell_queue, cells), recovered
 
 

@@ -30,7 +30,14 @@ from typing import Any
 import torch
 
 from pongexp.nets import ExportedPolicy, QNetwork
-from pongexp.tracking import TrackingError, first_line, init_store, quiet_mlflow, resolve_uri
+from pongexp.tracking import (
+    TrackingError,
+    first_line,
+    init_store,
+    mlflow_client,
+    quiet_mlflow,
+    resolve_uri,
+)
 from pongexp.untrusted import read_json
 
 FORMAT = "pongexp-policy"
@@ -90,6 +97,23 @@ def save_model(path: str, mlflow_model, net: QNetwork, meta: dict[str, Any], **_
     mlflow_model.save(str(Path(path) / MLMODEL_FILE_NAME))
 
 
+def policy_meta(cfg, frame_shape: tuple[int, int], n_actions: int) -> dict[str, Any]:
+    """What a registered policy records of its run: the method, the env settings its inputs
+    depend on, the study and the seed."""
+    return {
+        "algorithm": cfg.algorithm,
+        "memory": cfg.memory,
+        "obs_shape": [cfg.frame_stack, *frame_shape],
+        "n_actions": n_actions,
+        "game": cfg.game,
+        "frame_skip": cfg.frame_skip,
+        "repeat_action_probability": cfg.repeat_action_probability,
+        "max_episode_frames": cfg.max_episode_frames,
+        "study": cfg.study,
+        "seed": cfg.seed,
+    }
+
+
 def log_policy(tracker, net: QNetwork, meta: dict[str, Any]) -> str:
     """Log ``net`` as the model of the tracker's run and register it as a version of
     ``pong-{algorithm}-{memory}``, tagged with the cell (study, seed, ...) and the run id;
@@ -127,9 +151,9 @@ def log_policy(tracker, net: QNetwork, meta: dict[str, Any]) -> str:
         if e.error_code not in ("RESOURCE_ALREADY_EXISTS", "ALREADY_EXISTS"):
             raise
     tags = {**cell_tags(tracker.cfg), "pongexp.run_id": run_id}
-    version = client.create_model_version(
-        name,
-        f"models:/{logged.model_id}",
+    version = client.create_model_version(  # the source is the model's artifact location:
+        name,  # a `models:/m-ID` source makes MLflow look it up on the global tracking URI
+        logged.artifact_location,
         run_id=run_id,
         tags=tags,
         await_creation_for=60,
@@ -167,30 +191,50 @@ def _is_local(model_uri: str) -> bool:
     return not re.match(r"^[A-Za-z][A-Za-z0-9+.-]*:", model_uri)
 
 
-def _fetch(model_uri: str, name: str, dst: str, tracking_uri: str) -> Path:
-    """One file of the model, as a local path (downloaded unless the model is a folder)."""
-    if _is_local(model_uri):
-        p = Path(model_uri) / name
-        if not Path(model_uri).is_dir():
+def _source(model_uri: str, tracking_uri: str) -> str:
+    """Where the files of ``model_uri`` are: a ``models:`` URI (version, alias, logged model)
+    resolved through a client on ``tracking_uri`` (MLflow's own resolution would read the
+    global registry URI); any other URI as it is."""
+    if not model_uri.startswith("models:"):
+        return model_uri
+    from mlflow.store.artifact.models_artifact_repo import ModelsArtifactRepository
+    from mlflow.store.artifact.utils.models import get_model_name_and_version
+
+    base, inner = ModelsArtifactRepository.split_models_uri(model_uri)
+    client = mlflow_client(tracking_uri)
+    try:
+        found = get_model_name_and_version(client, base)
+        if len(found) == 1:  # models:/m-ID, a logged model
+            root = client.get_logged_model(found[0]).artifact_location
+        else:
+            root = client.get_model_version_download_uri(*found)
+    except Exception as e:  # noqa: BLE001 - no such model or version, unreachable store
+        raise ModelLoadError(f"cannot load model {model_uri!r}: {first_line(e)}") from None
+    return f"{root.rstrip('/')}/{inner}" if inner else root
+
+
+def _fetch(model_uri: str, source: str, name: str, dst: str, tracking_uri: str) -> Path:
+    """One file of the model at ``source``, as a local path (downloaded unless the model is a
+    folder); ``model_uri`` names it in errors."""
+    if _is_local(source):
+        if not Path(source).is_dir():
             raise ModelLoadError(f"cannot load model {model_uri!r}: no such model folder")
-        return p
+        return Path(source) / name
     import mlflow.artifacts
 
-    uri = model_uri.rstrip("/") + "/" + name
-    try:
-        return Path(
-            mlflow.artifacts.download_artifacts(
-                artifact_uri=uri, dst_path=dst, tracking_uri=tracking_uri
-            )
+    def download(file: str) -> Path:
+        uri = f"{source.rstrip('/')}/{file}"
+        got = mlflow.artifacts.download_artifacts(
+            artifact_uri=uri, dst_path=dst, tracking_uri=tracking_uri, registry_uri=tracking_uri
         )
-    except Exception as e:  # noqa: BLE001 - not found, no such version, unreachable store
+        return Path(got)
+
+    try:
+        return download(name)
+    except Exception as e:  # noqa: BLE001 - not found, unreachable store
         if name == POLICY_FILE:
             try:  # the model exists but is not ours: say so
-                mlflow.artifacts.download_artifacts(
-                    artifact_uri=model_uri.rstrip("/") + "/MLmodel",
-                    dst_path=dst,
-                    tracking_uri=tracking_uri,
-                )
+                download("MLmodel")
             except Exception:  # noqa: BLE001
                 raise ModelLoadError(f"cannot load model {model_uri!r}: {first_line(e)}") from None
             return Path(dst) / POLICY_FILE  # absent: reported by the caller
@@ -274,9 +318,10 @@ def load_policy(model_uri: str, tracking_uri: str | None = None) -> Policy:
             init_store(uri)
         except TrackingError as e:
             raise ModelLoadError(f"cannot load model {model_uri!r}: {e}") from None
+    source = _source(model_uri, uri)
     with tempfile.TemporaryDirectory() as tmp:
-        policy = _check_policy(model_uri, _fetch(model_uri, POLICY_FILE, tmp, uri))
-        net = _load_weights(model_uri, _fetch(model_uri, WEIGHTS_FILE, tmp, uri), policy)
+        policy = _check_policy(model_uri, _fetch(model_uri, source, POLICY_FILE, tmp, uri))
+        net = _load_weights(model_uri, _fetch(model_uri, source, WEIGHTS_FILE, tmp, uri), policy)
     meta = {
         **policy.get("meta", {}),
         "memory": policy["memory"],

@@ -8,7 +8,6 @@ does not replay them unless ``replay=True``.
 
 from __future__ import annotations
 
-import base64
 import io
 import json
 import tempfile
@@ -314,221 +313,18 @@ def build(
     )
 
 
-def _md(df: pd.DataFrame) -> str:
-    if df.empty:
-        return "_(none)_"
-    cols = list(df.columns)
-    lines = ["| " + " | ".join(map(str, cols)) + " |", "|" + "---|" * len(cols)]
-    for _, row in df.iterrows():
-        lines.append("| " + " | ".join(_fmt(v) for v in row) + " |")
-    return "\n".join(lines)
-
-
-def _fmt(v) -> str:
-    if isinstance(v, (bool, np.bool_)):
-        return "yes" if v else "no"
-    if isinstance(v, (float, np.floating)):
-        if np.isnan(v):
-            return ""
-        if float(v).is_integer() and abs(v) >= 1:  # counts (episodes, seeds, steps)
-            return f"{v:,.0f}"
-        if abs(v) >= 100:
-            return f"{v:,.0f}"
-        return f"{v:.3g}" if abs(v) < 1e-2 and v != 0 else f"{v:.3f}"
-    return str(v)
-
-
-def _html_formatters(df: pd.DataFrame) -> dict:
-    """Format every float column of ``df`` the way the terminal tables do."""
-    return {c: _fmt for c in df.columns if pd.api.types.is_float_dtype(df[c])}
-
-
-def _sections(r: Report) -> list[tuple[str, str, pd.DataFrame | None, str | None]]:
-    """(title, text, table, figure name) in report order."""
-    t4 = r.table4
-    return [
-        ("Table 1: training steps and time", "Per run, from the MLflow runs.", r.table1, None),
-        ("Table 1 (mean over seeds)", "", r.table1_mean, None),
-        (
-            "Table 2: training reward (EWMA)",
-            "Mean over seeds; the band spans the seeds.",
-            None,
-            "fig_training.png",
-        ),
-        (
-            "Table 3: test rewards",
-            f"{r.games} greedy test games per model.",
-            None,
-            "fig_test_hist.png",
-        ),
-        (
-            "Table 4: one-sided Mann-Whitney U tests",
-            "Direction by sample mean (the paper's rule); test games pooled over seeds. Reject at "
-            f"Bonferroni {0.05 / max(len(t4), 1):.4f} and with Holm's step-down.",
-            t4,
-            None,
-        ),
-        (
-            "Mean and IQM with 95% stratified bootstrap CIs",
-            "Resampling games within each seed's model (scipy.stats.bootstrap, percentile).",
-            r.ci,
-            None,
-        ),
-        (
-            "Probability of improvement",
-            "P(row > column) + 0.5 P(tie) over test games.",
-            r.poi.reset_index(names="method"),
-            None,
-        ),
-        (
-            "Tests on per-seed means",
-            "One value per seed and method, so the conclusion does "
-            "not rest on one model per method.",
-            r.per_seed,
-            None,
-        ),
-    ]
-
-
-def check_out(out: Path) -> None:
-    """Raise a one-line ReportError unless the report can be written into ``out`` (checked
-    before any game is played)."""
-    import os
-
-    if out.exists() and not out.is_dir():
-        raise ReportError(f"output folder {str(out)!r} is a file")
-    probe = out
-    while not probe.exists():
-        probe = probe.parent
-    if not probe.is_dir() or not os.access(probe, os.W_OK):
-        raise ReportError(f"output folder {str(out)!r} cannot be created in {str(probe)!r}")
-
-
-def write(r: Report, out: Path) -> list[Path]:
-    """Write report.md, report.html (self-contained), CSVs, PNGs and GIFs into ``out``."""
-    out.mkdir(parents=True, exist_ok=True)
-    files = []
-    for name, df in (
-        ("table1.csv", r.table1),
-        ("table1_mean.csv", r.table1_mean),
-        ("table4.csv", r.table4),
-        ("ci.csv", r.ci),
-        ("per_seed_tests.csv", r.per_seed),
-    ):
-        df.to_csv(out / name, index=False)
-        files.append(out / name)
-    r.poi.to_csv(out / "prob_improvement.csv")
-    rewards = pd.DataFrame(
-        [
-            {"method": m.method, "seed": m.seed, "version": m.version, "game": i, "reward": v}
-            for m in r.models
-            for i, v in enumerate(m.rewards)
-        ]
-    )
-    rewards.to_csv(out / "test_rewards.csv", index=False)
-    files += [out / "prob_improvement.csv", out / "test_rewards.csv"]
-    for name, data in {**r.figures, **r.gifs}.items():
-        (out / name).write_bytes(data)
-        files.append(out / name)
-    md = [f"# Report: study `{r.study}`", ""] + [f"> {n}" for n in r.notes]
-    html = [f"<h1>Report: study <code>{r.study}</code></h1>"]
-    html += [f"<p class='note'>{n}</p>" for n in r.notes]
-    for title, text, df, fig in _sections(r):
-        md += ["", f"## {title}", "", text]
-        html += [f"<h2>{title}</h2>", f"<p>{text}</p>"]
-        if df is not None and df.empty:
-            md += ["", "_(none: see the note at the top)_"]
-            html.append("<p><em>(none: see the note at the top)</em></p>")
-        elif df is not None:
-            md += ["", _md(df)]
-            html.append(
-                "<div class='wide'>"
-                + df.to_html(index=False, formatters=_html_formatters(df), na_rep="", border=0)
-                + "</div>"
-            )
-        if fig:
-            md += ["", f"![{title}]({fig})"]
-            html.append(
-                f"<img alt='{title}' src='data:image/png;base64,"
-                f"{base64.b64encode(r.figures[fig]).decode()}'>"
-            )
-    if r.gifs:
-        md += ["", "## One test game per method", ""]
-        html.append("<h2>One test game per method</h2><div class='gifs'>")
-        for name, data in r.gifs.items():
-            md.append(f"![{name}]({name})")
-            html.append(
-                f"<figure><img src='data:image/gif;base64,{base64.b64encode(data).decode()}'>"
-                f"<figcaption>{name}</figcaption></figure>"
-            )
-        html.append("</div>")
-    (out / "report.md").write_text("\n".join(md) + "\n")
-    style = (
-        "body{font-family:sans-serif;max-width:1100px;margin:2em auto;color:#222}"
-        "table{border-collapse:collapse;margin:1em 0}td,th{padding:4px 10px;"
-        "border-bottom:1px solid #ddd;text-align:right}th{background:#f3f3f3}"
-        "img{max-width:100%}.note{background:#fff6d5;padding:.5em}"
-        ".wide{overflow-x:auto}.wide table{font-size:90%}"
-        ".gifs{display:flex;gap:1em;flex-wrap:wrap}"
-    )
-    (out / "report.html").write_text(
-        f"<!doctype html><html><head><meta charset='utf-8'><title>pongexp report {r.study}"
-        f"</title><style>{style}</style></head><body>{''.join(html)}</body></html>"
-    )
-    return [out / "report.md", out / "report.html", *files]
-
-
-def log_report_run(r: Report, out: Path, tracking_uri: str | None) -> str:
+def log_report_run(report: Report, out: Path, tracking_uri: str | None) -> str:
     """A run named ``report`` in the study's experiment, holding every file as an artifact."""
     from pongexp.tracking import experiment_id
 
     uri = init_store(tracking_uri)
     client = mlflow_client(uri)
     run = client.create_run(
-        experiment_id(client, r.study, uri),
+        experiment_id(client, report.study, uri),
         run_name="report",
-        tags={"pongexp.study": r.study, "pongexp.report": "true"},
+        tags={"pongexp.study": report.study, "pongexp.report": "true"},
     )
-    client.log_param(run.info.run_id, "games", r.games)
+    client.log_param(run.info.run_id, "games", report.games)
     client.log_artifacts(run.info.run_id, str(out))
     client.set_terminated(run.info.run_id)
     return run.info.run_id
-
-
-def print_tables(r: Report) -> None:
-    """The main tables as rich tables in the terminal."""
-    from rich.console import Console
-    from rich.table import Table
-
-    con = Console()
-    # the terminal gets the columns that decide; the CSVs and report.html hold all of them
-    short = {
-        "Table 4: one-sided Mann-Whitney U (all columns: table4.csv)": (
-            r.table4,
-            [
-                "better",
-                "worse",
-                "mean_a",
-                "mean_b",
-                "p",
-                "reject_bonferroni",
-                "reject_holm",
-                "prob_improvement",
-            ],
-        ),
-        "Mean / IQM with 95% bootstrap CIs": (r.ci, None),
-        "Table 1 (mean over seeds)": (r.table1_mean, None),
-    }
-    for title, (df, cols) in short.items():
-        if df.empty:
-            continue
-        if cols:
-            df = df[[c for c in cols if c in df.columns]]
-        t = Table(title=title)
-        for col in df.columns:
-            t.add_column(str(col), overflow="fold")
-        for _, row in df.iterrows():
-            t.add_row(*(_fmt(v) for v in row))
-        con.print(t)
-    for n in r.notes:
-        con.print(f"[yellow]{n}[/yellow]")

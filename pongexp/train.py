@@ -2,12 +2,8 @@
 
 from __future__ import annotations
 
-import contextlib
 import json
 import math
-import signal
-import sys
-import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -21,43 +17,19 @@ from pongexp.env import FrameStacker, make_env
 from pongexp.learner import Learner, epsilon_at, epsilon_greedy
 from pongexp.nets import HIDDEN, QNetwork
 from pongexp.replay import ReplayBuffer
+from pongexp.runtime import (
+    Progress,
+    StopTraining,
+    Terminated,
+    TrainingDiverged,
+    resolve_device,
+    sigterm_interrupts,
+)
 from pongexp.stats import recent_mean, smoothed
 
 # Evaluation games during training are seeded apart from the training games and from the
 # report's test games (seeds from 0), so choosing the best snapshot never sees the test set.
 EVAL_SEED = 1 << 30
-
-
-class TrainingDiverged(RuntimeError):
-    """The loss became NaN or infinite."""
-
-
-class Terminated(KeyboardInterrupt):
-    """SIGTERM reached a training run: it ends as an interrupt does (run KILLED, checkpoint
-    kept, a tuning trial re-queued)."""
-
-
-@contextlib.contextmanager
-def sigterm_interrupts():
-    """While inside, SIGTERM raises ``Terminated`` in the main thread (elsewhere: no change)."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-
-    def handler(signum, frame):
-        signal.signal(signal.SIGTERM, signal.SIG_IGN)  # once: let the run end cleanly
-        raise Terminated("terminated (SIGTERM)")
-
-    previous = signal.signal(signal.SIGTERM, handler)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, previous)
-
-
-class StopTraining(Exception):
-    """Raised by an ``on_episode`` hook to end a run early for good (a pruned trial): the
-    trainer logs the metrics it holds and ends the run KILLED, tagged with the reason."""
 
 
 @dataclass
@@ -73,57 +45,6 @@ class TrainResult:
     rewards: list[float] = field(default_factory=list)
     model_version: str | None = None
     resumed_from: int | None = None
-
-
-def resolve_device(name: str) -> torch.device:
-    """``auto``: CUDA where torch sees a GPU, else the CPU."""
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name == "cuda" and not torch.cuda.is_available():
-        raise ValueError("device: cuda requested but torch sees no GPU")
-    return torch.device(name)
-
-
-class Progress:
-    """Episodes, smoothed reward and steps/s: a live bar on a terminal, else a line every 30 s."""
-
-    def __init__(self, total: int, label: str, enabled: bool = True):
-        self.enabled, self.total, self.label = enabled, total, label
-        self.bar = None
-        self._last = 0.0
-        if enabled and sys.stderr.isatty():
-            from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn
-            from rich.progress import Progress as RichProgress
-
-            self.bar = RichProgress(
-                TextColumn("[bold]{task.description}"),
-                BarColumn(),
-                MofNCompleteColumn(),
-                TextColumn("{task.fields[info]}"),
-                TimeElapsedColumn(),
-                transient=False,
-            )
-            self.task = self.bar.add_task(label, total=total or None, info="")
-            self.bar.start()
-
-    def update(
-        self, episodes: int, smooth: float, steps: int, sps: float, evaluated: float | None = None
-    ) -> None:
-        if not self.enabled:
-            return
-        info = f"reward(ewma) {smooth:+6.2f}  steps {steps:,}  {sps:,.0f} steps/s"
-        if evaluated is not None:
-            info += f"  eval {evaluated:+.1f}"
-        if self.bar is not None:
-            self.bar.update(self.task, completed=episodes, info=info)
-        elif time.monotonic() - self._last > 30:
-            self._last = time.monotonic()
-            tot = f"/{self.total}" if self.total else ""
-            print(f"{self.label}: episode {episodes}{tot}  {info}", file=sys.stderr, flush=True)
-
-    def close(self) -> None:
-        if self.bar is not None:
-            self.bar.stop()
 
 
 def replay_margins(cfg: RunConfig) -> tuple[int, int]:
@@ -453,23 +374,12 @@ class Trainer:
                 "wall_seconds": wall,
                 "total_updates": self.learner.updates,
             }
-            meta = {
-                "algorithm": cfg.algorithm,
-                "memory": cfg.memory,
-                "obs_shape": [cfg.frame_stack, *env.frame_shape],
-                "n_actions": env.n_actions,
-                "game": cfg.game,
-                "frame_skip": cfg.frame_skip,
-                "repeat_action_probability": cfg.repeat_action_probability,
-                "max_episode_frames": cfg.max_episode_frames,
-                "study": cfg.study,
-                "seed": cfg.seed,
-            }
             if cfg.register_model:
-                from pongexp.model_io import log_policy
+                from pongexp.model_io import log_policy, policy_meta
 
                 net, snapshot = self._net_to_register()
-                result.model_version = log_policy(self.tracker, net, {**meta, **snapshot})
+                meta = {**policy_meta(cfg, env.frame_shape, env.n_actions), **snapshot}
+                result.model_version = log_policy(self.tracker, net, meta)
             self.tracker.finish(totals)
         result.episodes, result.steps = self.episodes, self.steps
         result.updates, result.wall_seconds = self.learner.updates, wall

@@ -8,7 +8,7 @@ before anything is run.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 from pongexp.config import FIELDS, ConfigError, RunConfig, StudyConfig
@@ -43,35 +43,37 @@ class ParamSpace:
         )
 
 
+def _at_least(low: int) -> dict[str, int]:
+    return {"min": low}
+
+
 @dataclass(frozen=True)
 class TuneSpec:
     """A validated ``[tune]`` table. ``budget`` holds the per-trial episodes / total_steps."""
 
     methods: tuple[tuple[str, str], ...]
     space: tuple[ParamSpace, ...]
-    trials: int = 8
+    trials: int = field(default=8, metadata=_at_least(1))
     objective: str = "train_reward"
-    last_k: int = 10
-    eval_games: int = 10
-    eval_seed: int = 1000
-    report_every: int = 1
-    sampler_seed: int = 0
-    sampler_startup_trials: int = 5
+    last_k: int = field(default=10, metadata=_at_least(1))
+    eval_games: int = field(default=10, metadata=_at_least(1))
+    eval_seed: int = field(default=1000, metadata=_at_least(0))
+    report_every: int = field(default=1, metadata=_at_least(1))
+    sampler_seed: int = field(default=0, metadata=_at_least(0))
+    sampler_startup_trials: int = field(default=5, metadata=_at_least(0))
     pruner: str = "median"
-    pruner_startup_trials: int = 5
-    pruner_warmup_steps: int = 0
-    pruner_min_resource: int = 1
-    pruner_reduction_factor: int = 3
+    pruner_startup_trials: int = field(default=5, metadata=_at_least(0))
+    pruner_warmup_steps: int = field(default=0, metadata=_at_least(0))
+    pruner_min_resource: int = field(default=1, metadata=_at_least(1))
+    pruner_reduction_factor: int = field(default=3, metadata=_at_least(2))
     budget: tuple[tuple[str, int], ...] = ()
-    max_failures: int = 0  # 0: as many as `trials`
+    max_failures: int = field(default=0, metadata=_at_least(0))  # 0: as many as `trials`
     enqueue: tuple[tuple[tuple[str, Any], ...], ...] = ()
 
-    @property
-    def param_names(self) -> list[str]:
-        return [p.name for p in self.space]
 
-
-_INT_KEYS = {
+# the integer keys of [tune] and their lowest value
+_INT_KEYS = {f.name: f.metadata["min"] for f in fields(TuneSpec) if "min" in f.metadata}
+_KEYS = {
     "trials": 1,
     "last_k": 1,
     "eval_games": 1,
@@ -163,8 +165,8 @@ def _parse_dim(study: StudyConfig, name: str, raw: Any) -> ParamSpace:
         choices = raw["choices"]
         if not isinstance(choices, list) or not choices:
             raise ConfigError(f"{key}.choices: expected a non-empty list")
-        for c in choices:
-            check("choices", c)
+        for choice in choices:
+            check("choices", choice)
         return ParamSpace(name, "categorical", choices=tuple(choices))
     if ftype not in (int, float):
         raise ConfigError(f"{key}: {name} is a {ftype.__name__} field: give choices = [...]")

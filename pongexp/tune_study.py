@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import time
 from dataclasses import dataclass
 from typing import Any
 
@@ -19,6 +20,7 @@ from pongexp.workqueue import StorageError, open_storage, resolve_storage
 
 STUDY_ATTR = "study_config"  # the study file's tables, as JSON
 TARGET_ATTR = "target_trials"  # finished trials wanted per method
+PUBLISHED_ATTR = "published_at"  # when: a worker follows the latest `pongexp tune`
 
 
 def optuna_study_name(study: str, algorithm: str, memory: str) -> str:
@@ -72,6 +74,7 @@ def publish(method_study, study: StudyConfig, target: int) -> None:
     tables = dataclasses.asdict(study)
     method_study.set_user_attr(STUDY_ATTR, json.dumps(tables, default=str))
     method_study.set_user_attr(TARGET_ATTR, target)
+    method_study.set_user_attr(PUBLISHED_ATTR, time.time())
 
 
 def published_study(storage: str | None, study: str) -> tuple[StudyConfig, int]:
@@ -83,14 +86,18 @@ def published_study(storage: str | None, study: str) -> tuple[StudyConfig, int]:
     summaries = optuna.get_all_study_summaries(
         open_storage(storage, read_only=True), include_best_trial=False
     )
-    for summary in summaries:
-        if summary.study_name.startswith(prefix) and STUDY_ATTR in summary.user_attrs:
-            tables = json.loads(summary.user_attrs[STUDY_ATTR])
-            return StudyConfig(**tables), int(summary.user_attrs[TARGET_ATTR])
-    raise StorageError(
-        f"no tuning study named {study!r} in storage {resolve_storage(storage)!r} "
-        "(queue it first with `pongexp tune STUDY_FILE`)"
-    )
+    published = [
+        s.user_attrs
+        for s in summaries
+        if s.study_name.startswith(prefix) and PUBLISHED_ATTR in s.user_attrs
+    ]
+    if not published:
+        raise StorageError(
+            f"no tuning study named {study!r} in storage {resolve_storage(storage)!r} "
+            "(queue it first with `pongexp tune STUDY_FILE`)"
+        )
+    latest = max(published, key=lambda attrs: attrs[PUBLISHED_ATTR])
+    return StudyConfig(**json.loads(latest[STUDY_ATTR])), int(latest[TARGET_ATTR])
 
 
 @dataclass

@@ -15,15 +15,17 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
 from pongexp import workqueue
 from pongexp.campaign import Stores, claim, failure_reason, run_cell, serve
 from pongexp.config import ConfigError, RunConfig, StudyConfig
+from pongexp.runtime import StopTraining, TrainingDiverged
 from pongexp.stats import recent_mean
 from pongexp.tracking import TAG, RunTracker
-from pongexp.tune_config import TuneSpec
+from pongexp.tune_config import TuneSpec, parse_tune_table
 from pongexp.tune_parent import log_parent, parent_run
 from pongexp.tune_study import (
     count_trials,
@@ -61,9 +63,18 @@ class TrialTracker(RunTracker):
         super().__init__(cfg, uri, extra_tags=tags)
         self.trial = trial
 
+    def find(self) -> str:
+        status = super().find()
+        if status == "finished":  # its worker died after training: this trial takes it over
+            self._point_at_trial()
+        return status
+
     def start(self) -> None:
         super().start()
-        if self.status != "new":  # a re-queued trial continues the run of an interrupted one
+        self._point_at_trial()
+
+    def _point_at_trial(self) -> None:
+        if self.status != "new":  # a re-queued trial continues the run of an earlier one
             self.set_tags(self.extra_tags)
         self.client.update_run(self.run_id, name=f"trial-{self.trial.number:03d}")
         self.trial.set_user_attr("run_id", self.run_id)
@@ -77,8 +88,6 @@ class Reporter:
         self.pruned_at: int | None = None
 
     def __call__(self, index: int, rewards: list[float]) -> None:
-        from pongexp.train import StopTraining
-
         if (index + 1) % self.spec.report_every:
             return
         value = training_value(rewards, self.spec.last_k)
@@ -137,17 +146,26 @@ def _value_of_finished_run(trainer, tracker: RunTracker, spec: TuneSpec) -> floa
         episodes = tracker.client.get_metric_history(tracker.run_id, "episode_reward")
         rewards = [m.value for m in sorted(episodes, key=lambda m: m.step)]
         return training_value(rewards, spec.last_k)
-    state = checkpoint.load(tracker.client, tracker.run_id)
+    state = checkpoint.load(tracker.client, tracker.run_id, tracker.cfg.config_hash)
     if state is None:
         raise NoResult("the finished run has no checkpoint to evaluate")
     trainer.net.load_state_dict(state["net"])
     return evaluate_net(trainer.net, trainer.cfg, spec.eval_games, spec.eval_seed)
 
 
-def _objective(study, spec, method, stores: Stores, parent_id: str, threads: int, target: int):
+def _objective(
+    study: StudyConfig,
+    spec: TuneSpec,
+    method: tuple[str, str],
+    stores: Stores,
+    parent_id: str,
+    threads: int,
+    target: int,
+) -> Callable:
+    """The Optuna objective of one method: one trial, trained, reported, recorded."""
     import optuna
 
-    from pongexp.train import StopTraining, Trainer
+    from pongexp.train import Trainer
 
     name = optuna_study_name(study.name, *method)
 
@@ -209,7 +227,9 @@ def _objective(study, spec, method, stores: Stores, parent_id: str, threads: int
     return objective
 
 
-def prepare_method(stores: Stores, study: StudyConfig, spec: TuneSpec, method, target: int):
+def prepare_method(
+    stores: Stores, study: StudyConfig, spec: TuneSpec, method: tuple[str, str], target: int
+):
     """The method's Optuna study (enqueued points added once) and its MLflow parent run."""
     name = optuna_study_name(study.name, *method)
     method_study = open_method_study(stores.storage, name, spec)
@@ -230,9 +250,6 @@ def run_tune_worker(
     Any number of these may run at once, on this machine (journal storage) or on many
     (PostgreSQL). Returns the number of trials this worker ran."""
     import optuna
-
-    from pongexp.train import TrainingDiverged
-    from pongexp.tune_config import parse_tune_table
 
     spec = parse_tune_table(study)
     max_failures = spec.max_failures or target

@@ -58,7 +58,9 @@ def open_storage(url: str | None = None, read_only: bool = False):
             if path.is_dir():
                 raise StorageError(f"storage {url!r}: {str(path)!r} is a folder, not a file")
             if read_only and not path.is_file():
-                raise StorageError(f"storage {url!r}: {str(path)!r} does not exist (no grid yet)")
+                raise StorageError(
+                    f"storage {url!r}: {str(path)!r} does not exist (nothing queued yet)"
+                )
             return JournalStorage(JournalFileBackend(str(path)))
         if "://" not in url:
             raise StorageError(f"storage {url!r}: use journal:PATH or postgresql://...")

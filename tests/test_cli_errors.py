@@ -80,3 +80,30 @@ def test_corrupted_checkpoint_in_a_run_stops_the_resume(cli_env, tmp_path):
     assert len(lines) == 1 and "corrupted" in lines[0], out.stderr
     # what was recorded is still there
     assert len(c.get_metric_history(run_.info.run_id, "episode_reward")) == 1
+
+
+def test_worker_for_a_study_never_tuned_is_one_line_and_writes_nothing(cli_env, tmp_path):
+    import optuna
+
+    from pongexp.grid import queue_name
+    from pongexp.workqueue import open_storage
+
+    journal = tmp_path / "q.journal"
+    args = ["worker", "--study", "real", "--tune", "--storage", f"journal:{journal}"]
+    out = run(args, cli_env, tmp_path)
+    lines = out.stderr.strip().splitlines()
+    assert out.returncode == 2 and len(lines) == 1 and "does not exist" in lines[0], out.stderr
+    assert not journal.exists()
+    optuna.create_study(study_name=queue_name("real"), storage=open_storage(f"journal:{journal}"))
+    before = journal.read_bytes()
+    out = run(args, cli_env, tmp_path)  # a grid of that name is not a tuning study
+    lines = out.stderr.strip().splitlines()
+    assert out.returncode == 2 and len(lines) == 1, out.stderr
+    assert "no tuning study named 'real'" in lines[0] and "pongexp tune STUDY_FILE" in lines[0]
+    assert journal.read_bytes() == before
+
+
+def test_worker_help_covers_grids_and_tuning(cli_env, tmp_path):
+    out = run(["worker", "--help"], cli_env, tmp_path)
+    assert out.returncode == 0, out.stderr
+    assert "--tune" in out.stdout and "--worker-index" in out.stdout and "tuning" in out.stdout

@@ -105,8 +105,9 @@ def _wait_for_checkpoint(root: Path, proc, timeout=240):
     raise AssertionError("no checkpoint appeared")
 
 
-def test_kill_9_then_resume_continues_the_same_run(store, cli_env, tmp_path):
-    args = [
+def _train_args() -> list[str]:
+    """``pongexp train`` of a 5-episode demo run that checkpoints after every episode."""
+    return [
         *pongexp_cmd(),
         "train",
         "--study",
@@ -129,6 +130,10 @@ def test_kill_9_then_resume_continues_the_same_run(store, cli_env, tmp_path):
         "--set",
         'precision="fp32"',
     ]
+
+
+def test_kill_9_then_resume_continues_the_same_run(store, cli_env, tmp_path):
+    args = _train_args()
     proc = subprocess.Popen(
         args, env=cli_env, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
     )
@@ -157,3 +162,28 @@ def test_kill_9_then_resume_continues_the_same_run(store, cli_env, tmp_path):
     assert all(after[k] == v for k, v in before.items())  # nothing recorded was lost
     vals = [after[k] for k in range(5)]
     assert np.all(np.diff(vals) > 0)  # counters continue from the checkpoint, never restart
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_sigint_and_sigterm_end_the_run_killed(sig, store, cli_env, tmp_path):
+    """Ctrl-C and SIGTERM (a scheduler, ``kill``, a grid stopping its workers) both end the
+    run KILLED with the reason tagged, never leave it RUNNING, and keep its checkpoints."""
+    proc = subprocess.Popen(
+        _train_args(),
+        env=cli_env,
+        cwd=tmp_path,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    _wait_for_checkpoint(tmp_path, proc)
+    proc.send_signal(sig)
+    output, _ = proc.communicate(timeout=120)
+    assert proc.returncode == 128 + sig, output[-2000:]
+    assert "interrupted: progress up to the last checkpoint is kept" in output
+    c = MlflowClient(store, store)
+    runs = c.search_runs([c.get_experiment_by_name("demo").experiment_id])
+    assert len(runs) == 1 and runs[0].info.status == "KILLED"
+    stopped = runs[0].data.tags["pongexp.stopped"]
+    assert stopped == ("interrupted" if sig == signal.SIGINT else "terminated (SIGTERM)")
+    assert next(tmp_path.glob("mlartifacts/**/checkpoints/latest.json")).is_file()

@@ -10,6 +10,7 @@ from conftest import REPO, pongexp_cmd
 from pongexp import report as rep
 from pongexp.config import load_study
 from pongexp.evaluate import evaluate_model
+from pongexp.report_files import write
 from pongexp.train import train
 
 pytestmark = pytest.mark.slow
@@ -50,7 +51,7 @@ def test_report_files_tables_and_html(models, tmp_path):
     assert len(r.ci) == 4 and (r.ci["mean_ci_low"] <= r.ci["mean"]).all()
     assert any("per-seed" in n for n in r.notes)  # one seed: said, not silently skipped
     out = tmp_path / "out"
-    rep.write(r, out)
+    write(r, out)
     for name in (
         "report.md",
         "report.html",

@@ -1,0 +1,99 @@
+"""What surrounds the training loop: the device, the progress display, how a run stops.
+
+``StopTraining`` (raised by an ``on_episode`` hook: a pruned trial) ends a run for good;
+``Terminated`` is SIGTERM turned into an interrupt, so a terminated run ends KILLED with its
+checkpoint kept, as after Ctrl-C; ``TrainingDiverged`` is a NaN or infinite loss.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import signal
+import sys
+import threading
+import time
+
+
+class TrainingDiverged(RuntimeError):
+    """The loss became NaN or infinite."""
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM reached a training run: it ends as an interrupt does (run KILLED, checkpoint
+    kept, a tuning trial re-queued)."""
+
+
+@contextlib.contextmanager
+def sigterm_interrupts():
+    """While inside, SIGTERM raises ``Terminated`` in the main thread (elsewhere: no change)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum, frame):
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)  # once: let the run end cleanly
+        raise Terminated("terminated (SIGTERM)")
+
+    previous = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+class StopTraining(Exception):
+    """Raised by an ``on_episode`` hook to end a run early for good (a pruned trial): the
+    trainer logs the metrics it holds and ends the run KILLED, tagged with the reason."""
+
+
+def resolve_device(name: str):
+    """The torch device of ``name``; ``auto``: CUDA where torch sees a GPU, else the CPU."""
+    import torch
+
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ValueError("device: cuda requested but torch sees no GPU")
+    return torch.device(name)
+
+
+class Progress:
+    """Episodes, smoothed reward and steps/s: a live bar on a terminal, else a line every 30 s."""
+
+    def __init__(self, total: int, label: str, enabled: bool = True):
+        self.enabled, self.total, self.label = enabled, total, label
+        self.bar = None
+        self._last = 0.0
+        if enabled and sys.stderr.isatty():
+            from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn
+            from rich.progress import Progress as RichProgress
+
+            self.bar = RichProgress(
+                TextColumn("[bold]{task.description}"),
+                BarColumn(),
+                MofNCompleteColumn(),
+                TextColumn("{task.fields[info]}"),
+                TimeElapsedColumn(),
+                transient=False,
+            )
+            self.task = self.bar.add_task(label, total=total or None, info="")
+            self.bar.start()
+
+    def update(
+        self, episodes: int, smooth: float, steps: int, sps: float, evaluated: float | None = None
+    ) -> None:
+        if not self.enabled:
+            return
+        info = f"reward(ewma) {smooth:+6.2f}  steps {steps:,}  {sps:,.0f} steps/s"
+        if evaluated is not None:
+            info += f"  eval {evaluated:+.1f}"
+        if self.bar is not None:
+            self.bar.update(self.task, completed=episodes, info=info)
+        elif time.monotonic() - self._last > 30:
+            self._last = time.monotonic()
+            tot = f"/{self.total}" if self.total else ""
+            print(f"{self.label}: episode {episodes}{tot}  {info}", file=sys.stderr, flush=True)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.stop()
