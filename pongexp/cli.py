@@ -32,12 +32,13 @@ USER_ERRORS: tuple[type[Exception], ...] = (ConfigError, CheckpointError)
 
 
 def _user_errors() -> tuple[type[Exception], ...]:
+    from pongexp.archive import ArchiveError
     from pongexp.model_io import ModelLoadError
     from pongexp.report import ReportError
     from pongexp.tracking import TrackingError
     from pongexp.workqueue import StorageError
 
-    return (*USER_ERRORS, TrackingError, ModelLoadError, StorageError, ReportError)
+    return (*USER_ERRORS, TrackingError, ModelLoadError, StorageError, ReportError, ArchiveError)
 
 
 def one_line_errors(fn: Callable) -> Callable:
@@ -266,7 +267,7 @@ def report(
     from pongexp.report_files import check_out, print_tables, write
 
     _check_game_seed(seed)
-    name = load_study(study).name if study.endswith(".toml") else check_study_name(study)
+    name = _study_name(study)
     folder = Path(out or f"reports/{name}")
     check_out(folder)  # before the games, not after them
     built = build(name, games, tracking_uri, seed, ewma, replay, gif)
@@ -274,6 +275,39 @@ def report(
     print_tables(built)
     run_id = log_report_run(built, folder, tracking_uri)
     typer.echo(f"report written to {folder}/report.html (and .md, CSVs, PNGs); run {run_id}")
+
+
+def _study_name(study: str) -> str:
+    """The study name of a study file (``*.toml``) or of a plain name."""
+    return load_study(study).name if study.endswith(".toml") else check_study_name(study)
+
+
+@app.command()
+@one_line_errors
+def export(
+    study: Annotated[str, typer.Argument(help="study TOML file (or a study name)")],
+    archive: Annotated[str, typer.Argument(help="archive folder (created if missing)")],
+    tracking_uri: UriOpt = None,
+) -> None:
+    """Write the study's finished runs and their registered models into an archive folder."""
+    from pongexp.archive import export_study
+
+    name = _study_name(study)
+    count = export_study(name, archive, tracking_uri, progress=typer.echo)
+    typer.echo(f"exported {count} finished run(s) of study {name!r} to {archive}")
+
+
+@app.command("import")
+@one_line_errors
+def import_(
+    archive: Annotated[str, typer.Argument(help="archive folder written by pongexp export")],
+    tracking_uri: UriOpt = None,
+) -> None:
+    """Import an archive's runs and models into this store (runs already here are skipped)."""
+    from pongexp.archive import import_archive
+
+    imported, skipped = import_archive(archive, tracking_uri, progress=typer.echo)
+    typer.echo(f"imported {imported} run(s), skipped {skipped} already in this store")
 
 
 @app.command()
