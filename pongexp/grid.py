@@ -53,11 +53,29 @@ def prepare(study: StudyConfig, storage: str | None, tracking_uri: str | None):
     """Check both stores, create the MLflow store and experiment once, queue missing cells.
 
     Returns (the cell queue, number newly queued, cells recovered from dead workers)."""
-    open_stores(storage, tracking_uri, study.name)
+    stores = open_stores(storage, tracking_uri, study.name)
     cell_queue = open_queue(storage, study.name)
     recovered = workqueue.recover_dead_local(cell_queue)
     cells = [(cell.cell_key, cell.run_name, dataclasses.asdict(cell)) for cell in study.cells()]
+    workqueue.record_done(cell_queue, finished_in_store(stores, cells))
     return cell_queue, workqueue.enqueue_missing(cell_queue, cells), recovered
+
+
+def finished_in_store(stores, cells: list[tuple[str, str, dict]]) -> list[tuple]:
+    """The cells whose MLflow run is FINISHED (trained alone, or imported from an archive),
+    with the value their trial would have had."""
+    from pongexp.tracking import find_run
+
+    done = []
+    for key, name, config in cells:
+        run = find_run(stores.client, stores.experiment_id, key)
+        if run is not None and run.info.status == "FINISHED":
+            hist = stores.client.get_metric_history(run.info.run_id, "episode_reward")
+            rewards = [m.value for m in sorted(hist, key=lambda m: m.step)]
+            value = recent_mean(rewards, VALUE_EPISODES)
+            value = value if math.isfinite(value) else 0.0
+            done.append((key, name, config, value, run.info.run_id))
+    return done
 
 
 def run_worker(

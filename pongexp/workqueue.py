@@ -203,6 +203,26 @@ def enqueue_missing(study, cells: list[tuple[str, str, dict]]) -> int:
     return n
 
 
+def record_done(study, cells: list[tuple[str, str, dict, float, str]]) -> int:
+    """Record each (key, name, config, value, run_id) cell that finished outside the queue as a
+    COMPLETE trial, unless the queue holds it already; returns how many were recorded."""
+    import optuna
+
+    states = {c.key: c.state for c in cell_states(study)}
+    n = 0
+    for key, name, config, value, run_id in cells:
+        if states.get(key) in ("done", "running", "waiting"):
+            continue
+        attrs = {"cell": key, "name": name, "config": json.dumps(config), "run_id": run_id}
+        study.add_trial(
+            optuna.trial.create_trial(
+                state=optuna.trial.TrialState.COMPLETE, value=value, user_attrs=attrs
+            )
+        )
+        n += 1
+    return n
+
+
 def has_waiting(study) -> bool:
     from optuna.trial import TrialState
 
