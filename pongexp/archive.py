@@ -134,10 +134,11 @@ def _export_run(client, uri: str, run, out: Path) -> None:
     version = _model_version(client, run)
     if version is not None:
         (out / "model").mkdir()
+        root = client.get_model_version_download_uri(version.name, version.version)
         with tempfile.TemporaryDirectory() as tmp:
             for name in MODEL_FILES:
                 got = mlflow.artifacts.download_artifacts(
-                    artifact_uri=f"models:/{version.name}/{version.version}/{name}",
+                    artifact_uri=f"{root.rstrip('/')}/{name}",
                     dst_path=tmp,
                     tracking_uri=uri,
                 )
@@ -446,9 +447,9 @@ def _register(client, exp_id: str, run_id: str, run: ArchivedRun) -> str:
         if e.error_code not in ("RESOURCE_ALREADY_EXISTS", "ALREADY_EXISTS"):
             raise
     tags = {**run.model_tags, f"{TAG}run_id": run_id, IMPORTED_FROM: run.source_run_id}
-    version = client.create_model_version(
-        run.model_name,
-        f"models:/{logged.model_id}",
+    version = client.create_model_version(  # the artifact location, as log_policy does: a
+        run.model_name,  # models:/m-ID source is looked up on MLflow's global tracking URI
+        logged.artifact_location,
         run_id=run_id,
         tags=tags,
         await_creation_for=60,

@@ -1,0 +1,329 @@
+"""Moving a study between stores (issue 12): export, import into an empty store, then grid,
+train, report and evaluate use the imported runs; importing twice adds nothing; a hostile
+archive is one line and writes nothing."""
+
+from __future__ import annotations
+
+import filecmp
+import hashlib
+import json
+import os
+import shutil
+import subprocess
+from pathlib import Path
+
+import pytest
+import torch
+from conftest import pongexp_cmd
+from mlflow.tracking import MlflowClient
+from test_bad_input import hostile_pickle, one_line_error
+
+from pongexp import report as rep
+from pongexp.archive import IMPORTED_FROM, ArchiveError, export_study, import_archive
+from pongexp.config import load_study
+from pongexp.model_io import load_policy
+from pongexp.train import train
+
+pytestmark = pytest.mark.slow
+
+STUDY = """
+[study]
+name = "arc"
+[run]
+episodes = 2
+total_steps = 0
+max_episode_frames = 400
+num_envs = 1
+learning_starts = 64
+train_every = 16
+batch_size = 16
+checkpoint_every = 1
+log_every = 50
+precision = "fp32"
+[grid]
+algorithm = ["dqn", "sarsa"]
+memory = ["none"]
+seed = [0]
+"""
+GAMES = 2
+
+
+def run_cli(args: list[str], uri: str):
+    """``pongexp ARGS --tracking-uri URI`` in this process (a new interpreter would spend
+    most of this file's time importing torch and MLflow)."""
+    from typer.testing import CliRunner
+
+    from pongexp.cli import app
+
+    return CliRunner().invoke(app, [*args, "--tracking-uri", uri], catch_exceptions=False)
+
+
+def new_store(folder: Path) -> str:
+    folder.mkdir(parents=True, exist_ok=True)
+    return f"sqlite:///{folder / 'mlflow.db'}"
+
+
+def runs_of(uri: str) -> dict:
+    """Run name -> run, for every training run of study ``arc``."""
+    client = MlflowClient(uri, uri)
+    exp = client.get_experiment_by_name("arc")
+    if exp is None:
+        return {}
+    return {
+        r.info.run_name: r
+        for r in client.search_runs([exp.experiment_id])
+        if "pongexp.cell" in r.data.tags
+    }
+
+
+def history(client, run) -> dict:
+    return {
+        key: sorted((m.step, m.timestamp, m.value) for m in client.get_metric_history(run, key))
+        for key in client.get_run(run).data.metrics
+    }
+
+
+def version_of(client, run_id: str):
+    (version,) = client.search_model_versions(f"run_id = '{run_id}'")
+    return version
+
+
+@pytest.fixture(scope="module")
+def source(tmp_path_factory):
+    """A store with the study's two tiny finished runs, their test games cached by a report,
+    exported (through the CLI) into an archive."""
+    root = tmp_path_factory.mktemp("archive")
+    (root / "arc.toml").write_text(STUDY)
+    uri = new_store(root / "a")
+    for cfg in load_study(root / "arc.toml").cells():
+        assert train(cfg, uri, progress=False).status == "finished"
+    rep.build("arc", games=GAMES, tracking_uri=uri, gifs=False, progress=lambda s: None)
+    out = run_cli(["export", str(root / "arc.toml"), str(root / "archive")], uri)
+    assert out.exit_code == 0, out.output
+    assert "exported 2 finished run(s)" in out.stdout
+    return root, uri, root / "archive"
+
+
+def test_archive_holds_runs_games_and_models_but_no_checkpoints(source):
+    root, uri, archive = source
+    manifest = json.loads((archive / "manifest.json").read_text())
+    assert manifest["format"] == "pongexp-archive" and manifest["study"] == "arc"
+    assert len(manifest["runs"]) == 2
+    files = {
+        str(p.relative_to(archive / "runs" / manifest["runs"][0]))
+        for p in (archive / "runs" / manifest["runs"][0]).rglob("*")
+        if p.is_file()
+    }
+    assert files == {
+        "run.json",
+        "metrics.json",
+        f"eval/test_rewards-G{GAMES}-S0.json",
+        "model/MLmodel",
+        "model/policy.json",
+        "model/weights.pt",
+    }  # no checkpoint, no replay, no report run
+    before = {p: p.read_bytes() for p in archive.rglob("*") if p.is_file()}
+    assert export_study("arc", archive, uri, progress=lambda s: None) == 2  # idempotent
+    assert {p: p.read_bytes() for p in archive.rglob("*") if p.is_file()} == before
+
+
+def test_import_into_an_empty_store_recreates_runs_and_models(source, tmp_path):
+    root, uri_a, archive = source
+    uri_b = new_store(tmp_path / "b")
+    out = run_cli(["import", str(archive)], uri_b)
+    assert out.exit_code == 0, out.output
+    assert out.stdout.count("imported as run") == 2 and "imported 2 run(s)" in out.stdout
+    a, b = MlflowClient(uri_a, uri_a), MlflowClient(uri_b, uri_b)
+    old, new = runs_of(uri_a), runs_of(uri_b)
+    assert set(old) == set(new) == {"dqn-none-s0", "sarsa-none-s0"}
+    for name, src in old.items():
+        dst = new[name]
+        assert dst.info.status == "FINISHED"
+        assert (dst.info.start_time, dst.info.end_time) == (src.info.start_time, src.info.end_time)
+        assert dst.data.params == src.data.params
+        assert dst.data.tags == {**src.data.tags, IMPORTED_FROM: src.info.run_id}
+        assert history(b, dst.info.run_id) == history(a, src.info.run_id)
+        assert [x.path for x in b.list_artifacts(dst.info.run_id)] == ["eval"]  # no checkpoints
+        v_src, v_dst = version_of(a, src.info.run_id), version_of(b, dst.info.run_id)
+        assert v_dst.name == v_src.name
+        assert v_dst.tags == {
+            **v_src.tags,
+            "pongexp.run_id": dst.info.run_id,
+            IMPORTED_FROM: src.info.run_id,
+        }
+        # pongexp evaluate models:/NAME/VERSION loads the same net from the new store
+        p_src = load_policy(f"models:/{v_src.name}/{v_src.version}", uri_a)
+        p_dst = load_policy(f"models:/{v_dst.name}/{v_dst.version}", uri_b)
+        for t_src, t_dst in zip(
+            p_src.module.state_dict().values(), p_dst.module.state_dict().values(), strict=True
+        ):
+            assert torch.equal(t_src, t_dst)
+    # the imported store exports the very same archive
+    export_study("arc", tmp_path / "again", uri_b, progress=lambda s: None)
+    assert_same_tree(archive, tmp_path / "again")
+    # importing twice adds nothing
+    lines = []
+    assert import_archive(archive, uri_b, progress=lines.append) == (0, 2)
+    assert all("skipped, already imported" in line for line in lines)
+    assert set(runs_of(uri_b)) == set(new) and len(b.search_model_versions()) == 2
+    # nor does importing into the store it came from
+    assert import_archive(archive, uri_a, progress=lines.append) == (0, 2)
+    assert {r.info.run_id for r in runs_of(uri_a).values()} == {r.info.run_id for r in old.values()}
+
+
+def assert_same_tree(left: Path, right: Path) -> None:
+    cmp = filecmp.dircmp(left, right)
+    stack = [cmp]
+    while stack:
+        c = stack.pop()
+        assert not (c.left_only or c.right_only or c.diff_files or c.funny_files), c.report()
+        _, mismatch, errors = filecmp.cmpfiles(c.left, c.right, c.common_files, shallow=False)
+        assert not mismatch and not errors, (c.left, mismatch, errors)
+        stack.extend(c.subdirs.values())
+
+
+def test_grid_train_and_report_use_the_imported_runs(source, tmp_path, monkeypatch):
+    root, _, archive = source
+    uri = new_store(tmp_path / "b")
+    import_archive(archive, uri, progress=lambda s: None)
+    before = {name: r.info.run_id for name, r in runs_of(uri).items()}
+    study = str(root / "arc.toml")
+    storage = f"journal:{tmp_path / 'optuna.journal'}"
+    out = run_cli(["grid", study, "--storage", storage], uri)
+    assert out.exit_code == 0, out.output
+    assert "all 2 cells are done; nothing to do" in out.stdout, out.output  # no worker started
+
+    def no_training(*args, **kwargs):
+        raise AssertionError("a cell was trained")
+
+    monkeypatch.setattr("pongexp.train.Trainer._loop", no_training)
+    out = run_cli(["train", "--study", study, "--algorithm", "sarsa", "-q"], uri)
+    assert out.exit_code == 0 and "nothing to do" in out.stdout, out.output
+    after = runs_of(uri)
+    assert {name: r.info.run_id for name, r in after.items()} == before  # no run trained
+    client = MlflowClient(uri, uri)
+    assert all(
+        [x.path for x in client.list_artifacts(r.info.run_id)] == ["eval"] for r in after.values()
+    )  # no checkpoint was written either
+
+    def no_games(*args, **kwargs):
+        raise AssertionError("the report played a game")
+
+    monkeypatch.setattr("pongexp.evaluate.evaluate_model", no_games)
+    r = rep.build("arc", games=GAMES, tracking_uri=uri, gifs=False, progress=lambda s: None)
+    assert len(r.models) == 2 and all(m.eval_seconds is None for m in r.models)
+    assert all(len(m.rewards) == GAMES for m in r.models)
+    assert len(r.table1) == 2 and (r.table1["steps"] > 0).all()
+
+
+# --- a hostile archive: one line, nothing written ---------------------------------------------
+def _run_dir(archive: Path) -> Path:
+    return next(p for p in sorted((archive / "runs").iterdir()) if p.name.startswith("dqn"))
+
+
+def _edit_run(archive: Path, **changes) -> None:
+    path = _run_dir(archive) / "run.json"
+    path.write_text(json.dumps({**json.loads(path.read_text()), **changes}))
+
+
+def dotdot_artifact(archive: Path, tmp: Path) -> str:
+    _edit_run(archive, artifacts=["eval/../../../manifest.json"])
+    return "leaves its folder"
+
+
+def absolute_artifact(archive: Path, tmp: Path) -> str:
+    _edit_run(archive, artifacts=["/etc/hostname"])
+    return "is absolute"
+
+
+def dotdot_run_folder(archive: Path, tmp: Path) -> str:
+    manifest = json.loads((archive / "manifest.json").read_text())
+    (archive / "manifest.json").write_text(json.dumps({**manifest, "runs": ["../../a"]}))
+    return "is not a plain name"
+
+
+def symlinked_game(archive: Path, tmp: Path) -> str:
+    (secret := tmp / "secret.json").write_text('{"rewards": [21]}')
+    game = next((_run_dir(archive) / "eval").iterdir())
+    game.unlink()
+    game.symlink_to(secret)
+    return "is a symlink"
+
+
+def oversized_run_json(archive: Path, tmp: Path) -> str:
+    path = _run_dir(archive) / "run.json"
+    path.write_text(path.read_text() + " " * (1 << 20))
+    return "run.json is too large"
+
+
+def malformed_manifest(archive: Path, tmp: Path) -> str:
+    (archive / "manifest.json").write_text('{"format": "pongexp-archive", ')
+    return "manifest.json is not valid JSON"
+
+
+def bad_metric_record(archive: Path, tmp: Path) -> str:
+    (_run_dir(archive) / "metrics.json").write_text('{"loss": [[0, 1, "x"]]}')
+    return "[step, timestamp, value]"
+
+
+def pickled_weights(archive: Path, tmp: Path) -> str:
+    model = _run_dir(archive) / "model"
+    hostile_pickle(model / "weights.pt", tmp / "PWNED")
+    policy = json.loads((model / "policy.json").read_text())
+    policy["weights_sha256"] = hashlib.sha256((model / "weights.pt").read_bytes()).hexdigest()
+    (model / "policy.json").write_text(json.dumps(policy))
+    return "is not a state_dict of tensors"
+
+
+@pytest.mark.parametrize(
+    "spoil",
+    [
+        dotdot_artifact,
+        absolute_artifact,
+        dotdot_run_folder,
+        symlinked_game,
+        oversized_run_json,
+        malformed_manifest,
+        bad_metric_record,
+        pickled_weights,
+    ],
+)
+def test_hostile_archive_is_one_line_and_writes_nothing(source, tmp_path, spoil):
+    _, _, archive = source
+    bad = tmp_path / "bad"
+    shutil.copytree(archive, bad)
+    needle = spoil(bad, tmp_path)
+    with pytest.raises(ArchiveError) as refused:
+        import_archive(bad, new_store(tmp_path / "b"), progress=lambda s: None)
+    assert needle in str(refused.value) and "\n" not in str(refused.value)
+    assert not (tmp_path / "b" / "mlflow.db").exists()  # checked before the store is opened
+    assert not (tmp_path / "PWNED").exists()
+
+
+def test_hostile_archive_at_the_command_line_is_one_line_and_status_2(source, tmp_path):
+    _, _, archive = source
+    bad = tmp_path / "bad"
+    shutil.copytree(archive, bad)
+    needle = dotdot_artifact(bad, tmp_path)
+    env = {**os.environ, "MLFLOW_TRACKING_URI": new_store(tmp_path / "b")}
+    out = subprocess.run(
+        [*pongexp_cmd(), "import", str(bad)], env=env, capture_output=True, text=True, timeout=300
+    )
+    assert out.returncode == 2
+    one_line_error(out, needle)
+    assert not (tmp_path / "b" / "mlflow.db").exists()
+
+
+def test_refused_import_leaves_a_store_as_it_was(source, tmp_path):
+    _, _, archive = source
+    uri = new_store(tmp_path / "b")
+    import_archive(archive, uri, progress=lambda s: None)
+    db = tmp_path / "b" / "mlflow.db"
+    files = {p: p.read_bytes() for p in (tmp_path / "b").rglob("*") if p.is_file()}
+    bad = tmp_path / "bad"
+    shutil.copytree(archive, bad)
+    dotdot_artifact(bad, tmp_path)
+    with pytest.raises(ArchiveError, match="leaves its folder"):
+        import_archive(bad, uri, progress=lambda s: None)
+    assert {p: p.read_bytes() for p in (tmp_path / "b").rglob("*") if p.is_file()} == files
+    assert db.exists()
