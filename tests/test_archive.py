@@ -7,21 +7,19 @@ from __future__ import annotations
 import filecmp
 import hashlib
 import json
-import os
 import shutil
-import subprocess
 from pathlib import Path
 
 import pytest
 import torch
-from conftest import pongexp_cmd
 from mlflow.tracking import MlflowClient
-from test_bad_input import hostile_pickle, one_line_error
+from test_bad_input import hostile_pickle
 
 from pongexp import report as rep
 from pongexp.archive import IMPORTED_FROM, ArchiveError, export_study, import_archive
 from pongexp.config import load_study
 from pongexp.model_io import load_policy
+from pongexp.tracking import init_store
 from pongexp.train import train
 
 pytestmark = pytest.mark.slow
@@ -59,8 +57,17 @@ def run_cli(args: list[str], uri: str):
 
 
 def new_store(folder: Path) -> str:
+    """The URI of a store in ``folder``, not yet created."""
     folder.mkdir(parents=True, exist_ok=True)
     return f"sqlite:///{folder / 'mlflow.db'}"
+
+
+def empty_store(source, folder: Path) -> str:
+    """A new, empty store in ``folder``: a copy of the fixture's migrated empty database
+    (migrating a new one costs seconds)."""
+    uri = new_store(folder)
+    shutil.copyfile(source[0] / "empty" / "mlflow.db", folder / "mlflow.db")
+    return uri
 
 
 def runs_of(uri: str) -> dict:
@@ -94,7 +101,8 @@ def source(tmp_path_factory):
     exported (through the CLI) into an archive."""
     root = tmp_path_factory.mktemp("archive")
     (root / "arc.toml").write_text(STUDY)
-    uri = new_store(root / "a")
+    init_store(new_store(root / "empty"))
+    uri = empty_store([root], root / "a")
     for cfg in load_study(root / "arc.toml").cells():
         assert train(cfg, uri, progress=False).status == "finished"
     rep.build("arc", games=GAMES, tracking_uri=uri, gifs=False, progress=lambda s: None)
@@ -129,7 +137,7 @@ def test_archive_holds_runs_games_and_models_but_no_checkpoints(source):
 
 def test_import_into_an_empty_store_recreates_runs_and_models(source, tmp_path):
     root, uri_a, archive = source
-    uri_b = new_store(tmp_path / "b")
+    uri_b = empty_store(source, tmp_path / "b")
     out = run_cli(["import", str(archive)], uri_b)
     assert out.exit_code == 0, out.output
     assert out.stdout.count("imported as run") == 2 and "imported 2 run(s)" in out.stdout
@@ -184,7 +192,7 @@ def assert_same_tree(left: Path, right: Path) -> None:
 
 def test_grid_train_and_report_use_the_imported_runs(source, tmp_path, monkeypatch):
     root, _, archive = source
-    uri = new_store(tmp_path / "b")
+    uri = empty_store(source, tmp_path / "b")
     import_archive(archive, uri, progress=lambda s: None)
     before = {name: r.info.run_id for name, r in runs_of(uri).items()}
     study = str(root / "arc.toml")
@@ -266,6 +274,12 @@ def bad_metric_record(archive: Path, tmp: Path) -> str:
     return "[step, timestamp, value]"
 
 
+def newer_format(archive: Path, tmp: Path) -> str:
+    manifest = json.loads((archive / "manifest.json").read_text())
+    (archive / "manifest.json").write_text(json.dumps({**manifest, "format_version": 2}))
+    return "format version 2 is not 1"
+
+
 def pickled_weights(archive: Path, tmp: Path) -> str:
     model = _run_dir(archive) / "model"
     hostile_pickle(model / "weights.pt", tmp / "PWNED")
@@ -285,6 +299,7 @@ def pickled_weights(archive: Path, tmp: Path) -> str:
         oversized_run_json,
         malformed_manifest,
         bad_metric_record,
+        newer_format,
         pickled_weights,
     ],
 )
@@ -305,18 +320,25 @@ def test_hostile_archive_at_the_command_line_is_one_line_and_status_2(source, tm
     bad = tmp_path / "bad"
     shutil.copytree(archive, bad)
     needle = dotdot_artifact(bad, tmp_path)
-    env = {**os.environ, "MLFLOW_TRACKING_URI": new_store(tmp_path / "b")}
-    out = subprocess.run(
-        [*pongexp_cmd(), "import", str(bad)], env=env, capture_output=True, text=True, timeout=300
-    )
-    assert out.returncode == 2
-    one_line_error(out, needle)
-    assert not (tmp_path / "b" / "mlflow.db").exists()
+    out = run_cli(["import", str(bad)], new_store(tmp_path / "b"))
+    assert out.exit_code == 2
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and needle in lines[0], out.output
+    assert not out.stdout and not (tmp_path / "b" / "mlflow.db").exists()
+
+
+def test_export_into_an_archive_of_another_study_is_refused(source, tmp_path):
+    _, uri, archive = source
+    copy = tmp_path / "copy"
+    shutil.copytree(archive, copy)
+    with pytest.raises(ArchiveError, match="holds study 'arc', not 'other'"):
+        export_study("other", copy, uri, progress=lambda s: None)
+    assert_same_tree(archive, copy)
 
 
 def test_refused_import_leaves_a_store_as_it_was(source, tmp_path):
     _, _, archive = source
-    uri = new_store(tmp_path / "b")
+    uri = empty_store(source, tmp_path / "b")
     import_archive(archive, uri, progress=lambda s: None)
     db = tmp_path / "b" / "mlflow.db"
     files = {p: p.read_bytes() for p in (tmp_path / "b").rglob("*") if p.is_file()}
