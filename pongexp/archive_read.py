@@ -1,0 +1,241 @@
+"""Reading an archive of ``pongexp export`` (``archive``), which is untrusted input.
+
+Every JSON file is read bounded and checked field by field, no path in it may leave the
+archive or a run's folder (``..``, absolute paths), a symlink anywhere in it is refused, and
+nothing is unpickled (the model's weights are checked by ``model_io.load_policy``).
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from dataclasses import dataclass
+from pathlib import Path, PurePosixPath
+from typing import Any
+
+from pongexp.config import ConfigError, check_study_name
+from pongexp.tracking import TAG
+from pongexp.untrusted import read_json
+
+FORMAT = "pongexp-archive"
+FORMAT_VERSION = 1
+IMPORTED_FROM = f"{TAG}imported_from"
+MODEL_FILES = ("MLmodel", "policy.json", "weights.pt")
+EVAL_FILE = re.compile(r"eval/test_rewards-G[0-9]{1,9}-S[0-9]{1,12}\.json")
+RUN_ID = re.compile(r"[0-9a-f]{32}")
+KEY = re.compile(r"[A-Za-z0-9_.\-/ :]{1,250}")
+MAX_JSON_BYTES = 1 << 20  # manifest, run.json, an eval file, MLmodel
+MAX_METRICS_BYTES = 64 << 20  # a 1M-step run's histories are a few MB
+MAX_RUNS = 10_000
+MAX_PARAM_CHARS, MAX_TAG_CHARS = 6000, 8000  # MLflow's own limits
+
+
+class ArchiveError(RuntimeError):
+    """An archive cannot be written or read; one line."""
+
+
+@dataclass(frozen=True)
+class ArchivedRun:
+    """One run of an archive, checked."""
+
+    folder: Path
+    source_run_id: str
+    run_name: str
+    status: str
+    start_time: int
+    end_time: int
+    params: dict[str, str]
+    tags: dict[str, str]
+    metrics: dict[str, list[list]]
+    eval_files: list[str]
+    model_name: str | None
+    model_tags: dict[str, str]
+
+
+# --- reading ------------------------------------------------------------
+def _file(root: Path, rel: str, label: str) -> Path:
+    """``root/rel`` if it is a regular file inside ``root``; ``rel`` is relative, without ``..``."""
+    path = PurePosixPath(rel)
+    if path.is_absolute() or rel.startswith("\\") or re.match(r"^[A-Za-z]:", rel):
+        raise ArchiveError(f"{label}: path {rel!r} is absolute")
+    if ".." in path.parts or "\\" in rel:
+        raise ArchiveError(f"{label}: path {rel!r} leaves its folder")
+    full = root.joinpath(*path.parts)
+    if full.is_symlink() or not full.is_file():
+        raise ArchiveError(f"{label}: {rel!r} is not a file in the archive")
+    if root.resolve() not in full.resolve().parents:
+        raise ArchiveError(f"{label}: path {rel!r} leaves its folder")
+    return full
+
+
+def _no_symlinks(root: Path) -> None:
+    for folder, dirs, files in os.walk(root):
+        for name in dirs + files:
+            if (Path(folder) / name).is_symlink():
+                rel = (Path(folder) / name).relative_to(root)
+                raise ArchiveError(f"archive {str(root)!r}: {str(rel)!r} is a symlink (refused)")
+
+
+def _str_map(value: Any, label: str, max_chars: int) -> dict[str, str]:
+    if not isinstance(value, dict):
+        raise ArchiveError(f"{label} is not a JSON object")
+    for k, v in value.items():
+        if not KEY.fullmatch(k) or ".." in k:
+            raise ArchiveError(f"{label}: key {k[:60]!r} is not a valid name")
+        if not isinstance(v, str) or len(v) > max_chars:
+            raise ArchiveError(f"{label}: {k!r} is not a string of at most {max_chars} chars")
+    return value
+
+
+def _int(value: Any, label: str) -> int:
+    if not isinstance(value, int) or isinstance(value, bool) or not 0 <= value < 2**63:
+        raise ArchiveError(f"{label} is not a non-negative integer")
+    return value
+
+
+def read_manifest(root: Path) -> dict[str, Any]:
+    label = f"archive {str(root)!r}: manifest.json"
+    manifest = read_json(_file(root, "manifest.json", label), label, MAX_JSON_BYTES, ArchiveError)
+    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
+        raise ArchiveError(f"{label} is not a pongexp archive manifest")
+    if manifest.get("format_version") != FORMAT_VERSION:
+        raise ArchiveError(
+            f"{label}: format version {manifest.get('format_version')!r} is not "
+            f"{FORMAT_VERSION} (written by another pongexp version)"
+        )
+    try:
+        check_study_name(manifest.get("study"))
+    except ConfigError as e:
+        raise ArchiveError(f"{label}: {e}") from None
+    _str_map(manifest.get("experiment_tags", {}), f"{label} experiment_tags", MAX_TAG_CHARS)
+    runs = manifest.get("runs")
+    if not isinstance(runs, list) or len(runs) > MAX_RUNS:
+        raise ArchiveError(f"{label}: runs is not a list of at most {MAX_RUNS} folders")
+    for name in runs:
+        if not isinstance(name, str) or not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,200}", name):
+            raise ArchiveError(f"{label}: run folder {str(name)[:60]!r} is not a plain name")
+        if ".." in name:
+            raise ArchiveError(f"{label}: run folder {name!r} leaves runs/")
+    return manifest
+
+
+def _read_run(root: Path, name: str, study: str) -> ArchivedRun:
+    folder = root / "runs" / name
+    label = f"archive run {name!r}"
+    if folder.is_symlink() or not folder.is_dir():
+        raise ArchiveError(f"{label}: folder runs/{name} is missing")
+    run = read_json(
+        _file(folder, "run.json", label), f"{label}: run.json", MAX_JSON_BYTES, ArchiveError
+    )
+    if not isinstance(run, dict):
+        raise ArchiveError(f"{label}: run.json is not a JSON object")
+    source = run.get("source_run_id")
+    if not isinstance(source, str) or not RUN_ID.fullmatch(source):
+        raise ArchiveError(f"{label}: source_run_id {str(source)[:60]!r} is not a run id")
+    if run.get("status") != "FINISHED":
+        raise ArchiveError(f"{label}: status {run.get('status')!r} is not FINISHED")
+    run_name = run.get("run_name")
+    if not isinstance(run_name, str) or name != f"{run_name}-{source}":
+        raise ArchiveError(f"{label}: run_name {str(run_name)[:60]!r} does not match its folder")
+    params = _str_map(run.get("params"), f"{label}: params", MAX_PARAM_CHARS)
+    tags = _str_map(run.get("tags"), f"{label}: tags", MAX_TAG_CHARS)
+    if tags.get(f"{TAG}study") != study or f"{TAG}cell" not in tags:
+        raise ArchiveError(f"{label}: tags do not name a cell of study {study!r}")
+    metrics = read_json(
+        _file(folder, "metrics.json", label),
+        f"{label}: metrics.json",
+        MAX_METRICS_BYTES,
+        ArchiveError,
+    )
+    if not isinstance(metrics, dict):
+        raise ArchiveError(f"{label}: metrics.json is not a JSON object")
+    for key, rows in metrics.items():
+        if not KEY.fullmatch(key) or ".." in key or not isinstance(rows, list):
+            raise ArchiveError(f"{label}: metric {key[:60]!r} is not a name with a list")
+        for row in rows:
+            if not (
+                isinstance(row, list)
+                and len(row) == 3
+                and all(isinstance(x, int) and not isinstance(x, bool) for x in row[:2])
+                and isinstance(row[2], (int, float))
+                and not isinstance(row[2], bool)
+            ):
+                raise ArchiveError(
+                    f"{label}: metric {key!r} has a record that is not [step, timestamp, value]"
+                )
+    evals = run.get("artifacts", [])
+    if (
+        not isinstance(evals, list)
+        or len(evals) > 1000
+        or not all(isinstance(p, str) for p in evals)
+    ):
+        raise ArchiveError(f"{label}: artifacts is not a list of paths")
+    for rel in evals:
+        path = _file(folder, rel, label)
+        if not EVAL_FILE.fullmatch(rel):
+            raise ArchiveError(f"{label}: artifact {rel!r} is not eval/test_rewards-G*-S*.json")
+        cached = read_json(path, f"{label}: {rel}", MAX_JSON_BYTES, ArchiveError)
+        rewards = cached.get("rewards") if isinstance(cached, dict) else None
+        if not isinstance(rewards, list) or not all(
+            isinstance(x, (int, float)) and not isinstance(x, bool) for x in rewards
+        ):
+            raise ArchiveError(f"{label}: {rel} has no list of rewards")
+    model = run.get("model")
+    model_name, model_tags = None, {}
+    if model is not None:
+        if not isinstance(model, dict) or not re.fullmatch(
+            r"pong-[a-z]{1,20}-[a-z]{1,20}", str(model.get("name"))
+        ):
+            raise ArchiveError(f"{label}: model is not {{name: pong-ALGORITHM-MEMORY, tags}}")
+        model_name = model["name"]
+        if model_name != f"pong-{tags.get(f'{TAG}algorithm')}-{tags.get(f'{TAG}memory')}":
+            raise ArchiveError(f"{label}: model {model_name!r} is not the model of its method")
+        model_tags = _str_map(model.get("tags", {}), f"{label}: model tags", MAX_TAG_CHARS)
+        _check_model(folder, label)
+    return ArchivedRun(
+        folder,
+        source,
+        run_name,
+        run["status"],
+        _int(run.get("start_time"), f"{label}: start_time"),
+        _int(run.get("end_time"), f"{label}: end_time"),
+        params,
+        tags,
+        metrics,
+        evals,
+        model_name,
+        model_tags,
+    )
+
+
+def _check_model(folder: Path, label: str) -> None:
+    """The model folder holds a pongexp MLmodel and a policy that loads without unpickling."""
+    import yaml
+
+    from pongexp.model_io import FLAVOR_NAME, ModelLoadError, load_policy
+
+    for name in MODEL_FILES:
+        _file(folder, f"model/{name}", label)
+    mlmodel = folder / "model" / "MLmodel"
+    if mlmodel.stat().st_size > MAX_JSON_BYTES:
+        raise ArchiveError(f"{label}: model/MLmodel is too large")
+    try:
+        spec = yaml.safe_load(mlmodel.read_text(encoding="utf-8"))
+    except (UnicodeDecodeError, yaml.YAMLError):
+        raise ArchiveError(f"{label}: model/MLmodel is not valid YAML") from None
+    if not isinstance(spec, dict) or FLAVOR_NAME not in (spec.get("flavors") or {}):
+        raise ArchiveError(f"{label}: model/MLmodel is not a model of the pongexp flavor")
+    try:
+        load_policy(str(folder / "model"))
+    except ModelLoadError as e:
+        raise ArchiveError(f"{label}: {e}") from None
+
+
+def read_archive(archive: str | Path) -> tuple[dict[str, Any], list[ArchivedRun]]:
+    """The manifest and every run of ``archive``, all checked (raises ArchiveError)."""
+    root = Path(archive)
+    if not root.is_dir():
+        raise ArchiveError(f"archive {str(root)!r} is not a folder")
+    _no_symlinks(root)
+    manifest = read_manifest(root)
+    return manifest, [_read_run(root, name, manifest["study"]) for name in manifest["runs"]]
