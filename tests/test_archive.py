@@ -224,6 +224,25 @@ def test_grid_train_and_report_use_the_imported_runs(source, tmp_path, monkeypat
     assert len(r.table1) == 2 and (r.table1["steps"] > 0).all()
 
 
+def test_grid_queues_only_the_cells_the_archive_lacks(source, tmp_path):
+    from pongexp import grid
+
+    root, _, archive = source
+    part = tmp_path / "part"
+    shutil.copytree(archive, part)
+    manifest = json.loads((part / "manifest.json").read_text())
+    manifest["runs"] = [name for name in manifest["runs"] if name.startswith("dqn-")]
+    (part / "manifest.json").write_text(json.dumps(manifest))
+    uri = empty_store(source, tmp_path / "b")
+    assert import_archive(part, uri, progress=lambda s: None) == (1, 0)
+    storage = f"journal:{tmp_path / 'optuna.journal'}"
+    cell_queue, queued, _ = grid.prepare(load_study(root / "arc.toml"), storage, uri)
+    text, count = grid.status_table(cell_queue)
+    assert queued == 1 and count["done"] == 1 and count["waiting"] == 1, text
+    (waiting,) = [c for c in grid.workqueue.cell_states(cell_queue) if c.state == "waiting"]
+    assert waiting.name == "sarsa-none-s0"
+
+
 # --- a hostile archive: one line, nothing written ---------------------------------------------
 def _run_dir(archive: Path) -> Path:
     return next(p for p in sorted((archive / "runs").iterdir()) if p.name.startswith("dqn"))
