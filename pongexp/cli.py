@@ -7,6 +7,7 @@ print one line ``error: ...`` and exit with status 2.
 from __future__ import annotations
 
 import os
+import signal
 import sys
 from collections.abc import Callable
 from functools import wraps
@@ -16,6 +17,7 @@ import typer
 
 from pongexp.checkpoint import CheckpointError
 from pongexp.config import ConfigError, RunConfig, check_study_name, load_study, parse_override
+from pongexp.runtime import Terminated
 
 app = typer.Typer(
     add_completion=False,
@@ -30,12 +32,13 @@ USER_ERRORS: tuple[type[Exception], ...] = (ConfigError, CheckpointError)
 
 
 def _user_errors() -> tuple[type[Exception], ...]:
+    from pongexp.archive import ArchiveError
     from pongexp.model_io import ModelLoadError
     from pongexp.report import ReportError
     from pongexp.tracking import TrackingError
     from pongexp.workqueue import StorageError
 
-    return (*USER_ERRORS, TrackingError, ModelLoadError, StorageError, ReportError)
+    return (*USER_ERRORS, TrackingError, ModelLoadError, StorageError, ReportError, ArchiveError)
 
 
 def one_line_errors(fn: Callable) -> Callable:
@@ -48,9 +51,10 @@ def one_line_errors(fn: Callable) -> Callable:
         except _user_errors() as e:
             typer.echo(f"error: {e}", err=True)
             raise typer.Exit(2) from None
-        except KeyboardInterrupt:
+        except KeyboardInterrupt as e:  # Ctrl-C, or SIGTERM in a training run (Terminated)
             typer.echo("interrupted: progress up to the last checkpoint is kept", err=True)
-            raise typer.Exit(130) from None
+            code = signal.SIGTERM if isinstance(e, Terminated) else signal.SIGINT
+            raise typer.Exit(128 + code) from None
 
     return wrapper
 
@@ -147,17 +151,37 @@ def grid(
 @app.command()
 @one_line_errors
 def worker(
-    study: Annotated[str, typer.Option("--study", help="study name (its queue is NAME:grid)")],
+    study: Annotated[
+        str, typer.Option("--study", help="study name (its queue is NAME:grid, or NAME:tune:*)")
+    ],
+    tune: Annotated[
+        bool,
+        typer.Option(
+            "--tune",
+            help="serve the study's tuning queues (queued by pongexp tune) instead of its grid",
+        ),
+    ] = False,
     storage: StorageOpt = None,
     tracking_uri: UriOpt = None,
     threads: Annotated[int, typer.Option(help="torch threads (0 = all cores)")] = 0,
+    worker_index: Annotated[
+        int, typer.Option(help="--tune: seeds this worker's sampler apart from the others'")
+    ] = 0,
 ) -> None:
-    """Join a grid from any machine: take queued cells until none is left."""
-    from pongexp.grid import load_queue, run_worker
+    """Join a grid or a tuning study from any machine: take queued cells or trials until none
+    is left."""
     from pongexp.tracking import init_store
 
     if threads < 0:
         raise ConfigError(f"--threads: {threads} is out of range (must be >= 0)")
+    if tune:
+        from pongexp.tune import serve_tuning
+
+        ran = serve_tuning(study, storage, tracking_uri, threads, worker_index)
+        typer.echo(f"tune worker {os.getpid()}: ran {ran} trial(s)")
+        return
+    from pongexp.grid import load_queue, run_worker
+
     load_queue(storage, study)  # the grid must have been queued: a typo is an error
     init_store(tracking_uri)
     ran, failed = run_worker(storage, study, tracking_uri, threads)
@@ -239,17 +263,51 @@ def report(
     """Registered models -> test games -> the paper's tables, figures and better statistics."""
     from pathlib import Path
 
-    from pongexp import report as rep
+    from pongexp.report import build, log_report_run
+    from pongexp.report_files import check_out, print_tables, write
 
     _check_game_seed(seed)
-    name = load_study(study).name if study.endswith(".toml") else check_study_name(study)
+    name = _study_name(study)
     folder = Path(out or f"reports/{name}")
-    rep.check_out(folder)  # before the games, not after them
-    r = rep.build(name, games, tracking_uri, seed, ewma, replay, gif)
-    rep.write(r, folder)
-    rep.print_tables(r)
-    run_id = rep.log_report_run(r, folder, tracking_uri)
+    check_out(folder)  # before the games, not after them
+    built = build(name, games, tracking_uri, seed, ewma, replay, gif)
+    write(built, folder)
+    print_tables(built)
+    run_id = log_report_run(built, folder, tracking_uri)
     typer.echo(f"report written to {folder}/report.html (and .md, CSVs, PNGs); run {run_id}")
+
+
+def _study_name(study: str) -> str:
+    """The study name of a study file (``*.toml``) or of a plain name."""
+    return load_study(study).name if study.endswith(".toml") else check_study_name(study)
+
+
+@app.command()
+@one_line_errors
+def export(
+    study: Annotated[str, typer.Argument(help="study TOML file (or a study name)")],
+    archive: Annotated[str, typer.Argument(help="archive folder (created if missing)")],
+    tracking_uri: UriOpt = None,
+) -> None:
+    """Write the study's finished runs and their registered models into an archive folder."""
+    from pongexp.archive import export_study
+
+    name = _study_name(study)
+    count = export_study(name, archive, tracking_uri, progress=typer.echo)
+    typer.echo(f"exported {count} finished run(s) of study {name!r} to {archive}")
+
+
+@app.command("import")
+@one_line_errors
+def import_(
+    archive: Annotated[str, typer.Argument(help="archive folder written by pongexp export")],
+    tracking_uri: UriOpt = None,
+) -> None:
+    """Import an archive's runs and models into this store (runs already here are skipped)."""
+    from pongexp.archive import import_archive
+
+    imported, skipped = import_archive(archive, tracking_uri, progress=typer.echo)
+    typer.echo(f"imported {imported} run(s), skipped {skipped} already in this store")
 
 
 @app.command()

@@ -58,7 +58,9 @@ def open_storage(url: str | None = None, read_only: bool = False):
             if path.is_dir():
                 raise StorageError(f"storage {url!r}: {str(path)!r} is a folder, not a file")
             if read_only and not path.is_file():
-                raise StorageError(f"storage {url!r}: {str(path)!r} does not exist (no grid yet)")
+                raise StorageError(
+                    f"storage {url!r}: {str(path)!r} does not exist (nothing queued yet)"
+                )
             return JournalStorage(JournalFileBackend(str(path)))
         if "://" not in url:
             raise StorageError(f"storage {url!r}: use journal:PATH or postgresql://...")
@@ -196,6 +198,26 @@ def enqueue_missing(study, cells: list[tuple[str, str, dict]]) -> int:
             continue
         study.enqueue_trial(
             {}, user_attrs={"cell": key, "name": name, "config": json.dumps(config)}
+        )
+        n += 1
+    return n
+
+
+def record_done(study, cells: list[tuple[str, str, dict, float, str]]) -> int:
+    """Record each (key, name, config, value, run_id) cell that finished outside the queue as a
+    COMPLETE trial, unless the queue holds it already; returns how many were recorded."""
+    import optuna
+
+    states = {c.key: c.state for c in cell_states(study)}
+    n = 0
+    for key, name, config, value, run_id in cells:
+        if states.get(key) in ("done", "running", "waiting"):
+            continue
+        attrs = {"cell": key, "name": name, "config": json.dumps(config), "run_id": run_id}
+        study.add_trial(
+            optuna.trial.create_trial(
+                state=optuna.trial.TrialState.COMPLETE, value=value, user_attrs=attrs
+            )
         )
         n += 1
     return n

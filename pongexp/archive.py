@@ -1,0 +1,299 @@
+"""A study's finished runs out of one MLflow store and into another: ``export`` / ``import``.
+
+An archive is a folder, text first (only the model weights are binary), diff-friendly and
+rewritten byte for byte the same when nothing changed::
+
+    manifest.json                       format, format_version, study, experiment tags, runs
+    runs/RUN_NAME-SOURCE_RUN_ID/
+      run.json                          name, status, times, params, tags, model, artifacts
+      metrics.json                      {key: [[step, timestamp_ms, value], ...]}, a record a line
+      eval/test_rewards-G{games}-S{seed}.json   the report's cached test games
+      model/MLmodel, policy.json, weights.pt    the registered model version's files
+
+No checkpoints, no replay, no report run. SOURCE_RUN_ID is the run's id in the store it was
+trained in; an imported run carries it as tag ``pongexp.imported_from`` (so importing twice adds
+nothing, and exporting an imported run writes the same folder again).
+
+An archive is untrusted input (``archive_read`` reads and checks it): the whole archive is
+checked before the target store is opened.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import tempfile
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from pongexp.archive_read import (
+    EVAL_FILE,
+    FORMAT,
+    FORMAT_VERSION,
+    IMPORTED_FROM,
+    MODEL_FILES,
+    ArchivedRun,
+    ArchiveError,
+    read_archive,
+    read_manifest,
+)
+from pongexp.tracking import TAG, experiment_id, init_store, mlflow_client, quoted
+
+__all__ = ["ArchiveError", "IMPORTED_FROM", "export_study", "import_archive", "read_archive"]
+
+
+# --- export ------------------------------------------------------------------------------------
+def _dump(value: Any) -> str:
+    return json.dumps(value, indent=1, sort_keys=True) + "\n"
+
+
+def _dump_metrics(metrics: dict[str, list[list]]) -> str:
+    """``{key: [[step, timestamp, value], ...]}`` with one record a line (diffs stay small)."""
+    blocks = [
+        f"{json.dumps(key)}: [\n" + ",\n".join(json.dumps(r) for r in rows) + "\n]"
+        for key, rows in sorted(metrics.items())
+    ]
+    return "{\n" + ",\n".join(blocks) + "\n}\n"
+
+
+def finished_runs(client, exp_id: str) -> list:
+    """The experiment's FINISHED training runs (those with a ``pongexp.cell`` tag)."""
+    runs, token = [], None
+    while True:
+        page = client.search_runs(
+            [exp_id], "attributes.status = 'FINISHED'", max_results=1000, page_token=token
+        )
+        runs += [r for r in page if f"{TAG}cell" in r.data.tags]
+        token = page.token
+        if not token:
+            return sorted(runs, key=lambda r: r.info.run_name)
+
+
+def _model_version(client, run):
+    """The registered version of ``run``'s model, or None."""
+    tags = run.data.tags
+    name = f"pong-{tags.get(f'{TAG}algorithm')}-{tags.get(f'{TAG}memory')}"
+    for version in client.search_model_versions(f"name = '{quoted(name)}'"):
+        if version.run_id == run.info.run_id:
+            return version
+    return None
+
+
+def _export_run(client, uri: str, run, out: Path) -> None:
+    """Write ``run`` into the empty folder ``out``."""
+    import mlflow.artifacts
+
+    run_id = run.info.run_id
+    metrics = {
+        key: sorted([m.step, m.timestamp, m.value] for m in client.get_metric_history(run_id, key))
+        for key in run.data.metrics
+    }
+    evals = sorted(
+        a.path for a in client.list_artifacts(run_id, "eval") if EVAL_FILE.fullmatch(a.path)
+    )
+    with tempfile.TemporaryDirectory() as tmp:
+        for path in evals:
+            (out / "eval").mkdir(exist_ok=True)
+            shutil.copyfile(client.download_artifacts(run_id, path, tmp), out / path)
+    model = None
+    version = _model_version(client, run)
+    if version is not None:
+        (out / "model").mkdir()
+        root = client.get_model_version_download_uri(version.name, version.version)
+        with tempfile.TemporaryDirectory() as tmp:
+            for name in MODEL_FILES:
+                got = mlflow.artifacts.download_artifacts(
+                    artifact_uri=f"{root.rstrip('/')}/{name}",
+                    dst_path=tmp,
+                    tracking_uri=uri,
+                )
+                shutil.copyfile(got, out / "model" / name)
+        skip = (f"{TAG}run_id", IMPORTED_FROM)  # set again to this store's ids on import
+        model = {
+            "name": version.name,
+            "tags": {k: v for k, v in version.tags.items() if k not in skip},
+        }
+    record = {
+        "source_run_id": run.data.tags.get(IMPORTED_FROM, run_id),
+        "run_name": run.info.run_name,
+        "status": run.info.status,
+        "start_time": run.info.start_time,
+        "end_time": run.info.end_time,
+        "params": run.data.params,
+        "tags": {k: v for k, v in run.data.tags.items() if k != IMPORTED_FROM},
+        "model": model,
+        "artifacts": evals,
+    }
+    (out / "run.json").write_text(_dump(record))
+    (out / "metrics.json").write_text(_dump_metrics(metrics))
+
+
+def export_study(
+    study: str, archive: str | Path, tracking_uri: str | None = None, progress=print
+) -> int:
+    """Write the study's finished runs into ``archive`` (created if missing; runs already in it
+    are rewritten, runs only in it are kept). Returns how many runs were written."""
+    root = Path(archive)
+    if root.exists() and not root.is_dir():
+        raise ArchiveError(f"archive {str(root)!r} is not a folder")
+    if not root.parent.is_dir():
+        raise ArchiveError(f"archive {str(root)!r}: folder {str(root.parent)!r} does not exist")
+    kept: list[str] = []
+    if (root / "manifest.json").exists():
+        manifest = read_manifest(root)
+        if manifest["study"] != study:
+            raise ArchiveError(
+                f"archive {str(root)!r} holds study {manifest['study']!r}, not {study!r}"
+            )
+        kept = [name for name in manifest["runs"] if (root / "runs" / name).is_dir()]
+    uri = init_store(tracking_uri)
+    client = mlflow_client(uri)
+    exp = client.get_experiment_by_name(study)
+    if exp is None:
+        raise ArchiveError(f"no experiment named {study!r} in tracking store {uri!r}")
+    runs = finished_runs(client, exp.experiment_id)
+    if not runs:
+        raise ArchiveError(f"study {study!r} has no finished runs in tracking store {uri!r}")
+    (root / "runs").mkdir(parents=True, exist_ok=True)
+    folders = []
+    for i, run in enumerate(runs, 1):
+        source = run.data.tags.get(IMPORTED_FROM, run.info.run_id)
+        folder = f"{run.info.run_name}-{source}"
+        staging = Path(tempfile.mkdtemp(prefix=f".{folder}.", dir=root / "runs"))
+        try:
+            _export_run(client, uri, run, staging)
+            shutil.rmtree(root / "runs" / folder, ignore_errors=True)
+            staging.rename(root / "runs" / folder)
+        finally:
+            shutil.rmtree(staging, ignore_errors=True)
+        folders.append(folder)
+        progress(f"[{i}/{len(runs)}] {run.info.run_name}: run {run.info.run_id} -> runs/{folder}")
+    manifest = {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "study": study,
+        "experiment_tags": {k: v for k, v in exp.tags.items() if not k.startswith("mlflow.")},
+        "runs": sorted(set(kept) | set(folders)),
+    }
+    (root / "manifest.json").write_text(_dump(manifest))
+    return len(runs)
+
+
+# --- import ------------------------------------------------------------------------------------
+def _discard(client, run_id: str) -> None:
+    """Remove a half-imported run and any model version made from it."""
+    for version in client.search_model_versions(f"run_id = '{run_id}'"):
+        client.delete_model_version(version.name, version.version)
+    client.delete_run(run_id)
+
+
+def _already_here(client, exp_id: str, run: ArchivedRun) -> str | None:
+    """Why ``run`` need not be imported (its run, an import of it, its cell finished), or
+    None; a half-done import of it is discarded."""
+    from mlflow.exceptions import MlflowException
+
+    try:
+        if client.get_run(run.source_run_id).info.lifecycle_stage == "active":
+            return f"its own run {run.source_run_id} is in this store"
+    except MlflowException:
+        pass
+    flt = f"tags.`{IMPORTED_FROM}` = '{run.source_run_id}'"
+    for found in client.search_runs([exp_id], flt):
+        if found.info.status == "FINISHED":
+            return f"already imported as run {found.info.run_id}"
+        _discard(client, found.info.run_id)
+    flt = (
+        f"tags.`{TAG}cell` = '{quoted(run.tags[f'{TAG}cell'])}' and attributes.status = 'FINISHED'"
+    )
+    for found in client.search_runs([exp_id], flt, max_results=1):
+        return f"its cell already finished here in run {found.info.run_id}"
+    return None
+
+
+def _register(client, exp_id: str, run_id: str, run: ArchivedRun) -> str:
+    """Register the archived model files as a new version of ``run.model_name``; the same
+    MLflow calls as ``model_io.log_policy``, with the files as they are."""
+    from mlflow.entities import LoggedModelOutput
+    from mlflow.exceptions import MlflowException
+
+    from pongexp.model_io import FLAVOR_NAME
+
+    logged = client.create_logged_model(
+        exp_id, name="model", source_run_id=run_id, model_type=FLAVOR_NAME
+    )
+    client.log_outputs(run_id, [LoggedModelOutput(logged.model_id, step=0)])
+    client.log_model_artifacts(logged.model_id, str(run.folder / "model"))
+    try:
+        client.create_registered_model(run.model_name)
+    except MlflowException as e:
+        if e.error_code not in ("RESOURCE_ALREADY_EXISTS", "ALREADY_EXISTS"):
+            raise
+    tags = {**run.model_tags, f"{TAG}run_id": run_id, IMPORTED_FROM: run.source_run_id}
+    version = client.create_model_version(  # the artifact location, as log_policy does: a
+        run.model_name,  # models:/m-ID source is looked up on MLflow's global tracking URI
+        logged.artifact_location,
+        run_id=run_id,
+        tags=tags,
+        await_creation_for=60,
+        model_id=logged.model_id,
+    )
+    return str(version.version)
+
+
+def _import_run(client, exp_id: str, run: ArchivedRun) -> tuple[str, str | None]:
+    """Recreate ``run`` (FINISHED last, so a crash leaves it unfinished and discarded on the
+    next import); returns (its new run id, its model version)."""
+    from mlflow.entities import Metric, Param
+
+    tags = {**run.tags, IMPORTED_FROM: run.source_run_id}
+    new = client.create_run(exp_id, start_time=run.start_time, tags=tags, run_name=run.run_name)
+    run_id = new.info.run_id
+    try:
+        params = [Param(k, v) for k, v in run.params.items()]
+        for i in range(0, len(params), 100):
+            client.log_batch(run_id, params=params[i : i + 100])
+        metrics = [
+            Metric(key, float(value), timestamp, step)
+            for key, rows in run.metrics.items()
+            for step, timestamp, value in rows
+        ]
+        for i in range(0, len(metrics), 1000):
+            client.log_batch(run_id, metrics=metrics[i : i + 1000])
+        for rel in run.eval_files:
+            client.log_artifact(run_id, str(run.folder / rel), "eval")
+        version = _register(client, exp_id, run_id, run) if run.model_name else None
+        client.set_terminated(run_id, status=run.status, end_time=run.end_time)
+    except BaseException:
+        _discard(client, run_id)
+        raise
+    return run_id, version
+
+
+def import_archive(
+    archive: str | Path, tracking_uri: str | None = None, progress: Callable = print
+) -> tuple[int, int]:
+    """Import every run of ``archive`` not yet in the store; returns (imported, skipped).
+
+    The whole archive is checked first: a bad one raises ArchiveError and writes nothing."""
+    manifest, runs = read_archive(archive)
+    study = manifest["study"]
+    uri = init_store(tracking_uri)
+    client = mlflow_client(uri)
+    created = client.get_experiment_by_name(study) is None
+    exp_id = experiment_id(client, study, uri)
+    if created:
+        for key, value in manifest.get("experiment_tags", {}).items():
+            client.set_experiment_tag(exp_id, key, value)
+    imported = 0
+    for i, run in enumerate(runs, 1):
+        head = f"[{i}/{len(runs)}] {run.run_name}"
+        reason = _already_here(client, exp_id, run)
+        if reason:
+            progress(f"{head}: skipped, {reason}")
+            continue
+        run_id, version = _import_run(client, exp_id, run)
+        model = f", model {run.model_name} v{version}" if version else ""
+        progress(f"{head}: imported as run {run_id}{model}")
+        imported += 1
+    return imported, len(runs) - imported
