@@ -127,11 +127,13 @@ def evaluate_model(
     num_envs: int = 16,
     record: bool = False,
     torch_threads: int = EVAL_THREADS,
+    actions: ActionStats | None = None,
 ) -> tuple[np.ndarray, list[np.ndarray], dict]:
     """Play ``games`` greedy test games with a registered model; (rewards, frames, metadata).
 
     The forward pass runs on ``torch_threads`` threads (0: torch's default) while ale-py steps
-    the games on its own threads; the previous setting is restored afterwards."""
+    the games on its own threads; the previous setting is restored afterwards. ``actions``
+    (optional) is filled with the games' action statistics."""
     from pongexp.model_io import load_policy
 
     pol = load_policy(model_uri, tracking_uri)
@@ -139,7 +141,9 @@ def evaluate_model(
     try:
         with torch_threads_set(torch_threads):
             frame_stack = int(pol.meta.get("obs_shape", [4])[0])
-            rewards, movie = play(pol.module, env, games, seed, frame_stack, record=record)
+            rewards, movie = play(
+                pol.module, env, games, seed, frame_stack, record=record, actions=actions
+            )
     finally:
         env.close()
     return rewards, movie, pol.meta

@@ -20,6 +20,7 @@ import pandas as pd
 
 from pongexp import stats
 from pongexp.config import FIELDS
+from pongexp.evaluate import ActionStats
 from pongexp.tracking import init_store, mlflow_client
 
 
@@ -51,6 +52,7 @@ class ModelEntry:
     run_id: str
     seed: int
     rewards: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    actions: ActionStats = field(default_factory=lambda: ActionStats())
     eval_seconds: float | None = None  # None: read from the cache
 
 
@@ -74,8 +76,20 @@ def find_models(client, study: str) -> list[ModelEntry]:
     return out
 
 
+def _read_cached(path: Path) -> tuple[np.ndarray, ActionStats]:
+    """Rewards and action statistics of a cached test-games file (KeyError if it has none)."""
+    cached = json.loads(path.read_text())
+    actions = ActionStats(
+        np.array(cached["action_steps"], dtype=np.int64),
+        np.array(cached["action_changes"], dtype=np.int64),
+        np.array(cached["action_counts"], dtype=np.int64),
+    )
+    return np.array(cached["rewards"]), actions
+
+
 def test_rewards(client, m: ModelEntry, games: int, seed: int, uri: str, replay: bool) -> None:
-    """Fill ``m.rewards``: from the run's cached artifact, else by playing ``games`` games."""
+    """Fill ``m.rewards`` and ``m.actions``: from the run's cached artifact, else (or when the
+    cache predates action statistics) by playing ``games`` games."""
     from pongexp.evaluate import evaluate_model
 
     art = f"eval/test_rewards-G{games}-S{seed}.json"
@@ -83,12 +97,14 @@ def test_rewards(client, m: ModelEntry, games: int, seed: int, uri: str, replay:
         with tempfile.TemporaryDirectory() as tmp:
             try:
                 path = client.download_artifacts(m.run_id, art, tmp)
-                m.rewards = np.array(json.loads(Path(path).read_text())["rewards"])
+                m.rewards, m.actions = _read_cached(Path(path))
                 return
             except Exception:  # noqa: BLE001 - not cached yet
                 pass
     t0 = time.perf_counter()
-    rewards, _, _ = evaluate_model(f"models:/{m.name}/{m.version}", games, seed, uri)
+    rewards, _, _ = evaluate_model(
+        f"models:/{m.name}/{m.version}", games, seed, uri, actions=m.actions
+    )
     m.eval_seconds = time.perf_counter() - t0
     m.rewards = rewards
     with tempfile.TemporaryDirectory() as tmp:
@@ -100,6 +116,9 @@ def test_rewards(client, m: ModelEntry, games: int, seed: int, uri: str, replay:
                     "seed": seed,
                     "model": f"{m.name}/{m.version}",
                     "rewards": rewards.tolist(),
+                    "action_steps": m.actions.steps.tolist(),
+                    "action_changes": m.actions.changes.tolist(),
+                    "action_counts": m.actions.counts.tolist(),
                 }
             )
         )
@@ -208,6 +227,65 @@ def confidence_table(models: list[ModelEntry], n_resamples: int = 2000) -> pd.Da
     return pd.DataFrame(rows)
 
 
+# ALE's minimal action set for Pong, in the order of the network's outputs
+PONG_ACTIONS = ("NOOP", "FIRE", "RIGHT", "LEFT", "RIGHTFIRE", "LEFTFIRE")
+
+
+def _action_names(n: int) -> list[str]:
+    return list(PONG_ACTIONS) if n == len(PONG_ACTIONS) else [f"action {i}" for i in range(n)]
+
+
+def action_table(models: list[ModelEntry]) -> pd.DataFrame:
+    """How smoothly each method plays its test games: action changes per step (mean over
+    games, and the range of the per-seed means) and the share of each action."""
+    rows = []
+    for method in dict.fromkeys(m.method for m in models):
+        runs = [m.actions for m in models if m.method == method and len(m.actions.steps)]
+        if not runs:
+            continue
+        rate = np.concatenate([a.change_rate for a in runs])
+        per_seed = [a.change_rate.mean() for a in runs]
+        counts = sum(a.counts.sum(0) for a in runs)
+        row = {
+            "method": method,
+            "changes_per_step": rate.mean(),
+            "seed_min": min(per_seed),
+            "seed_max": max(per_seed),
+            "steps_per_game": np.concatenate([a.steps for a in runs]).mean(),
+        }
+        row |= dict(zip(_action_names(len(counts)), counts / max(counts.sum(), 1), strict=True))
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def plot_actions(table: pd.DataFrame) -> bytes:
+    """Action changes per step and the share of each action, per method."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (left, right) = plt.subplots(1, 2, figsize=(11, 4))
+    x = np.arange(len(table))
+    rate = table["changes_per_step"].to_numpy()
+    err = [rate - table["seed_min"].to_numpy(), table["seed_max"].to_numpy() - rate]
+    left.bar(x, rate, yerr=err, capsize=4, color="tab:blue")
+    left.set_xticks(x, table["method"])
+    left.set_ylabel("action changes per step (bars: seed range)")
+    bottom = np.zeros(len(table))
+    for name in [c for c in table.columns if c in PONG_ACTIONS or c.startswith("action ")]:
+        share = table[name].to_numpy()
+        right.bar(x, share, bottom=bottom, label=name)
+        bottom += share
+    right.set_xticks(x, table["method"])
+    right.set_ylabel("share of steps")
+    right.legend(fontsize=8, bbox_to_anchor=(1.02, 1), loc="upper left")
+    fig.tight_layout()
+    png = _fig_png(fig)
+    plt.close(fig)
+    return png
+
+
 def improvement_matrix(samples: dict[str, np.ndarray]) -> pd.DataFrame:
     """P(row method's test reward > column method's) + half the ties."""
     names = list(samples)
@@ -234,6 +312,7 @@ class Report:
     ci: pd.DataFrame
     poi: pd.DataFrame
     per_seed: pd.DataFrame
+    actions: pd.DataFrame
     notes: list[str]
     figures: dict[str, bytes]
     gifs: dict[str, bytes]
@@ -280,9 +359,11 @@ def build(
             f"Tests on per-seed means need >= 5 seeds per method (fewest: {fewest}); skipped."
         )
     t1, t1m = training_table(client, models)
+    actions = action_table(models)
     figures = {
         "fig_training.png": plot_training(training_curves(client, models), ewma_alpha),
         "fig_test_hist.png": plot_histograms(samples),
+        "fig_actions.png": plot_actions(actions),
     }
     movies = {}
     if gifs:
@@ -307,6 +388,7 @@ def build(
         confidence_table(models),
         improvement_matrix(samples),
         per_seed,
+        actions,
         notes,
         figures,
         movies,

@@ -79,6 +79,13 @@ def _sections(report: Report) -> list[tuple[str, str, pd.DataFrame | None, str |
             None,
         ),
         (
+            "How smoothly the agents play",
+            "Action changes per step of the test games (mean over games; the range of the "
+            "per-seed means) and the share of each action: the paper's proposed future work.",
+            report.actions,
+            "fig_actions.png",
+        ),
+        (
             "Tests on per-seed means",
             "One value per seed and method, so the conclusion does "
             "not rest on one model per method.",
@@ -112,6 +119,7 @@ def write(report: Report, out: Path) -> list[Path]:
         ("table4.csv", report.table4),
         ("ci.csv", report.ci),
         ("per_seed_tests.csv", report.per_seed),
+        ("actions.csv", report.actions),
     ):
         df.to_csv(out / name, index=False)
         files.append(out / name)
@@ -199,6 +207,10 @@ def print_tables(report: Report) -> None:
         ),
         "Mean / IQM with 95% bootstrap CIs": (report.ci, None),
         "Table 1 (mean over seeds)": (report.table1_mean, None),
+        "Action changes per step (all columns: actions.csv)": (
+            report.actions,
+            ["method", "changes_per_step", "seed_min", "seed_max", "steps_per_game"],
+        ),
     }
     for title, (df, cols) in short.items():
         if df.empty:

@@ -60,6 +60,8 @@ def test_report_files_tables_and_html(models, tmp_path):
         "ci.csv",
         "fig_training.png",
         "fig_test_hist.png",
+        "fig_actions.png",
+        "actions.csv",
         "test_rewards.csv",
     ):
         assert (out / name).stat().st_size > 0, name
@@ -72,6 +74,15 @@ def test_report_files_tables_and_html(models, tmp_path):
     assert all(
         np.array_equal(a.rewards, b.rewards) for a, b in zip(r.models, again.models, strict=True)
     )
+    # how smoothly each method played: one row per method, from the same games, cached too
+    acts = again.actions.set_index("method")
+    assert list(acts.index) == ["DQN", "DQN+LSTM", "SARSA", "SARSA+LSTM"]
+    assert ((acts["changes_per_step"] >= 0) & (acts["changes_per_step"] <= 1)).all()
+    np.testing.assert_allclose(acts[list(rep.PONG_ACTIONS)].sum(axis=1), 1.0)
+    for a, b in zip(r.models, again.models, strict=True):
+        assert a.actions.steps.sum() == b.actions.steps.sum() == a.actions.counts.sum() > 0
+        assert np.array_equal(a.actions.changes, b.actions.changes)
+    assert "How smoothly the agents play" in md
     _screenshot_is_not_blank(out / "report.html", tmp_path / "shot.png")
 
 
