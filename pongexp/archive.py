@@ -215,30 +215,16 @@ def _register(client, exp_id: str, run_id: str, run: ArchivedRun) -> str:
     """Register the archived model files as a new version of ``run.model_name``; the same
     MLflow calls as ``model_io.log_policy``, with the files as they are."""
     from mlflow.entities import LoggedModelOutput
-    from mlflow.exceptions import MlflowException
 
-    from pongexp.model_io import FLAVOR_NAME
+    from pongexp.model_io import FLAVOR_NAME, register_version
 
     logged = client.create_logged_model(
         exp_id, name="model", source_run_id=run_id, model_type=FLAVOR_NAME
     )
     client.log_outputs(run_id, [LoggedModelOutput(logged.model_id, step=0)])
     client.log_model_artifacts(logged.model_id, str(run.folder / "model"))
-    try:
-        client.create_registered_model(run.model_name)
-    except MlflowException as e:
-        if e.error_code not in ("RESOURCE_ALREADY_EXISTS", "ALREADY_EXISTS"):
-            raise
     tags = {**run.model_tags, f"{TAG}run_id": run_id, IMPORTED_FROM: run.source_run_id}
-    version = client.create_model_version(  # the artifact location, as log_policy does: a
-        run.model_name,  # models:/m-ID source is looked up on MLflow's global tracking URI
-        logged.artifact_location,
-        run_id=run_id,
-        tags=tags,
-        await_creation_for=60,
-        model_id=logged.model_id,
-    )
-    return str(version.version)
+    return register_version(client, run.model_name, logged, run_id, tags)
 
 
 def _import_run(client, exp_id: str, run: ArchivedRun) -> tuple[str, str | None]:

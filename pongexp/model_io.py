@@ -120,7 +120,6 @@ def log_policy(tracker, net: QNetwork, meta: dict[str, Any]) -> str:
     returns the version number. A run registers once: a version of the run that exists (made
     before a crash) is returned as it is. Only the tracker's client is used (no global state)."""
     from mlflow.entities import LoggedModelOutput
-    from mlflow.exceptions import MlflowException
     from mlflow.models import Model
 
     from pongexp.tracking import cell_tags
@@ -145,12 +144,21 @@ def log_policy(tracker, net: QNetwork, meta: dict[str, Any]) -> str:
         cpu = copy.deepcopy(net).cpu().float().eval()
         save_model(str(Path(tmp) / "model"), mlflow_model, cpu, meta)
         client.log_model_artifacts(logged.model_id, str(Path(tmp) / "model"))
+    return register_version(
+        client, name, logged, run_id, {**cell_tags(tracker.cfg), "pongexp.run_id": run_id}
+    )
+
+
+def register_version(client, name: str, logged, run_id: str, tags: dict[str, str]) -> str:
+    """Register the logged model ``logged`` of run ``run_id`` as a new version of ``name``
+    (created if missing) with ``tags``; returns the version number."""
+    from mlflow.exceptions import MlflowException
+
     try:
         client.create_registered_model(name)
     except MlflowException as e:
         if e.error_code not in ("RESOURCE_ALREADY_EXISTS", "ALREADY_EXISTS"):
             raise
-    tags = {**cell_tags(tracker.cfg), "pongexp.run_id": run_id}
     version = client.create_model_version(  # the source is the model's artifact location:
         name,  # a `models:/m-ID` source makes MLflow look it up on the global tracking URI
         logged.artifact_location,
