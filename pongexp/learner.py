@@ -113,27 +113,15 @@ class Learner:
                 q = self.net(obs)
         return q.argmax(1), state
 
-    def _bootstrap(self, q_next, b, epsilon):
-        a = next_actions(
-            q_next.float(),
-            self.cfg.algorithm,
-            epsilon,
-            self.gen,
-            b.next_actions,
-            b.next_valid,
-            self.cfg.sarsa_next_action,
-        )
-        return td_targets(q_next.float(), a, b.rewards, b.terminated, b.discount)
-
-    def _q_transitions(self, b: Batch, epsilon: float):
+    def _q_transitions(self, b: Batch):
         with self._autocast():
             q = self.net(b.obs)
             with torch.no_grad():
                 q_next = self.target(b.next_obs)
         q_sa = q.float().gather(1, b.actions.unsqueeze(1)).squeeze(1)
-        return q_sa, self._bootstrap(q_next, b, epsilon), None
+        return q_sa, q_next.float(), None
 
-    def _q_sequences(self, b: SequenceBatch, epsilon: float):
+    def _q_sequences(self, b: SequenceBatch):
         length = b.actions.shape[0]
         with self._autocast():
             with torch.no_grad():
@@ -142,13 +130,29 @@ class Learner:
         q_sa = q.float().gather(-1, b.actions.unsqueeze(-1)).squeeze(-1)
         index = b.next_index.unsqueeze(-1).expand(-1, -1, q_t.shape[-1])
         q_next = q_t.gather(0, index)  # Q_target at step t + m of each step t
-        return q_sa, self._bootstrap(q_next, b, epsilon), b.mask
+        return q_sa, q_next.float(), b.mask
 
-    def q_and_targets(self, batch: Batch | SequenceBatch, epsilon: float):
-        """(Q(s, a) of the online net, TD targets y, loss mask or None) for a replay batch."""
+    def q_values(self, batch: Batch | SequenceBatch):
+        """(Q(s, a) of the online net, Q_target at each sample's bootstrap observation, loss
+        mask or None) for a replay batch; ``memory`` decides only how it is unrolled."""
         if isinstance(batch, SequenceBatch):
-            return self._q_sequences(batch, epsilon)
-        return self._q_transitions(batch, epsilon)
+            return self._q_sequences(batch)
+        return self._q_transitions(batch)
+
+    def q_and_targets(self, b: Batch | SequenceBatch, epsilon: float):
+        """(Q(s, a) of the online net, TD targets y, loss mask or None) for a replay batch:
+        y = r + γ^m (1 - terminal) Q_target(s', a'), a' by the algorithm's rule."""
+        q_sa, q_next, mask = self.q_values(b)
+        a_next = next_actions(
+            q_next,
+            self.cfg.algorithm,
+            epsilon,
+            self.gen,
+            b.next_actions,
+            b.next_valid,
+            self.cfg.sarsa_next_action,
+        )
+        return q_sa, td_targets(q_next, a_next, b.rewards, b.terminated, b.discount), mask
 
     def update(self, batch: Batch | SequenceBatch, epsilon: float) -> dict[str, float]:
         """One gradient step; returns what it measured by name: ``loss`` and ``q_mean`` (the
