@@ -77,8 +77,12 @@ def find_models(client, study: str) -> list[ModelEntry]:
 
 
 def _read_cached(path: Path) -> tuple[np.ndarray, ActionStats]:
-    """Rewards and action statistics of a cached test-games file (KeyError if it has none)."""
-    cached = json.loads(path.read_text())
+    """Rewards and action statistics of a cached test-games file, an untrusted file from the
+    store read with the archive's bound (ReportError if unreadable, KeyError if incomplete)."""
+    from pongexp.archive_read import MAX_JSON_BYTES
+    from pongexp.untrusted import read_json
+
+    cached = read_json(path, f"cached test games {path.name}", MAX_JSON_BYTES, ReportError)
     actions = ActionStats(
         np.array(cached["action_steps"], dtype=np.int64),
         np.array(cached["action_changes"], dtype=np.int64),
