@@ -142,9 +142,9 @@ def bench_train(cfg, steps: int, acting_rate: float) -> tuple[float, int]:
 
 def bench_end_to_end(cfg, seconds: float, updates: dict) -> tuple[float, float, float]:
     """(steps/s of training, its bound, the serial ceiling) for one profile; ``updates``
-    caches updates/s by (memory, precision, batch size)."""
+    caches updates/s by (memory, precision, batch size, compile)."""
     act = bench_acting(cfg, cfg.num_envs, seconds / 2)
-    key = (cfg.memory, cfg.precision, cfg.batch_size)
+    key = (cfg.memory, cfg.precision, cfg.batch_size, cfg.compile)
     if key not in updates:
         updates[key] = bench_updates(cfg, cfg.memory, cfg.precision, seconds)
     upd = updates[key] * cfg.train_every  # agent steps/s that learning alone allows
@@ -155,7 +155,8 @@ def bench_end_to_end(cfg, seconds: float, updates: dict) -> tuple[float, float, 
 
 def _profile_label(label: str, c) -> str:
     return (
-        f"{label} ({c.memory}, {c.precision}, {c.num_envs} games, "
+        f"{label} ({c.memory}, {c.precision}{', compiled' if c.compile else ''}, "
+        f"{c.num_envs} games, "
         f"{c.batch_size} every {c.train_every} steps)"
     )
 
@@ -200,14 +201,17 @@ def run_bench(
     for mem in ("none", "lstm"):
         for prec in ("fp32", "bf16"):
             rate = bench_updates(cfg, mem, prec, seconds)
-            ups[mem, prec, cfg.batch_size] = rate
+            ups[mem, prec, cfg.batch_size, cfg.compile] = rate
             tab.add_row(
-                f"updates ({mem}, {prec}), batch {cfg.batch_size}",
+                f"updates ({mem}, {prec}{', compiled' if cfg.compile else ''}), "
+                f"batch {cfg.batch_size}",
                 f"{rate:,.1f} updates/s",
                 f"{1000 / rate:.1f} ms each",
             )
     con.print(tab)
-    paper = cfg.replace(num_envs=1, batch_size=128, train_every=1, precision="fp32")
+    paper = cfg.replace(
+        num_envs=1, batch_size=128, train_every=1, precision="fp32", compile=False
+    )
     profiles = [("study profile", cfg)]
     if baseline is not None:
         profiles.append((f"baseline {baseline.name}", baseline.run_config(overrides)))

@@ -89,6 +89,7 @@ class RunConfig:
     device: str = field(default="auto", metadata=_choice("auto", "cpu", "cuda"))
     precision: str = field(default="fp32", metadata=_choice("fp32", "bf16"))
     torch_threads: int = field(default=0, metadata=_range(0))
+    compile: bool = False  # torch.compile the update's forward passes (README "Speed")
 
     # bookkeeping
     checkpoint_every: int = field(default=10, metadata=_range(1))
@@ -110,7 +111,8 @@ class RunConfig:
     @property
     def config_hash(self) -> str:
         """Stable hash of every field that changes what is learned (not bookkeeping)."""
-        skip = {"device", "torch_threads", "checkpoint_every", "log_every", "register_model"}
+        skip = {"device", "torch_threads", "compile", "checkpoint_every", "log_every"}
+        skip |= {"register_model"}
         skip |= {"eval_every", "eval_games"}  # evaluation plays its own games
         d = {k: v for k, v in dataclasses.asdict(self).items() if k not in skip}
         return hashlib.sha1(json.dumps(d, sort_keys=True).encode()).hexdigest()[:12]

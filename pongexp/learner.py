@@ -91,6 +91,7 @@ class Learner:
         self.opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, fused=True)
         self.gen = torch.Generator().manual_seed(cfg.seed + 1)
         self.updates = 0
+        self._compiled: dict[torch.nn.Module, torch.nn.Module] = {}
         self.sync_target()
 
     def sync_target(self) -> None:
@@ -113,11 +114,21 @@ class Learner:
                 q = self.net(obs)
         return q.argmax(1), state
 
+    def _forward(self, net: torch.nn.Module, *args):
+        """``net(*args)``, through one torch.compile'd graph per net when ``cfg.compile``; the
+        graph reads the net's parameters in place, so ``sync_target`` and checkpoint loads
+        reach it."""
+        if not self.cfg.compile:
+            return net(*args)
+        if net not in self._compiled:
+            self._compiled[net] = torch.compile(net, dynamic=False)
+        return self._compiled[net](*args)
+
     def _q_transitions(self, b: Batch):
         with self._autocast():
-            q = self.net(b.obs)
+            q = self._forward(self.net, b.obs)
             with torch.no_grad():
-                q_next = self.target(b.next_obs)
+                q_next = self._forward(self.target, b.next_obs)
         q_sa = q.float().gather(1, b.actions.unsqueeze(1)).squeeze(1)
         return q_sa, q_next.float(), None
 
@@ -125,8 +136,8 @@ class Learner:
         length = b.actions.shape[0]
         with self._autocast():
             with torch.no_grad():
-                q_t, _ = self.target(b.obs, b.state)  # [L+n,B,A]
-            q, _ = self.net(b.obs[:length], b.state)  # burn-in steps are masked in the loss
+                q_t, _ = self._forward(self.target, b.obs, b.state)  # [L+n,B,A]
+            q, _ = self._forward(self.net, b.obs[:length], b.state)  # burn-in steps are masked in the loss
         q_sa = q.float().gather(-1, b.actions.unsqueeze(-1)).squeeze(-1)
         index = b.next_index.unsqueeze(-1).expand(-1, -1, q_t.shape[-1])
         q_next = q_t.gather(0, index)  # Q_target at step t + m of each step t

@@ -113,3 +113,43 @@ def test_epsilon_greedy_keeps_greedy_at_0_is_uniform_at_1_and_leaves_its_input()
     changed = (epsilon_greedy(greedy, 0.3, rng, 6) != 2).mean()
     assert abs(changed - 0.3 * 5 / 6) < 0.02  # a random pick may repeat the greedy action
     assert (greedy == 2).all()
+
+
+def _one_update_and_sync(memory: str, compiled: bool):
+    """Loss, online parameters, and (after sync_target) Q_target as the learner computes it
+    and as the plain target net does, for one update from seeded nets and batch."""
+    torch.manual_seed(0)
+    cfg = make_config(
+        {"memory": memory, "compile": compiled, "n_step": 2, "seq_len": 3, "burn_in": 1}
+    )
+    net = QNetwork((1, 36, 36), 6, memory)
+    learner = Learner(cfg, net, QNetwork((1, 36, 36), 6, memory), torch.device("cpu"))
+    buf = ReplayBuffer(1, 100, (36, 36), 1, hidden_size=256 if memory == "lstm" else 0, seed=0)
+    episodes_with_known_ends(buf, (36, 36))
+    if memory == "lstm":
+        batch = buf.sample_sequences(4, burn_in=1, seq_len=3, n_step=2, gamma=0.5)
+    else:
+        batch = buf.sample(8, n_step=2, gamma=0.5)
+    loss = learner.update(batch, epsilon=0.0)["loss"]
+    learner.sync_target()
+    _, q_next, _ = learner.q_values(batch)
+    with torch.no_grad():
+        if memory == "lstm":
+            plain = learner.target(batch.obs, batch.state)[0].gather(
+                0, batch.next_index.unsqueeze(-1).expand(-1, -1, 6)
+            )
+        else:
+            plain = learner.target(batch.next_obs)
+    params = torch.cat([p.detach().flatten() for p in net.parameters()])
+    return loss, params, q_next, plain
+
+
+@pytest.mark.parametrize("memory", ["none", "lstm"])
+def test_compiled_update_matches_eager_and_reads_weights_loaded_after_compiling(memory):
+    loss, params, q_next, plain = _one_update_and_sync(memory, compiled=False)
+    c_loss, c_params, c_q_next, c_plain = _one_update_and_sync(memory, compiled=True)
+    assert c_loss == pytest.approx(loss, rel=1e-4)
+    torch.testing.assert_close(c_params, params, rtol=1e-4, atol=1e-6)
+    # sync_target loads new weights into a target net compiled before: no stale graph
+    torch.testing.assert_close(c_q_next, c_plain, rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(q_next, plain, rtol=1e-4, atol=1e-5)
