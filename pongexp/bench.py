@@ -209,9 +209,7 @@ def run_bench(
                 f"{1000 / rate:.1f} ms each",
             )
     con.print(tab)
-    paper = cfg.replace(
-        num_envs=1, batch_size=128, train_every=1, precision="fp32", compile=False
-    )
+    paper = cfg.replace(num_envs=1, batch_size=128, train_every=1, precision="fp32", compile=False)
     profiles = [("study profile", cfg)]
     if baseline is not None:
         profiles.append((f"baseline {baseline.name}", baseline.run_config(overrides)))

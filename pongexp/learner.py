@@ -137,7 +137,8 @@ class Learner:
         with self._autocast():
             with torch.no_grad():
                 q_t, _ = self._forward(self.target, b.obs, b.state)  # [L+n,B,A]
-            q, _ = self._forward(self.net, b.obs[:length], b.state)  # burn-in steps are masked in the loss
+            # burn-in steps are masked in the loss
+            q, _ = self._forward(self.net, b.obs[:length], b.state)
         q_sa = q.float().gather(-1, b.actions.unsqueeze(-1)).squeeze(-1)
         index = b.next_index.unsqueeze(-1).expand(-1, -1, q_t.shape[-1])
         q_next = q_t.gather(0, index)  # Q_target at step t + m of each step t
