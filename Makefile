@@ -36,8 +36,9 @@ tune: setup
 report: setup
 	$(BIN)/pongexp report $(STUDY)
 
+# the MLflow UI on the study's training runs (the page's address is printed)
 ui: setup
-	$(BIN)/mlflow ui --backend-store-uri $(TRACKING_URI) --host 127.0.0.1 --port 5000
+	$(BIN)/pongexp ui --study $(STUDY) --tracking-uri $(TRACKING_URI)
 
 # optuna-dashboard on the queue/tuning storage (journal file or PostgreSQL URL)
 dashboard: setup

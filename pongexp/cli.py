@@ -312,6 +312,31 @@ def import_(
 
 @app.command()
 @one_line_errors
+def ui(
+    study: StudyOpt = "studies/paper.toml",
+    port: Annotated[int, typer.Option(help="port of the UI on 127.0.0.1")] = 5000,
+    tracking_uri: UriOpt = None,
+) -> None:
+    """Serve the MLflow UI on the store, opening on the study's training runs (its URL is
+    printed); with a tracking server, print that server's page of them."""
+    from pongexp.tracking import init_store, mlflow_client, runs_page
+
+    if not 0 < port < 65536:
+        raise ConfigError(f"--port {port}: not a TCP port (1-65535)")
+    name = _study_name(study)
+    uri = init_store(tracking_uri)
+    server = uri.startswith(("http://", "https://"))
+    page = runs_page(mlflow_client(uri), name, uri, uri if server else f"http://127.0.0.1:{port}")
+    typer.echo(f"study {name!r} in the MLflow UI: {page}")
+    if server:
+        return
+    cmd = [sys.executable, "-m", "mlflow", "ui", "--backend-store-uri", uri]
+    sys.stdout.flush()  # execv drops what is buffered
+    os.execv(sys.executable, [*cmd, "--host", "127.0.0.1", "--port", str(port)])
+
+
+@app.command()
+@one_line_errors
 def bench(
     study: StudyOpt = "studies/paper.toml",
     num_envs: Annotated[int, typer.Option(help="games stepped together")] = 8,

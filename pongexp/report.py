@@ -400,13 +400,14 @@ def build(
 
 
 def log_report_run(report: Report, out: Path, tracking_uri: str | None) -> str:
-    """A run named ``report`` in the study's experiment, holding every file as an artifact."""
-    from pongexp.tracking import experiment_id
+    """A run named ``report`` in the study's report experiment (``report_experiment``),
+    holding every file as an artifact."""
+    from pongexp.tracking import experiment_id, report_experiment
 
     uri = init_store(tracking_uri)
     client = mlflow_client(uri)
     run = client.create_run(
-        experiment_id(client, report.study, uri),
+        experiment_id(client, report_experiment(report.study), uri),
         run_name="report",
         tags={"pongexp.study": report.study, "pongexp.report": "true"},
     )

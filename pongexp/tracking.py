@@ -153,18 +153,42 @@ def _artifact_root(uri: str, study: str) -> str | None:
     return root.as_uri()
 
 
+# MLflow 3's UI shows an experiment by its kind: without this tag it may open on its GenAI
+# (traces) pages; a training study is "custom model development", shown as runs and charts.
+EXPERIMENT_KIND = ("mlflow.experimentKind", "custom_model_development")
+
+
 def experiment_id(client, study: str, uri: str) -> str:
-    """Id of the experiment named ``study``, created if needed (safe under races)."""
+    """Id of the experiment named ``study``, created if needed (safe under races) and tagged
+    with ``EXPERIMENT_KIND``, so that the UI opens on its runs."""
+    key, kind = EXPERIMENT_KIND
     exp = client.get_experiment_by_name(study)
-    if exp is not None:
-        return exp.experiment_id
-    try:
-        return client.create_experiment(study, artifact_location=_artifact_root(uri, study))
-    except Exception:  # noqa: BLE001 - another worker created it first
-        exp = client.get_experiment_by_name(study)
-        if exp is None:
-            raise
-        return exp.experiment_id
+    if exp is None:
+        try:
+            return client.create_experiment(
+                study, artifact_location=_artifact_root(uri, study), tags={key: kind}
+            )
+        except Exception:  # noqa: BLE001 - another worker created it first
+            exp = client.get_experiment_by_name(study)
+            if exp is None:
+                raise
+    if exp.tags.get(key) != kind:  # an experiment created before the tag existed
+        client.set_experiment_tag(exp.experiment_id, key, kind)
+    return exp.experiment_id
+
+
+def runs_page(client, study: str, uri: str, ui: str) -> str:
+    """The address of the study's training runs in the MLflow UI at ``ui``. MLflow 3.18's UI
+    picks its GenAI or model-training pages by a ``workflowType`` it keeps in the browser
+    (GenAI unless told), not by the experiment's kind tag; the address tells it."""
+    exp = experiment_id(client, study, uri)
+    return f"{ui.rstrip('/')}/#/experiments/{exp}/runs?workflowType=machine_learning"
+
+
+def report_experiment(study: str) -> str:
+    """The experiment of a study's report runs, beside its training runs' so that a report
+    never shows up in the runs' table and charts."""
+    return f"{study}-report"
 
 
 def quoted(value: str) -> str:

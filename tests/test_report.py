@@ -11,6 +11,7 @@ from pongexp import report as rep
 from pongexp.config import load_study
 from pongexp.evaluate import evaluate_model
 from pongexp.report_files import write
+from pongexp.tracking import mlflow_client
 from pongexp.train import train
 
 pytestmark = pytest.mark.slow
@@ -68,6 +69,13 @@ def test_report_files_tables_and_html(models, tmp_path):
     assert len(list(out.glob("game_*.gif"))) == 4
     md = (out / "report.md").read_text()
     assert "Table 4" in md and "Table 1" in md
+    # the report run keeps out of the training runs' table and charts: its own experiment
+    client = mlflow_client(uri)
+    run_id = rep.log_report_run(r, out, uri)
+    study_exp = client.get_experiment_by_name("rep").experiment_id
+    assert client.get_run(run_id).info.experiment_id != study_exp
+    assert "report" not in {x.info.run_name for x in client.search_runs([study_exp])}
+    assert {"report.md", "table4.csv"} <= {a.path for a in client.list_artifacts(run_id)}
     # a second build reads the cached test games instead of replaying them
     again = rep.build("rep", games=4, tracking_uri=uri, gifs=False, progress=lambda s: None)
     assert all(m.eval_seconds is None for m in again.models)

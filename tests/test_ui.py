@@ -1,0 +1,79 @@
+"""`pongexp ui` opens the MLflow UI on the study's training runs, rendered in headless Chromium."""
+
+import os
+import re
+import shutil
+import subprocess
+import sys
+import time
+import urllib.request
+
+import pytest
+from backends import free_port
+
+from pongexp.tracking import EXPERIMENT_KIND, experiment_id, init_store, mlflow_client
+
+
+def _rendered_dom(chromium: str, url: str, profile) -> str:
+    out = subprocess.run(
+        [
+            chromium,
+            "--headless",
+            "--no-sandbox",
+            "--disable-gpu",
+            "--disable-quic",
+            "--no-first-run",
+            "--disable-background-networking",
+            "--disable-component-update",
+            "--disable-sync",
+            f"--user-data-dir={profile}",
+            "--window-size=1400,900",
+            "--virtual-time-budget=20000",
+            "--dump-dom",
+            url,
+        ],
+        capture_output=True,
+        text=True,
+        timeout=180,
+        check=False,
+    )
+    return out.stdout
+
+
+def test_ui_opens_on_the_study_runs_not_on_genai_pages(tmp_path):
+    chromium = shutil.which("chromium") or shutil.which("chromium-browser")
+    if chromium is None:
+        pytest.skip("Debian's chromium is not installed (.ci/run installs it)")
+    uri = init_store(f"sqlite:///{tmp_path / 'mlflow.db'}")
+    client = mlflow_client(uri)
+    exp = experiment_id(client, "uistudy", uri)
+    assert client.get_experiment(exp).tags[EXPERIMENT_KIND[0]] == EXPERIMENT_KIND[1]
+    run = client.create_run(exp, run_name="dqn-none-s7", tags={"pongexp.cell": "c"})
+    client.log_metric(run.info.run_id, "episode_reward", -20.0, step=0)
+    client.set_terminated(run.info.run_id)
+    port = free_port()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "pongexp.cli", "ui", "--study", "uistudy"]
+        + ["--port", str(port), "--tracking-uri", uri],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+    )
+    try:
+        line = proc.stdout.readline()
+        page = re.search(r"http://\S+", line).group(0)
+        assert page.startswith(f"http://127.0.0.1:{port}/#/experiments/{exp}/runs")
+        for _ in range(240):
+            try:
+                if urllib.request.urlopen(f"http://127.0.0.1:{port}/health", timeout=2):
+                    break
+            except OSError:
+                assert proc.poll() is None, "mlflow ui exited"
+                time.sleep(0.5)
+        dom = _rendered_dom(chromium, page, tmp_path / "chrome")
+        assert "dqn-none-s7" in dom  # the runs table
+        assert "first trace" not in dom  # not the GenAI start page ("Send your first trace")
+    finally:
+        proc.terminate()
+        proc.wait(20)
