@@ -12,7 +12,7 @@ STORAGE ?= journal:optuna.journal
 export MLFLOW_TRACKING_URI ?= $(TRACKING_URI)
 export PONGEXP_STORAGE ?= $(STORAGE)
 
-.PHONY: setup grid demo tune report ui dashboard bench test lint clean
+.PHONY: setup grid archive demo tune report ui dashboard bench test lint clean
 
 setup: $(VENV)/.done
 
@@ -23,8 +23,17 @@ $(VENV)/.done: pyproject.toml
 	$(BIN)/pip install -q -e ".[test,dashboard]"
 	touch $@
 
+# A study's finished runs travel in ARCHIVE (`make archive`): `make grid` imports them first
+# (runs already in the store are skipped), so it trains only the cells the archive lacks.
+ARCHIVE ?= results/$(basename $(notdir $(STUDY)))/archive
+
 grid: setup
+	@if [ -f "$(ARCHIVE)/manifest.json" ]; then $(BIN)/pongexp import "$(ARCHIVE)"; fi
 	$(BIN)/pongexp grid $(STUDY) --workers $(WORKERS)
+
+# the study's finished runs and registered models -> ARCHIVE (no checkpoints, no replay)
+archive: setup
+	$(BIN)/pongexp export $(STUDY) "$(ARCHIVE)"
 
 demo: setup
 	$(BIN)/pongexp grid studies/demo.toml --workers 2

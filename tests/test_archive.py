@@ -8,10 +8,13 @@ import filecmp
 import hashlib
 import json
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
 import torch
+from conftest import REPO
 from mlflow.tracking import MlflowClient
 from test_bad_input import hostile_pickle
 
@@ -368,3 +371,27 @@ def test_refused_import_leaves_a_store_as_it_was(source, tmp_path):
         import_archive(bad, uri, progress=lambda s: None)
     assert {p: p.read_bytes() for p in (tmp_path / "b").rglob("*") if p.is_file()} == files
     assert db.exists()
+
+
+def test_make_grid_imports_the_study_archive_first_and_trains_nothing(source, tmp_path):
+    root, _, archive = source
+    venv = Path(sys.executable).parent.parent
+    if not (venv / ".done").exists():
+        pytest.skip("not run from the Makefile's virtual environment")
+    uri = empty_store(source, tmp_path / "m")
+    make = [
+        "make",
+        "-s",
+        "-C",
+        str(REPO),
+        "grid",
+        f"VENV={venv}",
+        f"STUDY={root / 'arc.toml'}",
+        f"ARCHIVE={archive}",
+        f"TRACKING_URI={uri}",
+        f"STORAGE=journal:{tmp_path / 'optuna.journal'}",
+    ]
+    out = subprocess.run(make, capture_output=True, text=True, timeout=600, check=False)
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert "imported 2 run(s)" in out.stdout and "all 2 cells are done" in out.stdout, out.stdout
+    assert set(runs_of(uri)) == {"dqn-none-s0", "sarsa-none-s0"}
