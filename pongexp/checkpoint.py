@@ -40,12 +40,14 @@ TRAINING_STATE = {
     "rewards": list,
     "pending": list,
     "best": dict,
+    "evals": list,
 }
 PARTS = {
     "counters": ("steps", "episodes", "updates", "wall_seconds", "update_credit", "next_sync"),
     "rng": ("numpy", "torch", "learner"),
 }
-OPTIONAL = ("best",)  # absent from checkpoints written before register = "best"
+# absent from checkpoints written before register = "best" / before the evaluation curve
+OPTIONAL = ("best", "evals")
 
 log = logging.getLogger(__name__)
 

@@ -43,6 +43,7 @@ class TrainResult:
     updates: int = 0
     wall_seconds: float = 0.0
     rewards: list[float] = field(default_factory=list)
+    evals: list[tuple[int, float]] = field(default_factory=list)  # (agent step, eval mean)
     model_version: str | None = None
     resumed_from: int | None = None
 
@@ -70,7 +71,9 @@ class Trainer:
     """One run of one cell. ``env`` defaults to Pong, ``eval_env`` (the games of the
     evaluations during training) to Pong with up to 16 games; ``tracker`` (a RunTracker) may
     be None to train without MLflow. ``on_episode(index, rewards)`` is called after each
-    episode (the tuner's pruning hook); raising ``StopTraining`` there ends the run early."""
+    episode and ``on_eval(evals)`` after each evaluation during training (``evals``: every
+    ``(agent step, mean reward)`` so far); these are the tuner's pruning hooks, and raising
+    ``StopTraining`` in one ends the run early."""
 
     def __init__(
         self,
@@ -80,12 +83,13 @@ class Trainer:
         progress: bool = True,
         on_episode: Callable[[int, list[float]], None] | None = None,
         eval_env=None,
+        on_eval: Callable[[list[tuple[int, float]]], None] | None = None,
     ):
         self.cfg = cfg
         self.env = env if env is not None else make_env(cfg)
         self.tracker = tracker
         self.progress_enabled = progress
-        self.on_episode = on_episode
+        self.on_episode, self.on_eval = on_episode, on_eval
         self.device = resolve_device(cfg.device)
         if cfg.torch_threads:
             torch.set_num_threads(cfg.torch_threads)
@@ -112,6 +116,7 @@ class Trainer:
         self.rewards: list[float] = []
         self.best: dict = {}  # register = "best": the best-evaluated snapshot so far
         self.last_eval: float | None = None
+        self.evals: list[tuple[int, float]] = []  # (agent step, eval_reward_mean) so far
         self._eval_env, self._made_eval_env = eval_env, False
         self.pending: list[list] = []  # metric records not yet confirmed in MLflow
         self._measured: dict[str, list[float]] = {}  # what updates measured since the last log
@@ -140,6 +145,7 @@ class Trainer:
             rewards=list(self.rewards),
             pending=list(self.pending),
             best=dict(self.best),
+            evals=[list(e) for e in self.evals],
         )
 
     def _restore(self, state: dict) -> None:
@@ -160,6 +166,7 @@ class Trainer:
         self.rewards = [float(r) for r in state["rewards"]]
         self.pending = [list(r) for r in state["pending"]]
         self.best = dict(state.get("best") or {})
+        self.evals = [(int(s), float(v)) for s, v in state.get("evals") or []]
 
     def flush_metrics(self) -> None:
         """Log the metric records held since the last checkpoint to the run."""
@@ -222,9 +229,12 @@ class Trainer:
             ["eval_reward_iqm", iqm(rewards), self.steps, ts],
         ]
         self.last_eval = mean
+        self.evals.append((self.steps, mean))
         if cfg.register == "best" and (not self.best or mean >= self.best["reward"]):
             state = {k: v.detach().cpu().clone() for k, v in self.net.state_dict().items()}
             self.best = {"reward": mean, "steps": self.steps, "net": state}
+        if self.on_eval is not None:
+            self.on_eval(list(self.evals))
         return mean
 
     def _net_to_register(self) -> tuple[QNetwork, dict]:
@@ -384,6 +394,7 @@ class Trainer:
         result.episodes, result.steps = self.episodes, self.steps
         result.updates, result.wall_seconds = self.learner.updates, wall
         result.rewards = list(self.rewards)
+        result.evals = list(self.evals)
 
     def _end_episode(self, reward: float, length: int, t_start: float, ts: int) -> None:
         i = self.episodes

@@ -13,7 +13,7 @@ from typing import Any
 
 from pongexp.config import FIELDS, ConfigError, RunConfig, StudyConfig
 
-OBJECTIVES = ("train_reward", "eval")
+OBJECTIVES = ("train_reward", "eval", "eval_curve")
 PRUNERS = ("median", "hyperband", "none")
 NOT_TUNABLE = ("study", "algorithm", "memory", "register_model")
 
@@ -69,24 +69,11 @@ class TuneSpec:
     budget: tuple[tuple[str, int], ...] = ()
     max_failures: int = field(default=0, metadata=_at_least(0))  # 0: as many as `trials`
     enqueue: tuple[tuple[tuple[str, Any], ...], ...] = ()
+    seeds_per_trial: int = field(default=1, metadata=_at_least(1))
 
 
 # the integer keys of [tune] and their lowest value
 _INT_KEYS = {f.name: f.metadata["min"] for f in fields(TuneSpec) if "min" in f.metadata}
-_KEYS = {
-    "trials": 1,
-    "last_k": 1,
-    "eval_games": 1,
-    "eval_seed": 0,
-    "report_every": 1,
-    "sampler_seed": 0,
-    "sampler_startup_trials": 0,
-    "pruner_startup_trials": 0,
-    "pruner_warmup_steps": 0,
-    "pruner_min_resource": 1,
-    "pruner_reduction_factor": 2,
-    "max_failures": 0,
-}
 _KEYS = {
     *_INT_KEYS,
     "methods",
@@ -228,9 +215,14 @@ def parse_tune_table(study: StudyConfig) -> TuneSpec:
             budget.append((key, raw[key]))
     for algo, mem in methods:  # the trial budget must give a valid run for every method
         try:
-            study.run_config({"algorithm": algo, "memory": mem, **dict(budget)})
+            cfg = study.run_config({"algorithm": algo, "memory": mem, **dict(budget)})
         except ConfigError as e:
             raise _prefixed("tune", e) from None
+        if kw.get("objective") == "eval_curve" and not cfg.eval_every:
+            raise ConfigError(
+                "tune.objective: eval_curve needs evaluations during training "
+                "([run] eval_every > 0 and eval_games)"
+            )
     space_raw = raw.get("space")
     if not isinstance(space_raw, dict) or not space_raw:
         raise ConfigError("tune.space: missing or empty (e.g. lr = { low = 1e-5, high = 1e-3 })")

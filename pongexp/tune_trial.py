@@ -57,11 +57,13 @@ def trial_config(
 
 
 class TrialTracker(RunTracker):
-    """The trial's nested run; a resumed run is re-pointed at the trial that resumes it."""
+    """The run of one seed of a trial, nested under the method's parent run; a resumed run is
+    re-pointed at the trial that resumes it. Named ``trial-NNN`` (``trial-NNN-sK`` for the
+    K-th seed when a trial has several)."""
 
-    def __init__(self, cfg: RunConfig, uri: str, trial, tags: dict[str, Any]):
+    def __init__(self, cfg: RunConfig, uri: str, trial, tags: dict[str, Any], name: str):
         super().__init__(cfg, uri, extra_tags=tags)
-        self.trial = trial
+        self.trial, self.name = trial, name
 
     def find(self) -> str:
         status = super().find()
@@ -76,25 +78,35 @@ class TrialTracker(RunTracker):
     def _point_at_trial(self) -> None:
         if self.status != "new":  # a re-queued trial continues the run of an earlier one
             self.set_tags(self.extra_tags)
-        self.client.update_run(self.run_id, name=f"trial-{self.trial.number:03d}")
-        self.trial.set_user_attr("run_id", self.run_id)
+        self.client.update_run(self.run_id, name=self.name)
+        if not self.extra_tags.get(f"{TAG}trial_seed_index"):  # the trial's first seed
+            self.trial.set_user_attr("run_id", self.run_id)
 
 
 class Reporter:
-    """``Trainer(on_episode=...)``: report the training reward to the trial and prune."""
+    """The trial's pruning hooks (``Trainer(on_episode=..., on_eval=...)``): report the
+    objective's intermediate value and prune. ``train_reward`` and ``eval`` report the
+    training curve every ``report_every`` episodes (step = episode index), ``eval_curve`` its
+    value so far at each evaluation (step = agent step)."""
 
     def __init__(self, trial, spec: TuneSpec):
         self.trial, self.spec = trial, spec
-        self.pruned_at: int | None = None
+        self.pruned_at: tuple[str, int] | None = None  # (tag, episode or agent step)
 
-    def __call__(self, index: int, rewards: list[float]) -> None:
-        if (index + 1) % self.spec.report_every:
+    def on_episode(self, index: int, rewards: list[float]) -> None:
+        if self.spec.objective == "eval_curve" or (index + 1) % self.spec.report_every:
             return
-        value = training_value(rewards, self.spec.last_k)
-        self.trial.report(value, step=index)
+        self._report(training_value(rewards, self.spec.last_k), index, "episode")
+
+    def on_eval(self, evals: list[tuple[int, float]]) -> None:
+        if self.spec.objective == "eval_curve":
+            self._report(curve_value(evals), evals[-1][0], "step")
+
+    def _report(self, value: float, step: int, unit: str) -> None:
+        self.trial.report(value, step=step)
         if self.trial.should_prune():
-            self.pruned_at = index
-            raise StopTraining(f"pruned at episode {index} (value {value:+.2f})")
+            self.pruned_at = (f"{TAG}pruned_at_{unit}", step)
+            raise StopTraining(f"pruned at {unit} {step} (value {value:+.2f})")
 
 
 class NoResult(RuntimeError):
@@ -110,6 +122,14 @@ def training_value(rewards: list[float], last_k: int) -> float:
     if not rewards:
         raise NoResult("no training episode finished within the trial budget")
     return recent_mean(rewards, last_k)
+
+
+def curve_value(evals: list[tuple[int, float]]) -> float:
+    """The ``eval_curve`` objective: the mean of the evaluations during training (the area
+    under the evaluation curve per evaluation), which rewards learning early and well."""
+    if not evals:
+        raise NoResult("no evaluation during training within the trial budget")
+    return sum(v for _, v in evals) / len(evals)
 
 
 def _is_surplus(trial, target: int) -> bool:
@@ -146,11 +166,55 @@ def _value_of_finished_run(trainer, tracker: RunTracker, spec: TuneSpec) -> floa
         episodes = tracker.client.get_metric_history(tracker.run_id, "episode_reward")
         rewards = [m.value for m in sorted(episodes, key=lambda m: m.step)]
         return training_value(rewards, spec.last_k)
+    if spec.objective == "eval_curve":
+        evals = tracker.client.get_metric_history(tracker.run_id, "eval_reward_mean")
+        return curve_value([(m.step, m.value) for m in sorted(evals, key=lambda m: m.step)])
     state = checkpoint.load(tracker.client, tracker.run_id, tracker.cfg.config_hash)
     if state is None:
         raise NoResult("the finished run has no checkpoint to evaluate")
     trainer.net.load_state_dict(state["net"])
     return evaluate_net(trainer.net, trainer.cfg, spec.eval_games, spec.eval_seed)
+
+
+def _train_seed(trial, spec: TuneSpec, cfg: RunConfig, tracker: TrialTracker, reporter):
+    """Train one seed of ``trial`` (resumed, or taken as it is if it had finished) and return
+    (its objective value, its TrainResult); ``reporter`` None: no pruning in this seed."""
+    import optuna
+
+    from pongexp.train import Trainer
+
+    hooks = {"on_episode": reporter.on_episode, "on_eval": reporter.on_eval} if reporter else {}
+    trainer = Trainer(cfg, tracker=tracker, progress=False, **hooks)
+    trained = False
+    try:
+        result = run_cell(trial, trainer)
+        trained = True
+        if result.status == "skipped":
+            value = _value_of_finished_run(trainer, tracker, spec)
+        elif spec.objective == "eval":
+            value = evaluate_net(trainer.net, cfg, spec.eval_games, spec.eval_seed)
+        elif spec.objective == "eval_curve":
+            value = curve_value(result.evals)
+        else:
+            value = training_value(result.rewards, spec.last_k)
+    except StopTraining as e:  # pruned: the trainer logged its curve and ended it KILLED
+        tag, at = reporter.pruned_at
+        tracker.set_tags({f"{TAG}pruned": "true", tag: at})
+        raise optuna.TrialPruned(str(e)) from None
+    except KeyboardInterrupt:  # keep the params: the next call resumes this run
+        trial.study.enqueue_trial(
+            trial.params,
+            user_attrs={"requeued_from": trial.number, workqueue.QUEUED_PARAMS: trial.params},
+        )
+        raise
+    except Exception as e:
+        trial.set_user_attr("error", failure_reason(e))
+        trainer.flush_metrics()
+        if trained:  # the trainer ended the run FINISHED, but the trial has no value
+            tracker.fail(failure_reason(e))
+        raise
+    tracker.log_records([("tune_objective", value, 0, int(time.time() * 1000))])
+    return value, result
 
 
 def _objective(
@@ -162,10 +226,9 @@ def _objective(
     threads: int,
     target: int,
 ) -> Callable:
-    """The Optuna objective of one method: one trial, trained, reported, recorded."""
+    """The Optuna objective of one method: one trial (``seeds_per_trial`` runs, its value
+    their mean), trained, reported, recorded."""
     import optuna
-
-    from pongexp.train import Trainer
 
     name = optuna_study_name(study.name, *method)
 
@@ -190,39 +253,29 @@ def _objective(
             f"{TAG}trial": trial.number,
             f"{TAG}optuna_study": name,
         }
-        tracker = TrialTracker(cfg, stores.tracking_uri, trial, tags)
         reporter = Reporter(trial, spec)
-        trainer = Trainer(cfg, tracker=tracker, progress=False, on_episode=reporter)
-        trained = False
-        try:
-            result = run_cell(trial, trainer)
-            trained = True
-            if result.status == "skipped":
-                value = _value_of_finished_run(trainer, tracker, spec)
-            elif spec.objective == "eval":
-                value = evaluate_net(trainer.net, cfg, spec.eval_games, spec.eval_seed)
-            else:
-                value = training_value(result.rewards, spec.last_k)
-        except StopTraining as e:  # pruned: the trainer logged its curve and ended it KILLED
-            pruned = {f"{TAG}pruned": "true", f"{TAG}pruned_at_episode": reporter.pruned_at}
-            tracker.set_tags(pruned)
-            raise optuna.TrialPruned(str(e)) from None
-        except KeyboardInterrupt:  # keep the params: the next call resumes this run
-            trial.study.enqueue_trial(
-                trial.params,
-                user_attrs={"requeued_from": trial.number, workqueue.QUEUED_PARAMS: trial.params},
+        values, run_ids, steps, episodes = [], [], 0, 0
+        for index in range(spec.seeds_per_trial):  # seeds cfg.seed, cfg.seed + 1, ...
+            seed_cfg = cfg.replace(seed=cfg.seed + index) if index else cfg
+            run_name = f"trial-{trial.number:03d}"
+            if spec.seeds_per_trial > 1:
+                run_name += f"-s{seed_cfg.seed}"
+            seed_tags = {**tags, f"{TAG}trial_seed_index": index}
+            tracker = TrialTracker(seed_cfg, stores.tracking_uri, trial, seed_tags, run_name)
+            # only the first seed reports: every trial is judged on the same seed's curve
+            value, result = _train_seed(
+                trial, spec, seed_cfg, tracker, reporter if not index else None
             )
-            raise
-        except Exception as e:
-            trial.set_user_attr("error", failure_reason(e))
-            trainer.flush_metrics()
-            if trained:  # the trainer ended the run FINISHED, but the trial has no value
-                tracker.fail(failure_reason(e))
-            raise
-        tracker.log_records([("tune_objective", value, 0, int(time.time() * 1000))])
-        trial.set_user_attr("episodes", result.episodes)
-        trial.set_user_attr("steps", result.steps)
-        return value
+            values.append(value)
+            run_ids.append(result.run_id)
+            steps, episodes = steps + result.steps, episodes + result.episodes
+        trial.set_user_attr("run_id", run_ids[0])
+        if spec.seeds_per_trial > 1:
+            trial.set_user_attr("run_ids", run_ids)
+            trial.set_user_attr("seed_values", values)
+        trial.set_user_attr("episodes", episodes)
+        trial.set_user_attr("steps", steps)
+        return sum(values) / len(values)
 
     return objective
 

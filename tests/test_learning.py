@@ -5,6 +5,7 @@ import torch
 from envs import CueEnv, MemoryEnv
 from mlflow.tracking import MlflowClient
 
+from pongexp import checkpoint
 from pongexp.config import make_config
 from pongexp.evaluate import play
 from pongexp.model_io import load_policy
@@ -109,10 +110,17 @@ def test_evaluations_are_logged_by_step_and_best_registers_the_best_snapshot(sto
                 trainer.net.head[-1].bias.zero_()
 
     trainer.on_episode = break_at_the_end
+    seen = []
+    trainer.on_eval = lambda evals: seen.append(list(evals))
     res = trainer.run()
     client = MlflowClient(store, store)
     evals = sorted(client.get_metric_history(res.run_id, "eval_reward_mean"), key=lambda m: m.step)
     assert [m.step for m in evals] == [500, 1000, 1500, 2000, 2500]  # by step, the final too
+    # the curve as the run returns it, as the hook saw it grow, and as its checkpoint keeps it
+    assert res.evals == [(m.step, m.value) for m in evals] and seen[-1] == res.evals
+    assert [len(x) for x in seen] == [1, 2, 3, 4, 5]
+    kept = checkpoint.load(client, res.run_id, cfg.config_hash)["evals"]
+    assert [tuple(x) for x in kept] == res.evals
     assert max(m.value for m in evals[:-1]) >= 4.5 and evals[-1].value <= 2.5
     assert len(client.get_metric_history(res.run_id, "eval_reward_iqm")) == 5
     policy = load_policy(f"models:/{cfg.registered_model_name}/{res.model_version}", store)

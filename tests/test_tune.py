@@ -13,8 +13,10 @@ from mlflow.tracking import MlflowClient
 from optuna.trial import TrialState
 
 from pongexp.config import ConfigError, load_study
+from pongexp.runtime import StopTraining
 from pongexp.tune import parse_tune_table, tune
 from pongexp.tune_study import optuna_study_name
+from pongexp.tune_trial import Reporter, curve_value
 from pongexp.workqueue import open_storage
 
 pytestmark = pytest.mark.slow
@@ -41,6 +43,7 @@ eps_decay_steps = 100000
 checkpoint_every = 10
 log_every = 200
 precision = "fp32"
+{run}
 [grid]
 algorithm = ["dqn"]
 memory = ["none"]
@@ -76,9 +79,11 @@ sampler_startup_trials = 2
 NAME = optuna_study_name("tiny", "dqn", "none")
 
 
-def write_study(tmp_path, tune_lines: str = PRUNING, space: str = "", header: str = HEADER):
+def write_study(
+    tmp_path, tune_lines: str = PRUNING, space: str = "", header: str = HEADER, run: str = ""
+):
     p = tmp_path / "tiny.toml"
-    p.write_text(STUDY.format(header=header, tune=tune_lines, space=space))
+    p.write_text(STUDY.format(header=header, tune=tune_lines, space=space, run=run))
     return load_study(p)
 
 
@@ -201,6 +206,68 @@ def test_interrupted_tuning_continues_and_requeues_a_dead_workers_trial(store, t
     assert "0 to run" in capsys.readouterr().out and len(trials_of(storage)) == 4
 
 
+def test_seeds_per_trial_are_nested_runs_and_the_trial_scores_their_mean_eval_curve(
+    store, tmp_path
+):
+    # 2 episodes of 250 agent steps; one greedy evaluation game at steps 200, 400 and the end
+    study = write_study(
+        tmp_path,
+        'objective = "eval_curve"\nseeds_per_trial = 2\npruner = "none"',
+        header='methods = [["dqn", "none"]]\ntrials = 2\nsampler_startup_trials = 2',
+        run="eval_every = 200\neval_games = 1",
+    )
+    storage = f"journal:{tmp_path / 'optuna.journal'}"
+    assert tune(study, None, 1, storage, store, None) == 0
+    ts = trials_of(storage)
+    assert [t.state for t in ts] == [TrialState.COMPLETE] * 2
+    client = MlflowClient(store, store)
+    exp = client.get_experiment_by_name("tiny").experiment_id
+    runs = {r.info.run_name: r for r in client.search_runs([exp]) if "pongexp.trial" in r.data.tags}
+    assert set(runs) == {"trial-000-s0", "trial-000-s1", "trial-001-s0", "trial-001-s1"}
+    for t in ts:
+        seed_runs = [runs[f"trial-{t.number:03d}-s{seed}"] for seed in (0, 1)]
+        assert [r.info.run_id for r in seed_runs] == t.user_attrs["run_ids"]
+        assert t.user_attrs["run_id"] == seed_runs[0].info.run_id
+        assert [int(r.data.params["seed"]) for r in seed_runs] == [0, 1]
+        assert [r.data.tags["pongexp.trial_seed_index"] for r in seed_runs] == ["0", "1"]
+        assert len({r.data.tags["mlflow.parentRunId"] for r in seed_runs}) == 1
+        values = []
+        for r in seed_runs:  # each seed's value: the mean of its evaluation curve
+            curve = client.get_metric_history(r.info.run_id, "eval_reward_mean")
+            assert sorted(m.step for m in curve) == [200, 400, 500]
+            mean = sum(m.value for m in curve) / 3
+            assert r.data.metrics["tune_objective"] == pytest.approx(mean)
+            values.append(mean)
+        assert t.user_attrs["seed_values"] == pytest.approx(values)
+        assert t.value == pytest.approx(sum(values) / 2)
+
+
+def test_eval_curve_reports_its_running_mean_by_agent_step_and_prunes(tmp_path):
+    spec = parse_tune_table(
+        write_study(
+            tmp_path,
+            'objective = "eval_curve"\npruner = "median"',
+            run="eval_every = 100",
+        )
+    )
+    assert curve_value([(100, -21.0), (200, -19.0), (300, -14.0)]) == pytest.approx(-18.0)
+    study = optuna.create_study(
+        direction="maximize", pruner=optuna.pruners.MedianPruner(n_startup_trials=1)
+    )
+    good = study.ask()
+    reporter = Reporter(good, spec)
+    reporter.on_episode(0, [-21.0])  # the training curve is not this objective's
+    reporter.on_eval([(100, -20.0)])
+    reporter.on_eval([(100, -20.0), (200, -10.0)])
+    assert good.storage.get_trial(good._trial_id).intermediate_values == {100: -20.0, 200: -15.0}
+    study.tell(good, -15.0)
+    bad = study.ask()
+    reporter = Reporter(bad, spec)
+    with pytest.raises(StopTraining, match="pruned at step 100"):
+        reporter.on_eval([(100, -21.0)])
+    assert reporter.pruned_at == ("pongexp.pruned_at_step", 100)
+
+
 def test_a_trial_without_a_value_fails_with_the_reason(store, tmp_path, capsys):
     # 60 agent steps: no episode ends, so the trial has no training reward
     study = write_study(tmp_path, "episodes = 0\ntotal_steps = 60\nmax_failures = 2")
@@ -226,6 +293,8 @@ def test_a_trial_without_a_value_fails_with_the_reason(store, tmp_path, capsys):
         ("", "grad_clip = { low = 0.0, high = 1.0, lg = true }", "tune.space.grad_clip.lg"),
         ("", "memory = { choices = ['none'] }", "tune.space.memory"),
         ('objective = "best_reward"', "", "tune.objective"),
+        ('objective = "eval_curve"', "", "tune.objective"),  # no eval_every in [run]
+        ("seeds_per_trial = 0", "", "tune.seeds_per_trial"),
         ('pruner = "sometimes"', "", "tune.pruner"),
         ("trails = 3", "", "tune.trails"),
         ('methods = [["dqn", "gru"]]', "", "tune.methods"),
