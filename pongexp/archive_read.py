@@ -15,7 +15,7 @@ from typing import Any
 
 from pongexp.config import ConfigError, check_study_name
 from pongexp.tracking import TAG
-from pongexp.untrusted import read_json
+from pongexp.untrusted import read_format_json, read_json
 
 FORMAT = "pongexp-archive"
 FORMAT_VERSION = 1
@@ -95,14 +95,9 @@ def _int(value: Any, label: str) -> int:
 
 def read_manifest(root: Path) -> dict[str, Any]:
     label = f"archive {str(root)!r}: manifest.json"
-    manifest = read_json(_file(root, "manifest.json", label), label, MAX_JSON_BYTES, ArchiveError)
-    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
-        raise ArchiveError(f"{label} is not a pongexp archive manifest")
-    if manifest.get("format_version") != FORMAT_VERSION:
-        raise ArchiveError(
-            f"{label}: format version {manifest.get('format_version')!r} is not "
-            f"{FORMAT_VERSION} (written by another pongexp version)"
-        )
+    kind = (FORMAT, FORMAT_VERSION, "a pongexp archive manifest")
+    path = _file(root, "manifest.json", label)
+    manifest = read_format_json(path, label, MAX_JSON_BYTES, ArchiveError, kind)
     try:
         check_study_name(manifest.get("study"))
     except ConfigError as e:

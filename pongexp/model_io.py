@@ -38,7 +38,7 @@ from pongexp.tracking import (
     quiet_mlflow,
     resolve_uri,
 )
-from pongexp.untrusted import read_json
+from pongexp.untrusted import read_format_json
 
 FORMAT = "pongexp-policy"
 FORMAT_VERSION = 1
@@ -256,14 +256,8 @@ def _check_policy(model_uri: str, path: Path) -> dict[str, Any]:
             f"{bad}: it has no {POLICY_FILE}, so it is not a pongexp policy (models of the "
             "earlier TorchScript format are refused: loading them would unpickle code)"
         )
-    policy = read_json(path, f"{bad}: {POLICY_FILE}", MAX_POLICY_BYTES, ModelLoadError)
-    if not isinstance(policy, dict) or policy.get("format") != FORMAT:
-        raise ModelLoadError(f"{bad}: {POLICY_FILE} is not a pongexp policy")
-    if policy.get("format_version") != FORMAT_VERSION:
-        raise ModelLoadError(
-            f"{bad}: policy format version {policy.get('format_version')!r} is not "
-            f"{FORMAT_VERSION} (written by another pongexp version)"
-        )
+    kind = (FORMAT, FORMAT_VERSION, "a pongexp policy")
+    policy = read_format_json(path, f"{bad}: {POLICY_FILE}", MAX_POLICY_BYTES, ModelLoadError, kind)
     shape = policy.get("obs_shape")
     if not (
         isinstance(shape, list)

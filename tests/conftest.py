@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import shutil
 import sys
 from pathlib import Path
 
@@ -25,6 +26,17 @@ def store(tmp_path, monkeypatch):
 
     init_store(uri)
     return uri
+
+
+def headless_chromium(profile: Path) -> list[str]:
+    """Debian's Chromium, headless, with a new profile and no background networking (this
+    machine refuses it); skips the test where Chromium is not installed (.ci/run installs it)."""
+    chromium = shutil.which("chromium") or shutil.which("chromium-browser")
+    if chromium is None:
+        pytest.skip("Debian's chromium is not installed (.ci/run installs it)")
+    flags = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run"]
+    flags += ["--disable-background-networking", "--disable-component-update", "--disable-sync"]
+    return [chromium, *flags, f"--user-data-dir={profile}"]
 
 
 def pongexp_cmd() -> list[str]:

@@ -1,11 +1,10 @@
 """The report end to end on tiny registered models; evaluation reproducibility; bad input."""
 
-import shutil
 import subprocess
 
 import numpy as np
 import pytest
-from conftest import REPO, pongexp_cmd
+from conftest import REPO, headless_chromium, pongexp_cmd
 
 from pongexp import report as rep
 from pongexp.config import load_study
@@ -95,21 +94,9 @@ def test_report_files_tables_and_html(models, tmp_path):
 
 
 def _screenshot_is_not_blank(html, png):
-    chromium = shutil.which("chromium") or shutil.which("chromium-browser")
-    if chromium is None:
-        pytest.skip("Debian's chromium is not installed (make test / .ci/run install it)")
     subprocess.run(
         [
-            chromium,
-            "--headless",
-            "--no-sandbox",
-            "--disable-gpu",
-            "--disable-quic",
-            "--no-first-run",
-            "--disable-background-networking",
-            "--disable-component-update",
-            "--disable-sync",
-            f"--user-data-dir={png.parent / 'chrome'}",
+            *headless_chromium(png.parent / "chrome"),
             f"--screenshot={png}",
             "--window-size=1200,1600",
             html.as_uri(),

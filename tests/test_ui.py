@@ -2,48 +2,28 @@
 
 import os
 import re
-import shutil
+import signal
 import subprocess
 import sys
 import time
 import urllib.request
 
-import pytest
 from backends import free_port
+from conftest import headless_chromium
 
 from pongexp.tracking import EXPERIMENT_KIND, experiment_id, init_store, mlflow_client
 
 
-def _rendered_dom(chromium: str, url: str, profile) -> str:
+def _rendered_dom(url: str, profile) -> str:
+    cmd = [*headless_chromium(profile), "--window-size=1400,900", "--virtual-time-budget=20000"]
     out = subprocess.run(
-        [
-            chromium,
-            "--headless",
-            "--no-sandbox",
-            "--disable-gpu",
-            "--disable-quic",
-            "--no-first-run",
-            "--disable-background-networking",
-            "--disable-component-update",
-            "--disable-sync",
-            f"--user-data-dir={profile}",
-            "--window-size=1400,900",
-            "--virtual-time-budget=20000",
-            "--dump-dom",
-            url,
-        ],
-        capture_output=True,
-        text=True,
-        timeout=180,
-        check=False,
+        [*cmd, "--dump-dom", url], capture_output=True, text=True, timeout=180, check=False
     )
     return out.stdout
 
 
 def test_ui_opens_on_the_study_runs_not_on_genai_pages(tmp_path):
-    chromium = shutil.which("chromium") or shutil.which("chromium-browser")
-    if chromium is None:
-        pytest.skip("Debian's chromium is not installed (.ci/run installs it)")
+    headless_chromium(tmp_path / "chrome")  # skips where Chromium is missing
     uri = init_store(f"sqlite:///{tmp_path / 'mlflow.db'}")
     client = mlflow_client(uri)
     exp = experiment_id(client, "uistudy", uri)
@@ -59,6 +39,7 @@ def test_ui_opens_on_the_study_runs_not_on_genai_pages(tmp_path):
         stderr=subprocess.DEVNULL,
         text=True,
         env={**os.environ, "PYTHONUNBUFFERED": "1"},
+        start_new_session=True,  # mlflow ui starts job runners: stop the whole group
     )
     try:
         line = proc.stdout.readline()
@@ -71,9 +52,17 @@ def test_ui_opens_on_the_study_runs_not_on_genai_pages(tmp_path):
             except OSError:
                 assert proc.poll() is None, "mlflow ui exited"
                 time.sleep(0.5)
-        dom = _rendered_dom(chromium, page, tmp_path / "chrome")
+        else:
+            raise AssertionError("mlflow ui did not start")
+        for attempt in range(3):  # a busy machine may render before the runs arrive
+            dom = _rendered_dom(page, tmp_path / f"chrome{attempt}")
+            if "dqn-none-s7" in dom:
+                break
         assert "dqn-none-s7" in dom  # the runs table
         assert "first trace" not in dom  # not the GenAI start page ("Send your first trace")
     finally:
-        proc.terminate()
-        proc.wait(20)
+        os.killpg(proc.pid, signal.SIGTERM)
+        try:
+            proc.wait(60)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
