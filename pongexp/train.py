@@ -368,7 +368,7 @@ class Trainer:
                 frames = next_frames
                 first = ~has_action  # a frame after an episode's last one starts a new one
                 has_action = ~done
-            if cfg.eval_every and self.steps % cfg.eval_every:
+            if cfg.eval_every and (not self.evals or self.evals[-1][0] != self.steps):
                 self.evaluate(ts_ms())  # the final net too, unless just evaluated
         finally:
             progress.close()

@@ -91,6 +91,16 @@ def test_a_run_ends_once_its_recent_mean_reward_reaches_stop_reward():
     assert sum(res.rewards[-21:-1]) / 20 < 4.6  # and at the first episode that reached it
 
 
+def test_the_final_net_is_evaluated_once_even_when_the_last_step_is_off_the_grid():
+    # 4 games: 4 agent steps a step, so the run ends at step 64, not a multiple of eval_every
+    env = CueEnv(4)
+    cfg = small_task_config(env, "dqn", "none", 64, eval_every=3, eval_games=1)
+    res = Trainer(cfg, env=env, progress=False, eval_env=CueEnv(1)).run()
+    steps = [s for s, _ in res.evals]
+    assert len(steps) > 5 and steps[-1] == res.steps
+    assert len(set(steps)) == len(steps)  # no step evaluated twice
+
+
 @pytest.mark.parametrize("register", ["best", "final"])
 def test_evaluations_are_logged_by_step_and_best_registers_the_best_snapshot(store, register):
     # learn CueEnv, then break the net at the very end (all Q = 0: always action 0, 5/3 per
