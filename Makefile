@@ -7,10 +7,12 @@ BIN := $(VENV)/bin
 TORCH_SPEC ?= torch==2.13.0
 STUDY ?= studies/paper.toml
 WORKERS ?= 1
-TRACKING_URI ?= sqlite:///mlflow.db
-STORAGE ?= journal:optuna.journal
-export MLFLOW_TRACKING_URI ?= $(TRACKING_URI)
-export PONGEXP_STORAGE ?= $(STORAGE)
+# the stores: TRACKING_URI= / STORAGE= on the command line, else $MLFLOW_TRACKING_URI /
+# $PONGEXP_STORAGE, else the embedded ones; every command below gets the same
+TRACKING_URI ?= $(or $(MLFLOW_TRACKING_URI),sqlite:///mlflow.db)
+STORAGE ?= $(or $(PONGEXP_STORAGE),journal:optuna.journal)
+export MLFLOW_TRACKING_URI := $(TRACKING_URI)
+export PONGEXP_STORAGE := $(STORAGE)
 
 .PHONY: setup grid archive demo tune report ui dashboard bench test lint clean
 
