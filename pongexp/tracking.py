@@ -153,14 +153,15 @@ def _artifact_root(uri: str, study: str) -> str | None:
     return root.as_uri()
 
 
-# MLflow 3's UI shows an experiment by its kind: without this tag it may open on its GenAI
-# (traces) pages; a training study is "custom model development", shown as runs and charts.
+# MLflow 3's experiment kind: a training study is "custom model development" (runs and
+# charts), not GenAI. MLflow 3.18's UI follows a workflowType kept in the browser instead
+# (``runs_page``), but the tag says what the experiment holds to any client reading it.
 EXPERIMENT_KIND = ("mlflow.experimentKind", "custom_model_development")
 
 
 def experiment_id(client, study: str, uri: str) -> str:
     """Id of the experiment named ``study``, created if needed (safe under races) and tagged
-    with ``EXPERIMENT_KIND``, so that the UI opens on its runs."""
+    with ``EXPERIMENT_KIND``."""
     key, kind = EXPERIMENT_KIND
     exp = client.get_experiment_by_name(study)
     if exp is None:

@@ -115,7 +115,6 @@ class Trainer:
         self.next_sync = cfg.target_update
         self.rewards: list[float] = []
         self.best: dict = {}  # register = "best": the best-evaluated snapshot so far
-        self.last_eval: float | None = None
         self.evals: list[tuple[int, float]] = []  # (agent step, eval_reward_mean) so far
         self._eval_env, self._made_eval_env = eval_env, False
         self.pending: list[list] = []  # metric records not yet confirmed in MLflow
@@ -228,7 +227,6 @@ class Trainer:
             ["eval_reward_mean", mean, self.steps, ts],
             ["eval_reward_iqm", iqm(rewards), self.steps, ts],
         ]
-        self.last_eval = mean
         self.evals.append((self.steps, mean))
         if cfg.register == "best" and (not self.best or mean >= self.best["reward"]):
             state = {k: v.detach().cpu().clone() for k, v in self.net.state_dict().items()}
@@ -236,6 +234,10 @@ class Trainer:
         if self.on_eval is not None:
             self.on_eval(list(self.evals))
         return mean
+
+    def last_eval(self) -> float | None:
+        """The mean reward of the latest evaluation during training, if any."""
+        return self.evals[-1][1] if self.evals else None
 
     def _net_to_register(self) -> tuple[QNetwork, dict]:
         """The net a finished run registers, and what to add to its metadata."""
@@ -363,7 +365,7 @@ class Trainer:
                     self._log_interval(eps, sps, ts_ms())
                     next_log = (self.steps // cfg.log_every + 1) * cfg.log_every
                     progress.update(
-                        self.episodes, smoothed(self.rewards), self.steps, sps, self.last_eval
+                        self.episodes, smoothed(self.rewards), self.steps, sps, self.last_eval()
                     )
                 frames = next_frames
                 first = ~has_action  # a frame after an episode's last one starts a new one
