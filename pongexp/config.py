@@ -93,6 +93,9 @@ class RunConfig:
 
     # bookkeeping
     checkpoint_every: int = field(default=10, metadata=_range(1))
+    # also checkpoint (and so flush the metrics) at the first episode end this many minutes
+    # after the last checkpoint (0: only every `checkpoint_every` episodes)
+    checkpoint_minutes: float = field(default=10.0, metadata=_range(0.0))
     log_every: int = field(default=1000, metadata=_range(1))
     register_model: bool = True
 
@@ -111,7 +114,8 @@ class RunConfig:
     @property
     def config_hash(self) -> str:
         """Stable hash of every field that changes what is learned (not bookkeeping)."""
-        skip = {"device", "torch_threads", "compile", "checkpoint_every", "log_every"}
+        skip = {"device", "torch_threads", "compile", "checkpoint_every", "checkpoint_minutes"}
+        skip |= {"log_every"}
         skip |= {"register_model"}
         skip |= {"eval_every", "eval_games"}  # evaluation plays its own games
         d = {k: v for k, v in dataclasses.asdict(self).items() if k not in skip}

@@ -118,6 +118,7 @@ class Trainer:
         self.evals: list[tuple[int, float]] = []  # (agent step, eval_reward_mean) so far
         self._eval_env, self._made_eval_env = eval_env, False
         self.pending: list[list] = []  # metric records not yet confirmed in MLflow
+        self._checkpointed_at = time.monotonic()  # when the last checkpoint was taken
         self._measured: dict[str, list[float]] = {}  # what updates measured since the last log
 
     # --- checkpoint --------------------------------------------------------------------
@@ -178,6 +179,7 @@ class Trainer:
             return
         state = self._training_state(wall)
         checkpoint.save(self.tracker.client, self.tracker.run_id, state, self.episodes)
+        self._checkpointed_at = time.monotonic()
         self.flush_metrics()
         smooth = smoothed(self.rewards)
         self.tracker.set_tags(
@@ -411,8 +413,14 @@ class Trainer:
         ]
         if self.on_episode is not None:
             self.on_episode(i, self.rewards)
-        if self.episodes % self.cfg.checkpoint_every == 0 and self._budget_left():
+        if self._checkpoint_due() and self._budget_left():
             self._checkpoint(wall)
+
+    def _checkpoint_due(self) -> bool:
+        """Every ``checkpoint_every`` episodes, or ``checkpoint_minutes`` after the last one."""
+        minutes = self.cfg.checkpoint_minutes
+        late = minutes > 0 and time.monotonic() - self._checkpointed_at >= 60 * minutes
+        return late or self.episodes % self.cfg.checkpoint_every == 0
 
     def _log_interval(self, eps: float, sps: float, ts: int) -> None:
         s = self.steps

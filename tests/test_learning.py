@@ -141,3 +141,29 @@ def test_evaluations_are_logged_by_step_and_best_registers_the_best_snapshot(sto
         assert score >= 4.5
     else:
         assert policy.meta["snapshot"] == "final" and score <= 2.5
+
+
+@pytest.mark.parametrize("minutes", [0.0, 1e-9])
+def test_checkpoint_minutes_shows_the_metrics_in_mlflow_before_the_run_ends(store, minutes):
+    # checkpoint_every far beyond the run: only the clock can checkpoint (and flush) mid-run
+    env = CueEnv(4)
+    cfg = small_task_config(
+        env, "dqn", "none", 80, checkpoint_every=10**6, checkpoint_minutes=minutes
+    )
+    trainer = Trainer(cfg, env=env, tracker=RunTracker(cfg, store), progress=False)
+    client = MlflowClient(store, store)
+    seen = []
+
+    def look(index, rewards):
+        if index == 12:
+            seen.extend(client.get_metric_history(trainer.tracker.run_id, "episode_reward"))
+
+    trainer.on_episode = look
+    res = trainer.run()
+    assert res.status == "finished"
+    if minutes:  # every episode end so far was past its deadline: episodes 0-11 are shown
+        assert sorted(m.step for m in seen) == list(range(12))
+    else:
+        assert seen == []
+    final = client.get_metric_history(res.run_id, "episode_reward")
+    assert sorted(m.step for m in final) == list(range(res.episodes))  # none twice, none lost
