@@ -219,6 +219,26 @@ def tune(
     raise typer.Exit(run_tune(spec, trials, workers, storage, tracking_uri, export))
 
 
+@app.command("tune-report")
+@one_line_errors
+def tune_report(
+    study: Annotated[str, typer.Argument(help="study TOML file with a [tune] table")],
+    out: Annotated[str | None, typer.Option(help="output folder (default results/STUDY)")] = None,
+    storage: StorageOpt = None,
+) -> None:
+    """A tuning study's history, intermediate curves, slices and parameter importances."""
+    from pathlib import Path
+
+    from pongexp.report_files import check_out
+    from pongexp.tune_report import write_tune_report
+
+    spec = load_study(study)
+    folder = Path(out or f"results/{spec.name}")
+    check_out(folder)
+    files = write_tune_report(spec, folder, storage)
+    typer.echo(f"tuning report written to {files[0]} ({len(files) - 1} CSV and PNG files beside)")
+
+
 @app.command()
 @one_line_errors
 def evaluate(

@@ -1,0 +1,210 @@
+"""``pongexp tune-report``: what a tuning study found, as figures, CSVs and a page.
+
+For each method of the study file's ``[tune]`` table it reads the Optuna study
+``{study}:tune:{algorithm}-{memory}`` (read only) and writes, prefixed ``{algorithm}-{memory}-``:
+
+    trials.csv         every trial: number, state, value, parameters, last reported value
+    history.png        the optimization history (value by trial, best so far)
+    curves.png         each trial's intermediate values (the curve pruning judged)
+    slices.png         value against each parameter
+    importances.png    fANOVA parameter importances (seeded), and importances.csv
+
+and ``tune.md`` with the counts, the best trial, the enqueued defaults' value and the table of
+the best trials. Figures that need complete trials (slices, importances: at least two with
+different values) are left out, and the page says so, until there are enough.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from pathlib import Path
+
+import pandas as pd
+
+from pongexp.config import StudyConfig
+from pongexp.tune_config import parse_tune_table
+from pongexp.tune_study import count_trials, format_params, optuna_study_name
+from pongexp.workqueue import StorageError, open_storage, resolve_storage
+
+
+def trials_table(method_study) -> pd.DataFrame:
+    """One row per trial: number, state, value, each parameter, the last intermediate value
+    and the step it was reported at, and the run time in seconds."""
+    rows = []
+    for t in method_study.get_trials(deepcopy=False):
+        last_step = max(t.intermediate_values, default=None)
+        seconds = None
+        if t.datetime_start and t.datetime_complete:
+            seconds = (t.datetime_complete - t.datetime_start).total_seconds()
+        rows.append(
+            {
+                "number": t.number,
+                "state": t.state.name,
+                "value": t.value,
+                **t.params,
+                "last_step": last_step,
+                "last_intermediate": t.intermediate_values.get(last_step),
+                "seconds": seconds,
+            }
+        )
+    return pd.DataFrame(rows)
+
+
+def importances(method_study) -> dict[str, float]:
+    """fANOVA importances (seeded, so the same trials give the same figures); {} when fewer
+    than two complete trials with different values exist."""
+    import optuna
+
+    values = {
+        t.value for t in method_study.get_trials(deepcopy=False) if t.state.name == "COMPLETE"
+    }
+    if len(values) < 2:
+        return {}
+    evaluator = optuna.importance.FanovaImportanceEvaluator(seed=0)
+    return dict(optuna.importance.get_param_importances(method_study, evaluator=evaluator))
+
+
+def _save(ax_or_axes, path: Path, width: float = 7.0) -> Path:
+    import matplotlib.pyplot as plt
+
+    first = ax_or_axes.flat[0] if hasattr(ax_or_axes, "flat") else ax_or_axes
+    fig = first.get_figure()
+    fig.set_size_inches(width, 4.5)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100, bbox_inches="tight")
+    plt.close(fig)
+    return path
+
+
+def _slices(method_study, path: Path) -> Path:
+    """Value against each parameter of the complete trials, coloured by trial number."""
+    import matplotlib.pyplot as plt
+
+    done = [t for t in method_study.get_trials(deepcopy=False) if t.state.name == "COMPLETE"]
+    names = sorted({k for t in done for k in t.params})
+    fig, axes = plt.subplots(1, len(names), figsize=(3.6 * len(names) + 1.2, 3.6), squeeze=False)
+    for ax, name in zip(axes[0], names, strict=True):
+        have = [t for t in done if name in t.params]
+        sc = ax.scatter(
+            [t.params[name] for t in have],
+            [t.value for t in have],
+            c=[t.number for t in have],
+            cmap="viridis",
+            edgecolors="k",
+            linewidths=0.4,
+        )
+        dist = have[0].distributions[name]
+        if getattr(dist, "log", False):
+            ax.set_xscale("log")
+        ax.set_xlabel(name)
+        ax.grid(alpha=0.3)
+    axes[0][0].set_ylabel("objective value")
+    fig.colorbar(sc, ax=axes[0].tolist(), label="trial")
+    fig.suptitle("value by parameter (complete trials)")
+    fig.savefig(path, dpi=100, bbox_inches="tight")
+    plt.close(fig)
+    return path
+
+
+def _figures(method_study, prefix: Path, weights: dict[str, float]) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import optuna
+    from optuna.visualization import matplotlib as ovm
+
+    warnings.filterwarnings("ignore", category=optuna.exceptions.ExperimentalWarning)
+    out = [_save(ovm.plot_optimization_history(method_study), Path(f"{prefix}history.png"))]
+    trials = method_study.get_trials(deepcopy=False)
+    if any(t.intermediate_values for t in trials):
+        out.append(_save(ovm.plot_intermediate_values(method_study), Path(f"{prefix}curves.png")))
+    if sum(t.state.name == "COMPLETE" for t in trials) >= 2:
+        out.append(_slices(method_study, Path(f"{prefix}slices.png")))
+    if weights:
+        evaluator = optuna.importance.FanovaImportanceEvaluator(seed=0)
+        ax = ovm.plot_param_importances(method_study, evaluator=evaluator)
+        out.append(_save(ax, Path(f"{prefix}importances.png")))
+    return out
+
+
+def _markdown_table(df: pd.DataFrame) -> str:
+    def cell(v) -> str:
+        if v is None or (isinstance(v, float) and math.isnan(v)):
+            return ""
+        return f"{v:.4g}" if isinstance(v, float) else str(v)
+
+    lines = ["| " + " | ".join(df.columns) + " |", "|" + " --- |" * len(df.columns)]
+    lines += ["| " + " | ".join(cell(v) for v in row) + " |" for row in df.itertuples(index=False)]
+    return "\n".join(lines)
+
+
+def write_tune_report(study: StudyConfig, out: Path, storage: str | None = None) -> list[Path]:
+    """Write the tuning report of every method of ``study`` into ``out``; returns the files.
+    A StorageError (one line) when the storage holds no tuning study of that name."""
+    import optuna
+
+    spec = parse_tune_table(study)
+    store = open_storage(storage, read_only=True)
+    out.mkdir(parents=True, exist_ok=True)
+    files: list[Path] = []
+    page = [f"# Tuning study `{study.name}`", ""]
+    page.append(
+        f"Objective `{spec.objective}` (maximized), {spec.seeds_per_trial} seed(s) per trial, "
+        f"budget {', '.join(f'{k} = {v:,}' for k, v in spec.budget) or 'the [run] values'}, "
+        f"pruner `{spec.pruner}`; storage `{resolve_storage(storage)}`."
+    )
+    for method in spec.methods:
+        name = optuna_study_name(study.name, *method)
+        try:
+            method_study = optuna.load_study(study_name=name, storage=store)
+        except KeyError:
+            raise StorageError(
+                f"no Optuna study {name!r} in storage {resolve_storage(storage)!r} "
+                "(run `pongexp tune` on it first)"
+            ) from None
+        label = "-".join(method)
+        prefix = out / f"{label}-"
+        table = trials_table(method_study)
+        table.to_csv(f"{prefix}trials.csv", index=False)
+        files.append(Path(f"{prefix}trials.csv"))
+        weights = importances(method_study)
+        if weights:
+            pd.Series(weights, name="importance").rename_axis("param").to_csv(
+                f"{prefix}importances.csv"
+            )
+            files.append(Path(f"{prefix}importances.csv"))
+        figures = _figures(method_study, prefix, weights)
+        files += figures
+        counts = count_trials(method_study)
+        page += ["", f"## {label}", ""]
+        page.append(
+            f"{counts.complete} complete, {counts.pruned} pruned, {counts.failed} failed, "
+            f"{counts.running} running, {counts.waiting} waiting."
+        )
+        done = table[table.state == "COMPLETE"].sort_values("value", ascending=False)
+        if len(done):
+            best = method_study.trials[int(done.iloc[0].number)]
+            params = format_params(best.params)
+            page.append(f"Best: trial {best.number}, value {best.value:+.3f} ({params}).")
+            first = table.iloc[0]
+            if spec.enqueue and first.state == "COMPLETE":
+                page.append(
+                    f"The enqueued values (trial 0: {format_params(method_study.trials[0].params)})"
+                    f": {first.value:+.3f}."
+                )
+            page += ["", _markdown_table(done.head(10))]
+        if weights:
+            page += [
+                "",
+                "Importances (fANOVA): " + ", ".join(f"{k} {v:.2f}" for k, v in weights.items()),
+            ]
+        else:
+            page += [
+                "",
+                "No importances or slices yet: fewer than two complete trials that differ.",
+            ]
+        page += [""] + [f"![{f.stem}]({f.name})" for f in figures]
+    md = out / "tune.md"
+    md.write_text("\n".join(page) + "\n")
+    return [md, *files]

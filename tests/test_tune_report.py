@@ -1,0 +1,98 @@
+"""`pongexp tune-report` reads a real Optuna journal study and writes what it found."""
+
+from __future__ import annotations
+
+import math
+import subprocess
+
+import optuna
+import pandas as pd
+import pytest
+from conftest import pongexp_cmd
+
+from pongexp.tune_study import optuna_study_name
+from pongexp.workqueue import open_storage
+
+STUDY = """
+[study]
+name = "knobs"
+[run]
+episodes = 2
+eval_every = 1000
+[grid]
+algorithm = ["dqn"]
+memory = ["none"]
+seed = [0]
+[tune]
+methods = [["dqn", "none"]]
+trials = 12
+objective = "eval_curve"
+enqueue = [{ lr = 1e-4, eps_end = 0.02 }]
+[tune.space]
+lr = { low = 1e-5, high = 1e-2, log = true }
+eps_end = { low = 0.0, high = 0.1 }
+"""
+
+
+def objective(trial: optuna.Trial) -> float:
+    """Only lr matters (a peak at 1e-3); eps_end is noise-free and irrelevant."""
+    lr = trial.suggest_float("lr", 1e-5, 1e-2, log=True)
+    trial.suggest_float("eps_end", 0.0, 0.1)
+    value = -((math.log10(lr) + 3.0) ** 2)
+    for step in (1, 2, 3):
+        trial.report(value * step / 3, step)
+    return value
+
+
+def test_tune_report_writes_the_study_as_it_is_in_the_storage(tmp_path):
+    study_file = tmp_path / "knobs.toml"
+    study_file.write_text(STUDY)
+    url = f"journal:{tmp_path / 'optuna.journal'}"
+    study = optuna.create_study(
+        study_name=optuna_study_name("knobs", "dqn", "none"),
+        storage=open_storage(url),
+        direction="maximize",
+        sampler=optuna.samplers.RandomSampler(seed=0),
+    )
+    study.enqueue_trial({"lr": 1e-4, "eps_end": 0.02})
+    study.optimize(objective, n_trials=12)
+    out = tmp_path / "report"
+    res = subprocess.run(
+        [*pongexp_cmd(), "tune-report", str(study_file), "--out", str(out), "--storage", url],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert res.returncode == 0, res.stderr
+    table = pd.read_csv(out / "dqn-none-trials.csv")
+    assert list(table.number) == list(range(12))
+    assert table.value.tolist() == pytest.approx([t.value for t in study.trials])
+    assert table.lr.tolist() == pytest.approx([t.params["lr"] for t in study.trials])
+    weights = pd.read_csv(out / "dqn-none-importances.csv", index_col=0)["importance"]
+    assert weights["lr"] > 0.5 > weights["eps_end"]  # only lr moves the value
+    for name in ("history", "curves", "slices", "importances"):
+        assert (out / f"dqn-none-{name}.png").read_bytes()[:4] == b"\x89PNG"
+    page = (out / "tune.md").read_text()
+    best = study.best_trial
+    assert f"Best: trial {best.number}, value {best.value:+.3f}" in page
+    assert f"trial 0: lr=0.0001, eps_end=0.02): {study.trials[0].value:+.3f}" in page
+    assert "12 complete, 0 pruned" in page
+
+
+def test_tune_report_of_an_untuned_study_is_one_line(tmp_path):
+    study_file = tmp_path / "knobs.toml"
+    study_file.write_text(STUDY)
+    journal = tmp_path / "optuna.journal"
+    optuna.create_study(study_name="other", storage=open_storage(f"journal:{journal}"))
+    res = subprocess.run(
+        [*pongexp_cmd(), "tune-report", str(study_file), "--storage", f"journal:{journal}"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=tmp_path,
+    )
+    assert res.returncode == 2
+    assert res.stderr.strip().splitlines() == [
+        f"error: no Optuna study 'knobs:tune:dqn-none' in storage 'journal:{journal}' "
+        "(run `pongexp tune` on it first)"
+    ]
