@@ -7,7 +7,7 @@ For each method of the study file's ``[tune]`` table it reads the Optuna study
     history.png        the optimization history (value by trial, best so far)
     curves.png         each trial's intermediate values (the curve pruning judged)
     slices.png         value against each parameter
-    importances.png    fANOVA parameter importances (seeded), and importances.csv
+    importances.png    fANOVA parameter importances (seeded; the numbers of importances.csv)
 
 and ``tune.md`` with the counts, the best trial, the enqueued defaults' value and the table of
 the best trials. Figures that need complete trials (slices, importances: at least two with
@@ -24,7 +24,7 @@ import pandas as pd
 
 from pongexp.config import StudyConfig
 from pongexp.tune_config import parse_tune_table
-from pongexp.tune_study import count_trials, format_params, optuna_study_name
+from pongexp.tune_study import best_trial, count_trials, format_params, optuna_study_name
 from pongexp.workqueue import StorageError, open_storage, resolve_storage
 
 
@@ -107,6 +107,39 @@ def _slices(method_study, path: Path) -> Path:
     return path
 
 
+def _bars(weights: dict[str, float], path: Path) -> Path:
+    """The importances as horizontal bars, the largest on top (the same numbers as the CSV)."""
+    import matplotlib.pyplot as plt
+
+    names = sorted(weights, key=weights.get)
+    fig, ax = plt.subplots(figsize=(6, 0.5 * len(names) + 1.5))
+    ax.barh(names, [weights[n] for n in names], color="tab:blue")
+    for i, n in enumerate(names):
+        ax.text(weights[n], i, f" {weights[n]:.2f}", va="center")
+    ax.set_xlim(0, 1.1)
+    ax.set_xlabel("fANOVA importance (seeded)")
+    ax.set_title("parameter importances")
+    fig.savefig(path, dpi=100, bbox_inches="tight")
+    plt.close(fig)
+    return path
+
+
+def _enqueued_values(method_study, enqueue) -> list[str]:
+    """For each enqueued parameter table, the values of the complete trials that ran it."""
+    lines = []
+    for table in enqueue:
+        params = dict(table)
+        values = [
+            t.value
+            for t in method_study.get_trials(deepcopy=False)
+            if t.state.name == "COMPLETE"
+            and all(math.isclose(t.params.get(k, math.nan), v) for k, v in params.items())
+        ]
+        got = ", ".join(f"{v:+.3f}" for v in values) if values else "no complete trial yet"
+        lines.append(f"Enqueued ({format_params(params)}): {got}.")
+    return lines
+
+
 def _figures(method_study, prefix: Path, weights: dict[str, float]) -> list[Path]:
     import matplotlib
 
@@ -122,9 +155,7 @@ def _figures(method_study, prefix: Path, weights: dict[str, float]) -> list[Path
     if sum(t.state.name == "COMPLETE" for t in trials) >= 2:
         out.append(_slices(method_study, Path(f"{prefix}slices.png")))
     if weights:
-        evaluator = optuna.importance.FanovaImportanceEvaluator(seed=0)
-        ax = ovm.plot_param_importances(method_study, evaluator=evaluator)
-        out.append(_save(ax, Path(f"{prefix}importances.png")))
+        out.append(_bars(weights, Path(f"{prefix}importances.png")))
     return out
 
 
@@ -182,17 +213,14 @@ def write_tune_report(study: StudyConfig, out: Path, storage: str | None = None)
             f"{counts.complete} complete, {counts.pruned} pruned, {counts.failed} failed, "
             f"{counts.running} running, {counts.waiting} waiting."
         )
-        done = table[table.state == "COMPLETE"].sort_values("value", ascending=False)
-        if len(done):
-            best = method_study.trials[int(done.iloc[0].number)]
+        best = best_trial(method_study)
+        if best is not None:
             params = format_params(best.params)
             page.append(f"Best: trial {best.number}, value {best.value:+.3f} ({params}).")
-            first = table.iloc[0]
-            if spec.enqueue and first.state == "COMPLETE":
-                page.append(
-                    f"The enqueued values (trial 0: {format_params(method_study.trials[0].params)})"
-                    f": {first.value:+.3f}."
-                )
+            page += _enqueued_values(method_study, spec.enqueue)
+            done = table[table.state == "COMPLETE"].sort_values(
+                ["value", "number"], ascending=[False, True]
+            )
             page += ["", _markdown_table(done.head(10))]
         if weights:
             page += [

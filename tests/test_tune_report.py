@@ -75,7 +75,7 @@ def test_tune_report_writes_the_study_as_it_is_in_the_storage(tmp_path):
     page = (out / "tune.md").read_text()
     best = study.best_trial
     assert f"Best: trial {best.number}, value {best.value:+.3f}" in page
-    assert f"trial 0: lr=0.0001, eps_end=0.02): {study.trials[0].value:+.3f}" in page
+    assert f"Enqueued (lr=0.0001, eps_end=0.02): {study.trials[0].value:+.3f}." in page
     assert "12 complete, 0 pruned" in page
 
 
