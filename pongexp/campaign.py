@@ -85,7 +85,7 @@ def run_cell(trial, trainer):
     """Run ``trainer`` (one cell) as ``trial``'s work; returns its TrainResult.
 
     A failure is recorded as the trial's ``error``; a stop on purpose (``StopTraining``, a
-    pruned trial) is not a failure. The run id is recorded once the run is known."""
+    pruned trial) is not a failure."""
     try:
         result = trainer.run()
     except StopTraining:
@@ -93,7 +93,6 @@ def run_cell(trial, trainer):
     except Exception as e:
         trial.set_user_attr("error", failure_reason(e))
         raise
-    trial.set_user_attr("run_id", result.run_id)
     return result
 
 

@@ -116,6 +116,7 @@ def run_worker(
             trial.set_user_attr("error", failure_reason(e))
             raise
         result = run_cell(trial, trainer)
+        trial.set_user_attr("run_id", result.run_id)
         trial.set_user_attr("progress", _progress(result.episodes or cfg.episodes, result.rewards))
         value = recent_mean(result.rewards, VALUE_EPISODES)
         return value if math.isfinite(value) else 0.0

@@ -269,8 +269,7 @@ def _objective(
             values.append(value)
             run_ids.append(result.run_id)
             steps, episodes = steps + result.steps, episodes + result.episodes
-        trial.set_user_attr("run_id", run_ids[0])
-        if spec.seeds_per_trial > 1:
+        if spec.seeds_per_trial > 1:  # run_id (the first seed's) is TrialTracker's to write
             trial.set_user_attr("run_ids", run_ids)
             trial.set_user_attr("seed_values", values)
         trial.set_user_attr("episodes", episodes)
