@@ -239,6 +239,44 @@ def tune_report(
     typer.echo(f"tuning report written to {files[0]} ({len(files) - 1} CSV and PNG files beside)")
 
 
+@app.command("tune-check")
+@one_line_errors
+def tune_check(
+    study: Annotated[str, typer.Argument(help="study TOML file with a [tune] table")],
+    seeds: Annotated[str, typer.Option(help="fresh seeds, comma-separated")] = "100,101",
+    method: Annotated[
+        str | None, typer.Option(help="the tuned method, e.g. dqn-none (if [tune] has several)")
+    ] = None,
+    steps: Annotated[
+        int | None, typer.Option(min=1, help="agent steps per run (default: the [tune] budget)")
+    ] = None,
+    games: Annotated[int, typer.Option(min=1, help="test games per model")] = 100,
+    workers: Annotated[int, typer.Option(min=1, help="local worker processes")] = 1,
+    out: Annotated[str | None, typer.Option(help="output folder (default results/STUDY)")] = None,
+    storage: StorageOpt = None,
+    tracking_uri: UriOpt = None,
+) -> None:
+    """Train the best trial's values and the defaults on fresh seeds and compare their tests."""
+    from pathlib import Path
+
+    from pongexp import grid as g
+    from pongexp.report_files import check_out
+    from pongexp.tune_check import gather, parse_seeds, plan_check, write_check
+    from pongexp.tune_study import format_params
+
+    spec = load_study(study)
+    folder = Path(out or f"results/{spec.name}")
+    check_out(folder)
+    plan = plan_check(spec, parse_seeds(seeds), storage, method, steps)
+    for arm, grid_study in plan.studies.items():
+        typer.echo(f"{arm}: {format_params(getattr(plan, arm))}")
+        status = g.launch(grid_study, workers, storage, tracking_uri)
+        if status:
+            raise typer.Exit(status)
+    files = write_check(plan, gather(plan, games, 0, tracking_uri, typer.echo), folder)
+    typer.echo(f"check written to {files[0]}")
+
+
 @app.command()
 @one_line_errors
 def evaluate(
