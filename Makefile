@@ -14,7 +14,7 @@ STORAGE ?= $(or $(PONGEXP_STORAGE),journal:optuna.journal)
 export MLFLOW_TRACKING_URI := $(TRACKING_URI)
 export PONGEXP_STORAGE := $(STORAGE)
 
-.PHONY: setup grid archive demo tune report ui dashboard bench test lint clean
+.PHONY: setup grid archive demo tune tune-report report ui dashboard bench test lint clean
 
 setup: $(VENV)/.done
 
@@ -43,6 +43,10 @@ demo: setup
 
 tune: setup
 	$(BIN)/pongexp tune $(STUDY) --workers $(WORKERS)
+
+# the tuning study's figures and tables -> results/NAME (read only from STORAGE)
+tune-report: setup
+	$(BIN)/pongexp tune-report $(STUDY)
 
 report: setup
 	$(BIN)/pongexp report $(STUDY)
