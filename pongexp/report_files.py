@@ -12,7 +12,8 @@ import pandas as pd
 from pongexp.report import Report, ReportError
 
 
-def _md(df: pd.DataFrame) -> str:
+def markdown_table(df: pd.DataFrame) -> str:
+    """``df`` as a Markdown table, numbers as the report formats them."""
     if df.empty:
         return "_(none)_"
     cols = list(df.columns)
@@ -146,7 +147,7 @@ def write(report: Report, out: Path) -> list[Path]:
             md += ["", "_(none: see the note at the top)_"]
             html.append("<p><em>(none: see the note at the top)</em></p>")
         elif df is not None:
-            md += ["", _md(df)]
+            md += ["", markdown_table(df)]
             html.append(
                 "<div class='wide'>"
                 + df.to_html(index=False, formatters=_html_formatters(df), na_rep="", border=0)

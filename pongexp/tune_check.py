@@ -24,8 +24,8 @@ import pandas as pd
 from pongexp import stats
 from pongexp.config import ConfigError, StudyConfig
 from pongexp.tune_config import TuneSpec, parse_tune_table
-from pongexp.tune_study import best_trial, format_params, optuna_study_name
-from pongexp.workqueue import StorageError, open_storage, resolve_storage
+from pongexp.tune_study import best_trial, format_params, load_method_study, optuna_study_name
+from pongexp.workqueue import StorageError
 
 ARMS = ("default", "tuned")
 
@@ -75,32 +75,22 @@ def plan_check(
 ) -> CheckPlan:
     """The default and tuned grids of ``study``'s best trial on ``seeds``; one-line errors
     for seeds the trials used, a method not tuned, or a study without a complete trial."""
-    import optuna
-
     spec = parse_tune_table(study)
     algorithm, memory = _method(spec, method)
-    base_seed = study.run_config().seed
+    run = study.run_config()
+    base_seed = run.seed
     used = set(range(base_seed, base_seed + spec.seeds_per_trial))
     if used & set(seeds):
         raise ConfigError(
             f"--seeds: {sorted(used & set(seeds))} trained the tuning trials; pick fresh seeds"
         )
     name = optuna_study_name(study.name, algorithm, memory)
-    try:
-        method_study = optuna.load_study(
-            study_name=name, storage=open_storage(storage, read_only=True)
-        )
-    except KeyError:
-        raise StorageError(
-            f"no Optuna study {name!r} in storage {resolve_storage(storage)!r} "
-            "(run `pongexp tune` on it first)"
-        ) from None
+    method_study = load_method_study(storage, name)
     best = best_trial(method_study)
     if best is None:
         raise StorageError(f"{name}: no complete trial yet, so nothing to check")
     budget = {"total_steps": steps, "episodes": 0} if steps else dict(spec.budget)
     base = {**study.base, **budget}
-    run = study.run_config()
     default = {k: getattr(run, k) for k in best.params}
     axes = {"algorithm": [algorithm], "memory": [memory], "seed": list(seeds)}
     studies = {

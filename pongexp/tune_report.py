@@ -23,9 +23,16 @@ from pathlib import Path
 import pandas as pd
 
 from pongexp.config import StudyConfig
+from pongexp.report_files import markdown_table
 from pongexp.tune_config import parse_tune_table
-from pongexp.tune_study import best_trial, count_trials, format_params, optuna_study_name
-from pongexp.workqueue import StorageError, open_storage, resolve_storage
+from pongexp.tune_study import (
+    best_trial,
+    count_trials,
+    format_params,
+    load_method_study,
+    optuna_study_name,
+)
+from pongexp.workqueue import resolve_storage
 
 
 def trials_table(method_study) -> pd.DataFrame:
@@ -159,24 +166,15 @@ def _figures(method_study, prefix: Path, weights: dict[str, float]) -> list[Path
     return out
 
 
-def _markdown_table(df: pd.DataFrame) -> str:
-    def cell(v) -> str:
-        if v is None or (isinstance(v, float) and math.isnan(v)):
-            return ""
-        return f"{v:.4g}" if isinstance(v, float) else str(v)
-
-    lines = ["| " + " | ".join(df.columns) + " |", "|" + " --- |" * len(df.columns)]
-    lines += ["| " + " | ".join(cell(v) for v in row) + " |" for row in df.itertuples(index=False)]
-    return "\n".join(lines)
-
-
 def write_tune_report(study: StudyConfig, out: Path, storage: str | None = None) -> list[Path]:
     """Write the tuning report of every method of ``study`` into ``out``; returns the files.
     A StorageError (one line) when the storage holds no tuning study of that name."""
-    import optuna
-
     spec = parse_tune_table(study)
-    store = open_storage(storage, read_only=True)
+    # every method's study first: a missing one is one line before any file is written
+    method_studies = {
+        method: load_method_study(storage, optuna_study_name(study.name, *method))
+        for method in spec.methods
+    }
     out.mkdir(parents=True, exist_ok=True)
     files: list[Path] = []
     page = [f"# Tuning study `{study.name}`", ""]
@@ -185,15 +183,7 @@ def write_tune_report(study: StudyConfig, out: Path, storage: str | None = None)
         f"budget {', '.join(f'{k} = {v:,}' for k, v in spec.budget) or 'the [run] values'}, "
         f"pruner `{spec.pruner}`; storage `{resolve_storage(storage)}`."
     )
-    for method in spec.methods:
-        name = optuna_study_name(study.name, *method)
-        try:
-            method_study = optuna.load_study(study_name=name, storage=store)
-        except KeyError:
-            raise StorageError(
-                f"no Optuna study {name!r} in storage {resolve_storage(storage)!r} "
-                "(run `pongexp tune` on it first)"
-            ) from None
+    for method, method_study in method_studies.items():
         label = "-".join(method)
         prefix = out / f"{label}-"
         table = trials_table(method_study)
@@ -221,7 +211,7 @@ def write_tune_report(study: StudyConfig, out: Path, storage: str | None = None)
             done = table[table.state == "COMPLETE"].sort_values(
                 ["value", "number"], ascending=[False, True]
             )
-            page += ["", _markdown_table(done.head(10))]
+            page += ["", markdown_table(done.head(10))]
         if weights:
             page += [
                 "",

@@ -69,6 +69,19 @@ def open_method_study(storage, name: str, spec: TuneSpec):
     )
 
 
+def load_method_study(storage: str | None, name: str):
+    """The Optuna study ``name``, read only; a StorageError (one line) if it does not exist."""
+    import optuna
+
+    try:
+        return optuna.load_study(study_name=name, storage=open_storage(storage, read_only=True))
+    except KeyError:
+        raise StorageError(
+            f"no Optuna study {name!r} in storage {resolve_storage(storage)!r} "
+            "(run `pongexp tune` on it first)"
+        ) from None
+
+
 def publish(method_study, study: StudyConfig, target: int) -> None:
     """Store what a worker elsewhere needs on ``method_study``: the study's tables, the target."""
     tables = dataclasses.asdict(study)
