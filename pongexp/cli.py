@@ -280,7 +280,12 @@ def tune_check(
 @app.command()
 @one_line_errors
 def evaluate(
-    model_uri: Annotated[str, typer.Argument(help="e.g. models:/pong-sarsa-lstm/3")],
+    model_uri: Annotated[
+        str,
+        typer.Argument(
+            help="e.g. models:/pong-sarsa-lstm/3; runs:/RUN_ID plays that run's latest checkpoint"
+        ),
+    ],
     games: Annotated[int, typer.Option(min=1, help="test games")] = 100,
     seed: Annotated[int, typer.Option(help="seed of the test games")] = 0,
     gif: Annotated[str | None, typer.Option(help="write one game as an animated GIF")] = None,
@@ -296,12 +301,18 @@ def evaluate(
     if gif:
         check_writable(gif)  # before the games, not after them
     t0 = time.perf_counter()
-    rewards, frames, _ = evaluate_model(model_uri, games, seed, tracking_uri, record=bool(gif))
+    rewards, frames, meta = evaluate_model(model_uri, games, seed, tracking_uri, record=bool(gif))
     dt = time.perf_counter() - t0
     if gif:
         save_gif(frames, gif)
+    where = ""
+    if "checkpoint_steps" in meta:
+        where = (
+            f" (checkpoint at {meta['checkpoint_steps']:,} agent steps, "
+            f"{meta['checkpoint_episodes']} episodes)"
+        )
     typer.echo(
-        f"{model_uri}: {games} games in {dt:.1f} s; mean {rewards.mean():+.2f}, "
+        f"{model_uri}{where}: {games} games in {dt:.1f} s; mean {rewards.mean():+.2f}, "
         f"IQM {iqm(rewards):+.2f}, min {rewards.min():+.0f}, max {rewards.max():+.0f}"
     )
 

@@ -228,6 +228,27 @@ def make_config(values: dict[str, Any]) -> RunConfig:
     return cfg
 
 
+def config_from_params(params: dict[str, str], keys: tuple[str, ...]) -> RunConfig:
+    """The RunConfig of a run's logged params (strings, untrusted), taking only ``keys`` (the
+    rest at their defaults), each read back by its field's type and validated."""
+    values: dict[str, Any] = {}
+    for key in keys:
+        if key not in params:
+            continue
+        text, want = params[key], type(FIELDS[key].default)
+        try:
+            if want is bool:
+                if text not in ("True", "False"):
+                    raise ValueError(text)
+                values[key] = text == "True"
+            else:
+                values[key] = want(text)
+        except ValueError:
+            bad = f"{key}: logged value {text[:40]!r} is not a {want.__name__}"
+            raise ConfigError(bad) from None
+    return make_config(values)
+
+
 def parse_override(text: str) -> tuple[str, Any]:
     """Parse ``key=value`` from the command line; the value is read as TOML, else as a string."""
     if "=" not in text:

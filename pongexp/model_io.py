@@ -309,10 +309,67 @@ def _load_weights(model_uri: str, path: Path, policy: dict[str, Any]) -> QNetwor
     return net.eval()
 
 
+# the run params a checkpoint's policy needs: its network's shape and the env it played
+CHECKPOINT_KEYS = (
+    "study",
+    "algorithm",
+    "memory",
+    "seed",
+    "game",
+    "frame_skip",
+    "repeat_action_probability",
+    "max_episode_frames",
+    "frame_stack",
+)
+RUN_ONLY = re.compile(r"runs:/([0-9a-f]{32})/?")
+
+
+def _checkpoint_policy(model_uri: str, run_id: str, uri: str) -> Policy:
+    """The online net of run ``run_id``'s latest checkpoint (a stopped or unfinished run), its
+    metadata from the run's params plus ``checkpoint_steps`` and ``checkpoint_episodes``."""
+    from pongexp import checkpoint
+    from pongexp.config import ConfigError, config_from_params
+    from pongexp.env import PongVecEnv
+
+    bad = f"cannot load model {model_uri!r}"
+    client = mlflow_client(uri)
+    try:
+        params = client.get_run(run_id).data.params
+    except Exception as e:  # noqa: BLE001 - no such run, unreachable store
+        raise ModelLoadError(f"{bad}: {first_line(e)}") from None
+    try:
+        cfg = config_from_params(params, CHECKPOINT_KEYS)
+        state = checkpoint.load(client, run_id)
+    except (ConfigError, checkpoint.CheckpointError, TrackingError) as e:
+        raise ModelLoadError(f"{bad}: {e}") from None
+    if state is None:
+        raise ModelLoadError(f"{bad}: run {run_id} has no checkpoint yet")
+    weights = state["net"]
+    if not all(isinstance(k, str) and isinstance(v, torch.Tensor) for k, v in weights.items()):
+        raise ModelLoadError(f"{bad}: its checkpoint's net is not a state_dict of tensors")
+    head = weights.get("head.2.weight")
+    if head is None or head.dim() != 2 or not 1 <= head.shape[0] <= 18:
+        raise ModelLoadError(f"{bad}: its checkpoint's net has no Q head")
+    n_actions = int(head.shape[0])
+    net = QNetwork((cfg.frame_stack, *PongVecEnv.frame_shape), n_actions, cfg.memory)
+    try:
+        net.load_state_dict(weights, strict=True)
+    except RuntimeError as e:
+        raise ModelLoadError(f"{bad}: weights do not fit the network: {first_line(e)}") from None
+    counters = state["counters"]
+    meta = {
+        **policy_meta(cfg, PongVecEnv.frame_shape, n_actions),
+        "checkpoint_steps": int(counters["steps"]),
+        "checkpoint_episodes": int(counters["episodes"]),
+    }
+    return Policy(ExportedPolicy(net.float().eval()).eval(), meta)
+
+
 def load_policy(model_uri: str, tracking_uri: str | None = None) -> Policy:
     """Load ``models:/NAME/VERSION`` (or ``models:/NAME@ALIAS``), ``runs:/ID/model`` or a
-    local policy folder as a Policy. Nothing in the files is unpickled as code; any problem is a
-    one-line ModelLoadError."""
+    local policy folder as a Policy; ``runs:/ID`` alone is the online net of that run's latest
+    checkpoint (a stopped or unfinished run). Nothing in the files is unpickled as code; any
+    problem is a one-line ModelLoadError."""
     quiet_mlflow()
     uri = resolve_uri(tracking_uri)
     if not _is_local(model_uri) and model_uri.startswith(("models:", "runs:")):
@@ -320,6 +377,8 @@ def load_policy(model_uri: str, tracking_uri: str | None = None) -> Policy:
             init_store(uri)
         except TrackingError as e:
             raise ModelLoadError(f"cannot load model {model_uri!r}: {e}") from None
+    if run := RUN_ONLY.fullmatch(model_uri):
+        return _checkpoint_policy(model_uri, run[1], uri)
     source = _source(model_uri, uri)
     with tempfile.TemporaryDirectory() as tmp:
         policy = _check_policy(model_uri, _fetch(model_uri, source, POLICY_FILE, tmp, uri))

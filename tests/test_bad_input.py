@@ -363,6 +363,32 @@ def test_resume_from_a_good_checkpoint_still_works(interrupted_run):
     assert res.run_id == run_id and res.resumed_from == 4
 
 
+def test_evaluate_of_a_hostile_checkpoint_runs_no_code(interrupted_run, cli_env, tmp_path):
+    """``pongexp evaluate runs:/ID`` reads a run's latest checkpoint: one whose pointer and
+    checksum are right but whose file is a hostile pickle is refused in one line, unrun."""
+    cfg, c, run_id, folder = interrupted_run
+    marker = tmp_path / "PWNED"
+    ckpt = next(folder.glob("ckpt-*.pt"))
+    hostile_pickle(ckpt, marker)
+    pointer = json.loads((folder / "latest.json").read_text())
+    pointer.update(file=ckpt.name, sha256=hashlib.sha256(ckpt.read_bytes()).hexdigest())
+    (folder / "latest.json").write_text(json.dumps(pointer))
+    out = run(["evaluate", f"runs:/{run_id}", "--games", "1"], cli_env, tmp_path)
+    one_line_error(out, "is corrupted")
+    assert not marker.exists()
+
+
+def test_evaluate_of_a_run_without_checkpoint_or_of_no_run_is_one_line(store, cli_env, tmp_path):
+    from mlflow.tracking import MlflowClient
+
+    c = MlflowClient(store, store)
+    r = c.create_run(c.create_experiment("bare"))
+    out = run(["evaluate", f"runs:/{r.info.run_id}", "--games", "1"], cli_env, tmp_path)
+    one_line_error(out, "has no checkpoint yet")
+    out = run(["evaluate", f"runs:/{'0' * 32}", "--games", "1"], cli_env, tmp_path)
+    one_line_error(out, "cannot load model")
+
+
 # --- 5. values that pass each field's check but cannot run -----------------------------------
 @pytest.mark.parametrize(
     "setting, needle",

@@ -82,3 +82,18 @@ def test_config_hash_ignores_bookkeeping_only():
     assert dataclasses.replace(a, log_every=7).config_hash == a.config_hash
     assert dataclasses.replace(a, eval_every=5000, eval_games=4).config_hash == a.config_hash
     assert dataclasses.replace(a, lr=3e-4).config_hash != a.config_hash
+
+
+def test_a_runs_logged_params_read_back_as_its_config():
+    from pongexp.config import config_from_params
+
+    cfg = make_config({"algorithm": "sarsa", "memory": "lstm", "seed": 7, "frame_skip": 3})
+    keys = ("algorithm", "memory", "seed", "frame_skip", "repeat_action_probability", "lr")
+    back = config_from_params({**cfg.to_params(), "gone": "x"}, keys)
+    assert back.algorithm == "sarsa" and back.memory == "lstm" and back.seed == 7
+    assert back.frame_skip == 3 and back.repeat_action_probability == 0.25
+    assert back.episodes == RunConfig().episodes  # not asked for: the default
+    with pytest.raises(ConfigError, match="frame_skip: logged value 'three' is not a int"):
+        config_from_params({"frame_skip": "three"}, keys)
+    with pytest.raises(ConfigError, match="memory: 'gru' is not one of"):
+        config_from_params({"memory": "gru"}, keys)

@@ -81,6 +81,11 @@ def test_short_pong_run_is_a_complete_mlflow_run(store, algorithm, memory):
         torch.zeros(3, 4, 80, 64, dtype=torch.uint8), torch.zeros(1, 3, 256), torch.zeros(1, 3, 256)
     )
     assert q.shape == (3, 6)
+    # its last checkpoint (runs:/ID, what a stopped run offers) holds the same, final net
+    ckpt = load_policy(f"runs:/{res.run_id}", store)
+    assert ckpt.meta["checkpoint_episodes"] == 2 and ckpt.meta["memory"] == memory
+    final, held = pol.module.state_dict(), ckpt.module.state_dict()
+    assert final.keys() == held.keys() and all(torch.equal(final[k], held[k]) for k in final)
     # running the finished cell again does nothing
     assert train(cfg, store, progress=False).status == "skipped"
 
@@ -146,6 +151,18 @@ def test_kill_9_then_resume_continues_the_same_run(store, cli_env, tmp_path):
     run_id = runs[0].info.run_id
     before = {m.step: m.value for m in c.get_metric_history(run_id, "episode_steps")}
     assert len(before) >= 2
+    # the unfinished run's latest checkpoint plays test games
+    pointer = json.loads(next(tmp_path.glob("mlartifacts/**/checkpoints/latest.json")).read_text())
+    test = subprocess.run(
+        [*pongexp_cmd(), "evaluate", f"runs:/{run_id}", "--games", "1"],
+        env=cli_env,
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert test.returncode == 0, test.stderr[-2000:]
+    assert f"{pointer['episodes']} episodes): 1 games in" in test.stdout
 
     out = subprocess.run(
         args, env=cli_env, cwd=tmp_path, capture_output=True, text=True, timeout=600
