@@ -33,7 +33,8 @@ grid: setup
 	@if [ -f "$(ARCHIVE)/manifest.json" ]; then $(BIN)/pongexp import "$(ARCHIVE)"; fi
 	$(BIN)/pongexp grid $(STUDY) --workers $(WORKERS)
 
-# the study's finished runs and registered models -> ARCHIVE (no checkpoints, no replay)
+# the study's finished runs and registered models (tuning: its trials and their parent run)
+# -> ARCHIVE (no checkpoints, no replay)
 archive: setup
 	$(BIN)/pongexp export $(STUDY) "$(ARCHIVE)"
 
@@ -41,7 +42,9 @@ demo: setup
 	$(BIN)/pongexp grid studies/demo.toml --workers 2
 	$(BIN)/pongexp report studies/demo.toml
 
+# like grid: the trials (and their parent run) of earlier machines come in from ARCHIVE first
 tune: setup
+	@if [ -f "$(ARCHIVE)/manifest.json" ]; then $(BIN)/pongexp import "$(ARCHIVE)"; fi
 	$(BIN)/pongexp tune $(STUDY) --workers $(WORKERS)
 
 # the tuning study's figures and tables -> results/NAME (read only from STORAGE)

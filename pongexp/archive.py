@@ -4,7 +4,8 @@ An archive is a folder, text first (only the model weights are binary), diff-fri
 rewritten byte for byte the same when nothing changed::
 
     manifest.json                       format, format_version, study, experiment tags, runs
-    runs/RUN_NAME-SOURCE_RUN_ID/
+    runs/RUN_NAME-SOURCE_RUN_ID/        a finished run; a tuning study's trials (complete or
+                                        pruned) and their parent run too
       run.json                          name, status, times, params, tags, model, artifacts
       metrics.json                      {key: [[step, timestamp_ms, value], ...]}, a record a line
       eval/test_rewards-G{games}-S{seed}.json   the report's cached test games
@@ -12,7 +13,9 @@ rewritten byte for byte the same when nothing changed::
 
 No checkpoints, no replay, no report run. SOURCE_RUN_ID is the run's id in the store it was
 trained in; an imported run carries it as tag ``pongexp.imported_from`` (so importing twice adds
-nothing, and exporting an imported run writes the same folder again).
+nothing, and exporting an imported run writes the same folder again). An imported trial is nested
+under its parent's import (or under the parent run of the same Optuna study that the store
+already has), so a tuning study that moves between stores keeps one parent.
 
 An archive is untrusted input (``archive_read`` reads and checks it): the whole archive is
 checked before the target store is opened.
@@ -33,8 +36,10 @@ from pongexp.archive_read import (
     FORMAT_VERSION,
     IMPORTED_FROM,
     MODEL_FILES,
+    PARENT_RUN,
     ArchivedRun,
     ArchiveError,
+    archive_kind,
     read_archive,
     read_manifest,
 )
@@ -57,14 +62,13 @@ def _dump_metrics(metrics: dict[str, list[list]]) -> str:
     return "{\n" + ",\n".join(blocks) + "\n}\n"
 
 
-def finished_runs(client, exp_id: str) -> list:
-    """The experiment's FINISHED training runs (those with a ``pongexp.cell`` tag)."""
+def archived_runs(client, exp_id: str) -> list:
+    """The experiment's runs an archive holds (``archive_read.archive_kind``): FINISHED
+    training runs, pruned tuning trials and tuning parents."""
     runs, token = [], None
     while True:
-        page = client.search_runs(
-            [exp_id], "attributes.status = 'FINISHED'", max_results=1000, page_token=token
-        )
-        runs += [r for r in page if f"{TAG}cell" in r.data.tags]
+        page = client.search_runs([exp_id], "", max_results=1000, page_token=token)
+        runs += [r for r in page if archive_kind(r.info.status, r.data.tags)]
         token = page.token
         if not token:
             return sorted(runs, key=lambda r: r.info.run_name)
@@ -132,8 +136,9 @@ def _export_run(client, uri: str, run, out: Path) -> None:
 def export_study(
     study: str, archive: str | Path, tracking_uri: str | None = None, progress=print
 ) -> int:
-    """Write the study's finished runs into ``archive`` (created if missing; runs already in it
-    are rewritten, runs only in it are kept). Returns how many runs were written."""
+    """Write the study's finished runs (and its tuning trials and their parents) into
+    ``archive`` (created if missing; runs already in it are rewritten, runs only in it are
+    kept). Returns how many runs were written."""
     root = Path(archive)
     if root.exists() and not root.is_dir():
         raise ArchiveError(f"archive {str(root)!r} is not a folder")
@@ -152,7 +157,7 @@ def export_study(
     exp = client.get_experiment_by_name(study)
     if exp is None:
         raise ArchiveError(f"no experiment named {study!r} in tracking store {uri!r}")
-    runs = finished_runs(client, exp.experiment_id)
+    runs = archived_runs(client, exp.experiment_id)
     if not runs:
         raise ArchiveError(f"study {study!r} has no finished runs in tracking store {uri!r}")
     (root / "runs").mkdir(parents=True, exist_ok=True)
@@ -188,26 +193,37 @@ def _discard(client, run_id: str) -> None:
     client.delete_run(run_id)
 
 
-def _already_here(client, exp_id: str, run: ArchivedRun) -> str | None:
-    """Why ``run`` need not be imported (its run, an import of it, its cell finished), or
-    None; a half-done import of it is discarded."""
+def _already_here(client, exp_id: str, run: ArchivedRun) -> tuple[str, str] | None:
+    """(why ``run`` need not be imported, the run here that stands for it) — its own run, an
+    import of it, a finished run of its cell, the parent of its tuning study — or None; a
+    half-done import of it is discarded."""
     from mlflow.exceptions import MlflowException
 
     try:
         if client.get_run(run.source_run_id).info.lifecycle_stage == "active":
-            return f"its own run {run.source_run_id} is in this store"
+            return f"its own run {run.source_run_id} is in this store", run.source_run_id
     except MlflowException:
         pass
+    study = run.tags.get(f"{TAG}tune_study")
     flt = f"tags.`{IMPORTED_FROM}` = '{run.source_run_id}'"
     for found in client.search_runs([exp_id], flt):
-        if found.info.status == "FINISHED":
-            return f"already imported as run {found.info.run_id}"
+        # an import ends by setting the archived status; a parent's status moves on (tuning
+        # continues in this store), so an import of it is never discarded
+        if study is not None or found.info.status == run.status:
+            return f"already imported as run {found.info.run_id}", found.info.run_id
         _discard(client, found.info.run_id)
+    if study is not None:
+        flt = f"tags.`{TAG}tune_study` = '{quoted(study)}'"
+        for found in client.search_runs([exp_id], flt, order_by=["attributes.start_time"]):
+            return f"its tuning study's parent is run {found.info.run_id}", found.info.run_id
+        return None
+    if run.status != "FINISHED":
+        return None  # a pruned trial: its cell may have finished in another trial
     flt = (
         f"tags.`{TAG}cell` = '{quoted(run.tags[f'{TAG}cell'])}' and attributes.status = 'FINISHED'"
     )
     for found in client.search_runs([exp_id], flt, max_results=1):
-        return f"its cell already finished here in run {found.info.run_id}"
+        return f"its cell already finished here in run {found.info.run_id}", found.info.run_id
     return None
 
 
@@ -227,12 +243,17 @@ def _register(client, exp_id: str, run_id: str, run: ArchivedRun) -> str:
     return register_version(client, run.model_name, logged, run_id, tags)
 
 
-def _import_run(client, exp_id: str, run: ArchivedRun) -> tuple[str, str | None]:
-    """Recreate ``run`` (FINISHED last, so a crash leaves it unfinished and discarded on the
-    next import); returns (its new run id, its model version)."""
+def _import_run(
+    client, exp_id: str, run: ArchivedRun, parents: dict[str, str]
+) -> tuple[str, str | None]:
+    """Recreate ``run`` (its status last, so a crash leaves it unfinished and discarded on the
+    next import), nested under ``parents[its parent's source id]``; returns (its new run id,
+    its model version)."""
     from mlflow.entities import Metric, Param
 
     tags = {**run.tags, IMPORTED_FROM: run.source_run_id}
+    if PARENT_RUN in tags:
+        tags[PARENT_RUN] = parents[tags[PARENT_RUN]]
     new = client.create_run(exp_id, start_time=run.start_time, tags=tags, run_name=run.run_name)
     run_id = new.info.run_id
     try:
@@ -249,7 +270,8 @@ def _import_run(client, exp_id: str, run: ArchivedRun) -> tuple[str, str | None]
         for rel in run.eval_files:
             client.log_artifact(run_id, str(run.folder / rel), "eval")
         version = _register(client, exp_id, run_id, run) if run.model_name else None
-        client.set_terminated(run_id, status=run.status, end_time=run.end_time)
+        if run.status != "RUNNING":
+            client.set_terminated(run_id, status=run.status, end_time=run.end_time)
     except BaseException:
         _discard(client, run_id)
         raise
@@ -272,14 +294,25 @@ def import_archive(
         for key, value in manifest.get("experiment_tags", {}).items():
             client.set_experiment_tag(exp_id, key, value)
     imported = 0
-    for i, run in enumerate(runs, 1):
+    here: dict[str, str] = {}  # source run id -> the run that stands for it in this store
+    new_parents: list[ArchivedRun] = []
+    parents_first = sorted(runs, key=lambda r: f"{TAG}tune_study" not in r.tags)
+    for i, run in enumerate(parents_first, 1):
         head = f"[{i}/{len(runs)}] {run.run_name}"
-        reason = _already_here(client, exp_id, run)
-        if reason:
+        found = _already_here(client, exp_id, run)
+        if found:
+            reason, here[run.source_run_id] = found
             progress(f"{head}: skipped, {reason}")
             continue
-        run_id, version = _import_run(client, exp_id, run)
+        run_id, version = _import_run(client, exp_id, run, here)
+        here[run.source_run_id] = run_id
+        if f"{TAG}tune_study" in run.tags:
+            new_parents.append(run)
         model = f", model {run.model_name} v{version}" if version else ""
         progress(f"{head}: imported as run {run_id}{model}")
         imported += 1
+    for run in new_parents:  # an imported parent names its best trial by its id here
+        best = run.tags.get("best.run_id")
+        if best in here:
+            client.set_tag(here[run.source_run_id], "best.run_id", here[best])
     return imported, len(runs) - imported

@@ -30,6 +30,24 @@ MAX_RUNS = 10_000
 MAX_PARAM_CHARS, MAX_TAG_CHARS = 6000, 8000  # MLflow's own limits
 
 
+PARENT_RUN = "mlflow.parentRunId"
+
+
+def archive_kind(status: Any, tags: dict[str, str]) -> str | None:
+    """What an archive holds: ``"cell"`` (a FINISHED training run or tuning trial),
+    ``"pruned"`` (a tuning trial its pruner stopped: KILLED, tagged ``pongexp.pruned``) or
+    ``"parent"`` (a tuning study's parent run, FINISHED or still RUNNING); None otherwise (a
+    run that failed, was stopped or is still training, the report run)."""
+    if f"{TAG}tune_study" in tags:
+        return "parent" if status in ("FINISHED", "RUNNING") else None
+    if f"{TAG}cell" not in tags:
+        return None
+    if status == "FINISHED":
+        return "cell"
+    pruned = status == "KILLED" and tags.get(f"{TAG}pruned") == "true"
+    return "pruned" if pruned and f"{TAG}trial" in tags else None
+
+
 class ArchiveError(RuntimeError):
     """An archive cannot be written or read; one line."""
 
@@ -43,7 +61,7 @@ class ArchivedRun:
     run_name: str
     status: str
     start_time: int
-    end_time: int
+    end_time: int | None  # None: a tuning parent still RUNNING
     params: dict[str, str]
     tags: dict[str, str]
     metrics: dict[str, list[list]]
@@ -127,15 +145,22 @@ def _read_run(root: Path, name: str, study: str) -> ArchivedRun:
     source = run.get("source_run_id")
     if not isinstance(source, str) or not RUN_ID.fullmatch(source):
         raise ArchiveError(f"{label}: source_run_id {str(source)[:60]!r} is not a run id")
-    if run.get("status") != "FINISHED":
-        raise ArchiveError(f"{label}: status {run.get('status')!r} is not FINISHED")
     run_name = run.get("run_name")
     if not isinstance(run_name, str) or name != f"{run_name}-{source}":
         raise ArchiveError(f"{label}: run_name {str(run_name)[:60]!r} does not match its folder")
     params = _str_map(run.get("params"), f"{label}: params", MAX_PARAM_CHARS)
     tags = _str_map(run.get("tags"), f"{label}: tags", MAX_TAG_CHARS)
-    if tags.get(f"{TAG}study") != study or f"{TAG}cell" not in tags:
-        raise ArchiveError(f"{label}: tags do not name a cell of study {study!r}")
+    kind = archive_kind(run.get("status"), tags)
+    if kind is None:
+        raise ArchiveError(
+            f"{label}: status {str(run.get('status'))[:20]!r} is not FINISHED (nor a pruned "
+            "trial's KILLED, nor a tuning parent's RUNNING)"
+        )
+    if tags.get(f"{TAG}study") != study:
+        raise ArchiveError(f"{label}: tags do not name a run of study {study!r}")
+    parent = tags.get(PARENT_RUN)
+    if parent is not None and (kind == "parent" or not RUN_ID.fullmatch(parent)):
+        raise ArchiveError(f"{label}: {PARENT_RUN} {parent[:60]!r} is not a trial's parent")
     metrics = read_json(
         _file(folder, "metrics.json", label),
         f"{label}: metrics.json",
@@ -177,6 +202,8 @@ def _read_run(root: Path, name: str, study: str) -> ArchivedRun:
             raise ArchiveError(f"{label}: {rel} has no list of rewards")
     model = run.get("model")
     model_name, model_tags = None, {}
+    if model is not None and kind != "cell":
+        raise ArchiveError(f"{label}: only a finished training run has a model")
     if model is not None:
         if not isinstance(model, dict) or not re.fullmatch(
             r"pong-[a-z]{1,20}-[a-z]{1,20}", str(model.get("name"))
@@ -193,7 +220,9 @@ def _read_run(root: Path, name: str, study: str) -> ArchivedRun:
         run_name,
         run["status"],
         _int(run.get("start_time"), f"{label}: start_time"),
-        _int(run.get("end_time"), f"{label}: end_time"),
+        None
+        if run["status"] == "RUNNING" and run.get("end_time") is None
+        else _int(run.get("end_time"), f"{label}: end_time"),
         params,
         tags,
         metrics,
@@ -233,4 +262,12 @@ def read_archive(archive: str | Path) -> tuple[dict[str, Any], list[ArchivedRun]
         raise ArchiveError(f"archive {str(root)!r} is not a folder")
     _no_symlinks(root)
     manifest = read_manifest(root)
-    return manifest, [_read_run(root, name, manifest["study"]) for name in manifest["runs"]]
+    runs = [_read_run(root, name, manifest["study"]) for name in manifest["runs"]]
+    parents = {r.source_run_id for r in runs if f"{TAG}tune_study" in r.tags}
+    for r in runs:
+        parent = r.tags.get(PARENT_RUN)
+        if parent is not None and parent not in parents:
+            raise ArchiveError(
+                f"archive run {r.folder.name!r}: its parent run {parent} is not in the archive"
+            )
+    return manifest, runs

@@ -311,6 +311,17 @@ def pickled_weights(archive: Path, tmp: Path) -> str:
     return "is not a state_dict of tensors"
 
 
+def killed_run(archive: Path, tmp: Path) -> str:
+    _edit_run(archive, status="KILLED")  # stopped by hand: not a pruned tuning trial
+    return "is not FINISHED"
+
+
+def orphan_trial(archive: Path, tmp: Path) -> str:
+    run = json.loads((_run_dir(archive) / "run.json").read_text())
+    _edit_run(archive, tags={**run["tags"], "mlflow.parentRunId": "0" * 32})
+    return "is not in the archive"
+
+
 @pytest.mark.parametrize(
     "spoil",
     [
@@ -323,6 +334,8 @@ def pickled_weights(archive: Path, tmp: Path) -> str:
         bad_metric_record,
         newer_format,
         pickled_weights,
+        killed_run,
+        orphan_trial,
     ],
 )
 def test_hostile_archive_is_one_line_and_writes_nothing(source, tmp_path, spoil):

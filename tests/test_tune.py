@@ -156,6 +156,43 @@ def test_tuning_study_prunes_tracks_every_trial_and_exports_the_best(store, tmp_
     assert tuned.cells()[0].lr == best.params["lr"]
 
 
+def test_a_tuning_study_moves_to_another_store_with_its_trials_under_one_parent(
+    store, tmp_path, capsys
+):
+    """Export the study's trials (complete and pruned) and their parent, import them into an
+    empty store, and tuning there goes on under the imported parent (one study, one parent)."""
+    from pongexp.archive import export_study, import_archive
+    from pongexp.tracking import init_store
+
+    study = write_study(tmp_path)
+    storage = f"journal:{tmp_path / 'optuna.journal'}"
+    assert tune(study, None, 1, storage, store, None) == 0
+    _, parent_a, kids_a = nested_runs(store)
+    assert export_study("tiny", tmp_path / "arc", store, progress=lambda s: None) == 5
+
+    (tmp_path / "b").mkdir()
+    other = init_store(f"sqlite:///{tmp_path / 'b' / 'mlflow.db'}")
+    assert import_archive(tmp_path / "arc", other, progress=lambda s: None) == (5, 0)
+    c, parent, kids = nested_runs(other)
+    assert sorted(kids) == sorted(kids_a) == [0, 1, 2, 3]
+    for n, run in kids.items():
+        assert run.info.status == kids_a[n].info.status
+        assert run.data.tags["pongexp.imported_from"] == kids_a[n].info.run_id
+        assert run.data.metrics == kids_a[n].data.metrics
+    assert kids[1].info.status == "KILLED" and kids[1].data.tags["pongexp.pruned"] == "true"
+    assert parent.info.status == "FINISHED"
+    assert parent.data.metrics["best_value"] == parent_a.data.metrics["best_value"]
+    best = int(parent.data.tags["best.trial"])
+    assert parent.data.tags["best.run_id"] == kids[best].info.run_id  # its id in this store
+    assert import_archive(tmp_path / "arc", other, progress=lambda s: None) == (0, 5)
+
+    assert tune(study, 5, 1, storage, other, None) == 0  # the next session goes on
+    _, parent_b, kids = nested_runs(other)
+    assert parent_b.info.run_id == parent.info.run_id and sorted(kids) == [0, 1, 2, 3, 4]
+    assert "pongexp.imported_from" not in kids[4].data.tags
+    assert parent_b.info.status == "FINISHED"
+
+
 def _dead_pid() -> str:
     proc = subprocess.run(
         [sys.executable, "-c", "import os; print(os.getpid())"],
