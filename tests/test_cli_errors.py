@@ -107,3 +107,9 @@ def test_worker_help_covers_grids_and_tuning(cli_env, tmp_path):
     out = run(["worker", "--help"], cli_env, tmp_path)
     assert out.returncode == 0, out.stderr
     assert "--tune" in out.stdout and "--worker-index" in out.stdout and "tuning" in out.stdout
+
+
+def test_help_names_the_toml_tables_it_means(cli_env, tmp_path):
+    out = run(["tune", "--help"], cli_env, tmp_path)
+    assert out.returncode == 0, out.stderr
+    assert "study TOML file with a [tune] table" in out.stdout  # not eaten as markup
