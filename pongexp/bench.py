@@ -168,9 +168,10 @@ def run_bench(
     seconds: float,
     baseline: StudyConfig | None = None,
 ) -> None:
-    """Print every figure; the study's run values set batch size, precision and profile.
-    With ``baseline`` (another study, e.g. an earlier profile) its end-to-end figures are
-    measured in the same run and the study's are given as ratios of them."""
+    """Print every figure; the study's run values (with ``overrides``) set batch size,
+    precision and profile. With ``baseline`` (another study, e.g. the profile as it is on
+    main) its end-to-end figures, as its file has them (``overrides`` change the study only),
+    are measured in the same run and the study's are given as ratios of them."""
     from rich.console import Console
     from rich.table import Table
 
@@ -212,7 +213,7 @@ def run_bench(
     paper = cfg.replace(num_envs=1, batch_size=128, train_every=1, precision="fp32", compile=False)
     profiles = [("study profile", cfg)]
     if baseline is not None:
-        profiles.append((f"baseline {baseline.name}", baseline.run_config(overrides)))
+        profiles.append((f"baseline {baseline.name}", baseline.run_config()))
     profiles.append(("paper profile", paper))
     tab = Table("end-to-end profile", "steps/s", "bound", "of bound", "study / baseline")
     figures = {}

@@ -414,7 +414,10 @@ def bench(
     set_: SetOpt = None,
     baseline: Annotated[
         str | None,
-        typer.Option(help="another study file whose end-to-end figures are measured beside"),
+        typer.Option(
+            help="another study file whose end-to-end figures are measured beside, as its "
+            "file has them (--set changes the study only)"
+        ),
     ] = None,
 ) -> None:
     """Print steps/s of the env, the acting path, updates and end-to-end training."""

@@ -34,8 +34,9 @@ def test_bench_prints_every_figure_for_the_fast_profile_beside_its_baseline(caps
         r"updates \(lstm, bf16\), batch 64" + S + r"[\d,.]+ updates/s",
         r"study profile \(none, bf16, 2 games, 64 every 4 steps\)" + E2E,
         r"study profile \(lstm, bf16, 2 games, 64 every 4 steps\)" + E2E,
-        r"baseline fast-batch32 \(none, bf16, 2 games, 32 every 2 steps\)" + E2E + RATIO,
-        r"baseline fast-batch32 \(lstm, bf16, 2 games, 32 every 2 steps\)" + E2E + RATIO,
+        # --set changes the study only: the baseline is its file (8 games)
+        r"baseline fast-batch32 \(none, bf16, 8 games, 32 every 2 steps\)" + E2E + RATIO,
+        r"baseline fast-batch32 \(lstm, bf16, 8 games, 32 every 2 steps\)" + E2E + RATIO,
         r"paper profile \(none, fp32, 1 games, 128 every 1 steps\)" + E2E,
         r"paper profile \(lstm, fp32, 1 games, 128 every 1 steps\)" + E2E,
     ):
