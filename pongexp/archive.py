@@ -296,7 +296,7 @@ def import_archive(
     imported = 0
     here: dict[str, str] = {}  # source run id -> the run that stands for it in this store
     new_parents: list[ArchivedRun] = []
-    parents_first = sorted(runs, key=lambda r: f"{TAG}tune_study" not in r.tags)
+    parents_first = sorted(runs, key=lambda r: r.kind != "parent")
     for i, run in enumerate(parents_first, 1):
         head = f"[{i}/{len(runs)}] {run.run_name}"
         found = _already_here(client, exp_id, run)
@@ -306,7 +306,7 @@ def import_archive(
             continue
         run_id, version = _import_run(client, exp_id, run, here)
         here[run.source_run_id] = run_id
-        if f"{TAG}tune_study" in run.tags:
+        if run.kind == "parent":
             new_parents.append(run)
         model = f", model {run.model_name} v{version}" if version else ""
         progress(f"{head}: imported as run {run_id}{model}")

@@ -68,6 +68,7 @@ class ArchivedRun:
     eval_files: list[str]
     model_name: str | None
     model_tags: dict[str, str]
+    kind: str  # archive_kind: "cell", "pruned" or "parent"
 
 
 # --- reading ------------------------------------------------------------
@@ -229,6 +230,7 @@ def _read_run(root: Path, name: str, study: str) -> ArchivedRun:
         evals,
         model_name,
         model_tags,
+        kind,
     )
 
 
@@ -263,7 +265,7 @@ def read_archive(archive: str | Path) -> tuple[dict[str, Any], list[ArchivedRun]
     _no_symlinks(root)
     manifest = read_manifest(root)
     runs = [_read_run(root, name, manifest["study"]) for name in manifest["runs"]]
-    parents = {r.source_run_id for r in runs if f"{TAG}tune_study" in r.tags}
+    parents = {r.source_run_id for r in runs if r.kind == "parent"}
     for r in runs:
         parent = r.tags.get(PARENT_RUN)
         if parent is not None and parent not in parents:

@@ -297,11 +297,20 @@ def _load_weights(model_uri: str, path: Path, policy: dict[str, Any]) -> QNetwor
         raise ModelLoadError(
             f"{bad}: {WEIGHTS_FILE} is not a state_dict of tensors ({type(e).__name__})"
         ) from None
+    shape = (tuple(policy["obs_shape"]), policy["n_actions"], policy["memory"])
+    return _net_from_state(bad, WEIGHTS_FILE, state, *shape)
+
+
+def _net_from_state(
+    bad: str, what: str, state: Any, obs_shape: tuple, n_actions: int, memory: str
+) -> QNetwork:
+    """A ``QNetwork`` of that shape holding ``state`` (a state_dict of tensors only, that fits
+    it exactly), in eval mode; else a one-line ModelLoadError starting ``bad``."""
     if not isinstance(state, dict) or not all(
         isinstance(k, str) and isinstance(v, torch.Tensor) for k, v in state.items()
     ):
-        raise ModelLoadError(f"{bad}: {WEIGHTS_FILE} is not a state_dict of tensors")
-    net = QNetwork(tuple(policy["obs_shape"]), policy["n_actions"], policy["memory"])
+        raise ModelLoadError(f"{bad}: {what} is not a state_dict of tensors")
+    net = QNetwork(obs_shape, n_actions, memory)
     try:
         net.load_state_dict(state, strict=True)
     except RuntimeError as e:
@@ -345,24 +354,19 @@ def _checkpoint_policy(model_uri: str, run_id: str, uri: str) -> Policy:
     if state is None:
         raise ModelLoadError(f"{bad}: run {run_id} has no checkpoint yet")
     weights = state["net"]
-    if not all(isinstance(k, str) and isinstance(v, torch.Tensor) for k, v in weights.items()):
-        raise ModelLoadError(f"{bad}: its checkpoint's net is not a state_dict of tensors")
     head = weights.get("head.2.weight")
-    if head is None or head.dim() != 2 or not 1 <= head.shape[0] <= 18:
+    if not isinstance(head, torch.Tensor) or head.dim() != 2 or not 1 <= head.shape[0] <= 18:
         raise ModelLoadError(f"{bad}: its checkpoint's net has no Q head")
     n_actions = int(head.shape[0])
-    net = QNetwork((cfg.frame_stack, *PongVecEnv.frame_shape), n_actions, cfg.memory)
-    try:
-        net.load_state_dict(weights, strict=True)
-    except RuntimeError as e:
-        raise ModelLoadError(f"{bad}: weights do not fit the network: {first_line(e)}") from None
+    obs_shape = (cfg.frame_stack, *PongVecEnv.frame_shape)
+    net = _net_from_state(bad, "its checkpoint's net", weights, obs_shape, n_actions, cfg.memory)
     counters = state["counters"]
     meta = {
         **policy_meta(cfg, PongVecEnv.frame_shape, n_actions),
         "checkpoint_steps": int(counters["steps"]),
         "checkpoint_episodes": int(counters["episodes"]),
     }
-    return Policy(ExportedPolicy(net.float().eval()).eval(), meta)
+    return Policy(ExportedPolicy(net).eval(), meta)
 
 
 def load_policy(model_uri: str, tracking_uri: str | None = None) -> Policy:
