@@ -7,6 +7,9 @@ BIN := $(VENV)/bin
 TORCH_SPEC ?= torch==2.13.0
 STUDY ?= studies/paper.toml
 WORKERS ?= 1
+# STOP_AFTER=MINUTES: grid and tune start no new cell or trial after that (running ones finish)
+STOP_AFTER ?=
+STOP := $(if $(STOP_AFTER),--stop-after $(STOP_AFTER))
 # the stores: TRACKING_URI= / STORAGE= on the command line, else $MLFLOW_TRACKING_URI /
 # $PONGEXP_STORAGE, else the embedded ones; every command below gets the same
 TRACKING_URI ?= $(or $(MLFLOW_TRACKING_URI),sqlite:///mlflow.db)
@@ -31,7 +34,7 @@ ARCHIVE ?= results/$(basename $(notdir $(STUDY)))/archive
 
 grid: setup
 	@if [ -f "$(ARCHIVE)/manifest.json" ]; then $(BIN)/pongexp import "$(ARCHIVE)"; fi
-	$(BIN)/pongexp grid $(STUDY) --workers $(WORKERS)
+	$(BIN)/pongexp grid $(STUDY) --workers $(WORKERS) $(STOP)
 
 # the study's finished runs and registered models (tuning: its trials and their parent run)
 # -> ARCHIVE (no checkpoints, no replay)
@@ -45,7 +48,7 @@ demo: setup
 # like grid: the trials (and their parent run) of earlier machines come in from ARCHIVE first
 tune: setup
 	@if [ -f "$(ARCHIVE)/manifest.json" ]; then $(BIN)/pongexp import "$(ARCHIVE)"; fi
-	$(BIN)/pongexp tune $(STUDY) --workers $(WORKERS)
+	$(BIN)/pongexp tune $(STUDY) --workers $(WORKERS) $(STOP)
 
 # the tuning study's figures and tables -> results/NAME (read only from STORAGE)
 tune-report: setup

@@ -9,6 +9,7 @@ Each command first checks both stores (``open_stores``); a worker takes one tria
 
 from __future__ import annotations
 
+import math
 import subprocess
 import sys
 import time
@@ -17,6 +18,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from pongexp import workqueue
+from pongexp.config import ConfigError
 from pongexp.runtime import StopTraining
 from pongexp.tracking import experiment_id, init_store, mlflow_client
 
@@ -54,20 +56,44 @@ def serve(
     more: Callable[[], bool],
     catch: tuple[type[Exception], ...] = (Exception,),
     callbacks: Sequence[Callable] = (),
+    deadline: float | None = None,
 ) -> int:
     """Take trials of ``optuna_study`` one at a time while ``more()``; returns how many.
 
-    ``optimize(n_trials=1)`` pops a waiting (enqueued) trial atomically, or asks the sampler
-    for a new one, and runs the heartbeat on RDB storages. A failure is recorded on its trial,
+    No trial starts after ``deadline`` (a ``time.time()``; see ``deadline_after``), as with
+    Optuna's ``timeout``: the one running then finishes. ``optimize(n_trials=1)`` pops a
+    waiting (enqueued) trial atomically, or asks the sampler for a new one, and runs the
+    heartbeat on RDB storages. A failure is recorded on its trial,
     not logged (the caller says it in one line)."""
     import optuna
 
     optuna.logging.set_verbosity(optuna.logging.ERROR)
     taken = 0
-    while more():
+    while True:
+        if deadline is not None and time.time() >= deadline:
+            print("--stop-after reached: no new trial starts here", flush=True)
+            break
+        if not more():
+            break
         optuna_study.optimize(objective, n_trials=1, catch=catch, callbacks=list(callbacks))
         taken += 1
     return taken
+
+
+def deadline_after(minutes: float | None) -> float | None:
+    """The ``time.time()`` that is ``minutes`` from now (``--stop-after``); None: no limit."""
+    if minutes is None:
+        return None
+    if not math.isfinite(minutes) or minutes < 0:
+        raise ConfigError(f"--stop-after: must be a number of minutes >= 0, got {minutes}")
+    return time.time() + 60.0 * minutes
+
+
+def minutes_left(deadline: float | None) -> list[str]:
+    """The ``--stop-after`` arguments that give a spawned worker the same ``deadline``."""
+    if deadline is None:
+        return []
+    return ["--stop-after", f"{max(0.0, deadline - time.time()) / 60.0:.4f}"]
 
 
 def claim(trial) -> None:

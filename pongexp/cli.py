@@ -9,6 +9,7 @@ from __future__ import annotations
 import os
 import signal
 import sys
+import time
 from collections.abc import Callable
 from functools import wraps
 from typing import Annotated, Any
@@ -129,6 +130,16 @@ StorageOpt = Annotated[
 ]
 
 
+StopAfterOpt = Annotated[
+    float | None,
+    typer.Option(
+        "--stop-after",
+        help="minutes after which no new cell or trial starts (running ones finish); "
+        "run the command again to go on",
+    ),
+]
+
+
 @app.command()
 @one_line_errors
 def grid(
@@ -137,6 +148,7 @@ def grid(
     storage: StorageOpt = None,
     tracking_uri: UriOpt = None,
     status: Annotated[bool, typer.Option("--status", help="print where the grid stands")] = False,
+    stop_after: StopAfterOpt = None,
 ) -> None:
     """Run every cell of a study (crash-safe: run it again to finish what is left)."""
     from pongexp import grid as g
@@ -146,7 +158,7 @@ def grid(
         text, _ = g.status_table(g.load_queue(storage, spec.name))
         typer.echo(text)
         return
-    raise typer.Exit(g.launch(spec, workers, storage, tracking_uri))
+    raise typer.Exit(g.launch(spec, workers, storage, tracking_uri, stop_after))
 
 
 @app.command()
@@ -168,33 +180,37 @@ def worker(
     worker_index: Annotated[
         int, typer.Option(help="--tune: seeds this worker's sampler apart from the others'")
     ] = 0,
+    stop_after: StopAfterOpt = None,
 ) -> None:
     """Join a grid or a tuning study from any machine: take queued cells or trials until none
     is left."""
+    from pongexp.campaign import deadline_after
     from pongexp.tracking import init_store
 
     if threads < 0:
         raise ConfigError(f"--threads: {threads} is out of range (must be >= 0)")
+    deadline = deadline_after(stop_after)
     if tune:
         from pongexp.tune import serve_tuning
 
-        ran = serve_tuning(study, storage, tracking_uri, threads, worker_index)
+        ran = serve_tuning(study, storage, tracking_uri, threads, worker_index, deadline)
         typer.echo(f"tune worker {os.getpid()}: ran {ran} trial(s)")
         return
     from pongexp.grid import load_queue, run_worker
 
     load_queue(storage, study)  # the grid must have been queued: a typo is an error
     init_store(tracking_uri)
-    ran, failed = run_worker(storage, study, tracking_uri, threads)
+    ran, failed = run_worker(storage, study, tracking_uri, threads, deadline)
+    ended = "queue empty" if deadline is None or time.time() < deadline else "--stop-after reached"
     if failed:
         first = failed[0].splitlines()[0][:200]
         typer.echo(
             f"error: worker {os.getpid()}: {len(failed)} of {ran} cell(s) failed, first "
-            f"{first} (every reason: pongexp grid STUDY_FILE --status); queue empty",
+            f"{first} (every reason: pongexp grid STUDY_FILE --status); {ended}",
             err=True,
         )
         raise typer.Exit(1)
-    typer.echo(f"worker {os.getpid()}: ran {ran} cell(s); queue empty")
+    typer.echo(f"worker {os.getpid()}: ran {ran} cell(s); {ended}")
 
 
 @app.command()
@@ -210,6 +226,7 @@ def tune(
     export: Annotated[
         str | None, typer.Option(help="write the best parameters to this study file")
     ] = None,
+    stop_after: StopAfterOpt = None,
 ) -> None:
     """Tune lr and the ε schedule with Optuna (crash-safe: run it again to continue)."""
     from pongexp.preflight import check_cell
@@ -217,7 +234,7 @@ def tune(
 
     spec = load_study(study)
     check_cell(spec.run_config())  # the trials run on this machine
-    raise typer.Exit(run_tune(spec, trials, workers, storage, tracking_uri, export))
+    raise typer.Exit(run_tune(spec, trials, workers, storage, tracking_uri, export, stop_after))
 
 
 @app.command("tune-report")

@@ -9,7 +9,17 @@ import time
 from collections import Counter
 
 from pongexp import workqueue
-from pongexp.campaign import claim, failure_reason, open_stores, run_cell, serve, spawn, watch
+from pongexp.campaign import (
+    claim,
+    deadline_after,
+    failure_reason,
+    minutes_left,
+    open_stores,
+    run_cell,
+    serve,
+    spawn,
+    watch,
+)
 from pongexp.config import StudyConfig, make_config
 from pongexp.stats import recent_mean, smoothed
 from pongexp.tracking import resolve_uri
@@ -79,11 +89,16 @@ def finished_in_store(stores, cells: list[tuple[str, str, dict]]) -> list[tuple]
 
 
 def run_worker(
-    storage: str | None, study: str, tracking_uri: str | None, threads: int = 0
+    storage: str | None,
+    study: str,
+    tracking_uri: str | None,
+    threads: int = 0,
+    deadline: float | None = None,
 ) -> tuple[int, list[str]]:
-    """Take cells until none is waiting; returns (how many cells this worker ran, the failed
-    ones as ``name: reason``). A failure is recorded on its trial (``grid --status``), not
-    logged: the caller reports it in one line."""
+    """Take cells until none is waiting (none after ``deadline``, ``campaign.serve``);
+    returns (how many cells this worker ran, the failed ones as ``name: reason``). A failure
+    is recorded on its trial (``grid --status``), not logged: the caller reports it in one
+    line."""
     import optuna
 
     from pongexp.tracking import RunTracker
@@ -127,7 +142,7 @@ def run_worker(
             failed.append(f"{name}: {trial.user_attrs['error']}")
 
     more = lambda: workqueue.has_waiting(cell_queue)  # noqa: E731
-    ran = serve(cell_queue, objective, more=more, callbacks=[record_failure])
+    ran = serve(cell_queue, objective, more=more, callbacks=[record_failure], deadline=deadline)
     return ran, failed
 
 
@@ -161,12 +176,15 @@ def launch(
     workers: int,
     storage: str | None,
     tracking_uri: str | None,
+    stop_after: float | None = None,
 ) -> int:
-    """Queue what is left of ``study`` and run it with ``workers`` local worker processes.
+    """Queue what is left of ``study`` and run it with ``workers`` local worker processes; no
+    cell starts after ``stop_after`` minutes (those running then finish).
 
     Returns the process exit status: 0 when every cell is done."""
     from pongexp.preflight import check_cell
 
+    deadline = deadline_after(stop_after)
     for cell in study.cells():  # local workers run every cell on this machine
         check_cell(cell)
     cell_queue, queued, recovered = prepare(study, storage, tracking_uri)
@@ -183,7 +201,8 @@ def launch(
         flush=True,
     )
     args = ["--study", study.name, "--storage", workqueue.resolve_storage(storage)]
-    procs = spawn(workers, [*args, "--tracking-uri", resolve_uri(tracking_uri)])
+    args += ["--tracking-uri", resolve_uri(tracking_uri), *minutes_left(deadline)]
+    procs = spawn(workers, args)
     try:
         watch(procs, lambda: status_table(cell_queue)[0])
     except KeyboardInterrupt:

@@ -39,9 +39,11 @@ def tune(
     storage: str | None = None,
     tracking_uri: str | None = None,
     export: str | None = None,
+    stop_after: float | None = None,
 ) -> int:
     """Tune every method of ``study`` until each has ``trials`` finished trials (default: the
     [tune] table's ``trials``), print a summary, and write the best parameters to ``export``.
+    No trial starts after ``stop_after`` minutes; those running then finish.
 
     Crash-safe: run it again to finish what is left. Returns the exit status: 0 when every
     method reached its trial count (and the export, if asked, was written)."""
@@ -51,6 +53,7 @@ def tune(
     if workers < 1:
         raise ConfigError(f"--workers: must be >= 1, got {workers}")
     _check_export(study, export)
+    deadline = campaign.deadline_after(stop_after)
     target = trials or spec.trials
     stores = campaign.open_stores(storage, tracking_uri, study.name)
     method_studies: dict[tuple[str, str], Any] = {}
@@ -71,10 +74,10 @@ def tune(
     status = 0
     try:
         if workers == 1:
-            run_tune_worker(study, stores, target)
+            run_tune_worker(study, stores, target, deadline=deadline)
         else:
             args = ["--study", study.name, "--tune", "--storage", stores.storage_url]
-            args += ["--tracking-uri", stores.tracking_uri]
+            args += ["--tracking-uri", stores.tracking_uri, *campaign.minutes_left(deadline)]
             procs = campaign.spawn(workers, args, lambda i: ["--worker-index", str(i)])
             status = campaign.watch(procs, lambda: _progress(method_studies, target))
     except KeyboardInterrupt:
@@ -89,13 +92,15 @@ def serve_tuning(
     tracking_uri: str | None,
     threads: int = 0,
     worker_index: int = 0,
+    deadline: float | None = None,
 ) -> int:
     """``pongexp worker --tune``: run trials of the study that ``pongexp tune`` queued under
-    the name ``study`` until each method has its trials; returns how many this worker ran.
-    ``worker_index`` seeds this worker's sampler apart from the others'."""
+    the name ``study`` until each method has its trials (none starts after ``deadline``);
+    returns how many this worker ran. ``worker_index`` seeds this worker's sampler apart from
+    the others'."""
     config, target = published_study(storage, study)
     stores = campaign.open_stores(storage, tracking_uri, config.name)
-    return run_tune_worker(config, stores, target, threads, worker_index)
+    return run_tune_worker(config, stores, target, threads, worker_index, deadline)
 
 
 def _progress(method_studies: dict, target: int) -> str:

@@ -295,9 +295,15 @@ def prepare_method(
 
 
 def run_tune_worker(
-    study: StudyConfig, stores: Stores, target: int, threads: int = 0, worker_index: int = 0
+    study: StudyConfig,
+    stores: Stores,
+    target: int,
+    threads: int = 0,
+    worker_index: int = 0,
+    deadline: float | None = None,
 ) -> int:
-    """Run trials of each method of ``study`` in turn until it has ``target`` finished ones.
+    """Run trials of each method of ``study`` in turn until it has ``target`` finished ones;
+    none starts after ``deadline`` (``campaign.serve``).
 
     Any number of these may run at once, on this machine (journal storage) or on many
     (PostgreSQL). Returns the number of trials this worker ran."""
@@ -331,6 +337,13 @@ def run_tune_worker(
             return True
 
         catch = (TrainingDiverged, NoResult, Surplus)
-        ran += serve(method_study, objective, more=more, catch=catch, callbacks=[after_trial])
+        ran += serve(
+            method_study,
+            objective,
+            more=more,
+            catch=catch,
+            callbacks=[after_trial],
+            deadline=deadline,
+        )
         log_parent(stores.client, parent_id, method_study, target)
     return ran

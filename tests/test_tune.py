@@ -372,3 +372,14 @@ def test_two_workers_share_one_study(kind, tmp_path, monkeypatch):
         _, parent, kids = nested_runs(s.tracking_uri)
         assert sorted(kids) == sorted(t.number for t in done)
         assert parent.info.status == "FINISHED"
+
+
+def test_stop_after_starts_no_trial_and_the_next_call_runs_them(store, tmp_path, capsys):
+    study = write_study(tmp_path, 'pruner = "none"')
+    storage = f"journal:{tmp_path / 'optuna.journal'}"
+    assert tune(study, 1, 1, storage, store, None, stop_after=0) == 1
+    out = capsys.readouterr().out
+    assert "--stop-after reached" in out and "0 complete, 0 pruned" in out
+    assert trials_of(storage) == []  # none started (none enqueued here)
+    assert tune(study, 1, 1, storage, store, None, stop_after=30) == 0
+    assert [t.state for t in trials_of(storage)] == [TrialState.COMPLETE]

@@ -24,3 +24,36 @@ def test_a_worker_still_writing_its_identity_is_not_taken_for_dead():
     assert list(me)[-1] == "pid"  # written last
     assert is_alive_here({"host": me["host"], "pid": str(os.getpid())}) is None
     assert is_alive_here({"host": "elsewhere", **{k: me[k] for k in ("pid", "pid_start")}}) is None
+
+
+def test_no_trial_starts_after_the_deadline_and_the_running_one_finishes():
+    import time
+
+    import optuna
+
+    from pongexp.campaign import deadline_after, serve
+
+    study = optuna.create_study()  # a real in-memory Optuna study
+    deadline = deadline_after(0.5 / 60)  # half a second from now
+
+    def objective(trial):
+        time.sleep(0.8)  # the deadline passes while the first trial runs
+        return 1.0
+
+    assert serve(study, objective, more=lambda: True, deadline=deadline) == 1
+    assert [t.state.name for t in study.trials] == ["COMPLETE"] and study.trials[0].value == 1.0
+    assert serve(study, objective, more=lambda: True, deadline=deadline_after(0)) == 0
+    left = iter([True, True, False])  # no deadline: more() alone decides
+    assert serve(study, lambda t: 0.0, more=lambda: next(left)) == 2
+
+
+def test_a_negative_stop_after_is_a_config_error():
+    import pytest
+
+    from pongexp.campaign import deadline_after
+    from pongexp.config import ConfigError
+
+    for bad in (-1.0, float("nan")):
+        with pytest.raises(ConfigError, match="^--stop-after: must be"):
+            deadline_after(bad)
+    assert deadline_after(None) is None
