@@ -198,27 +198,20 @@ def test_bad_storage_url_is_one_line_and_writes_nothing(tmp_path):
 def test_stop_after_starts_no_cell_and_a_second_grid_finishes(tmp_path):
     study = write_study(tmp_path, algorithms='["dqn"]', memories='["none"]')
     with stores("local", tmp_path) as s:
-        out = subprocess.run(
-            [*grid_cmd(study, s), "--stop-after", "0"],
-            cwd=tmp_path,
-            env=env(),
-            capture_output=True,
-            text=True,
-            timeout=300,
-        )
+
+        def grid_for(minutes: str) -> subprocess.CompletedProcess:
+            cmd = [*grid_cmd(study, s), "--stop-after", minutes]
+            return subprocess.run(
+                cmd, cwd=tmp_path, env=env(), capture_output=True, text=True, timeout=300
+            )
+
+        out = grid_for("0")
         assert out.returncode == 1, out.stderr
         assert out.stdout.count("--stop-after reached") == 4  # each worker: serve, then its exit
         assert "1 cell(s) not done" in out.stdout
         assert [t.state for t in trials(s)] == [TrialState.WAITING]  # queued, never started
         assert runs(s)[1] == []
-        out = subprocess.run(
-            [*grid_cmd(study, s), "--stop-after", "60"],
-            cwd=tmp_path,
-            env=env(),
-            capture_output=True,
-            text=True,
-            timeout=300,
-        )
+        out = grid_for("60")
         assert out.returncode == 0, out.stderr
         assert "all 1 cells are done" in out.stdout and "--stop-after reached" not in out.stdout
         assert [r.info.status for r in runs(s)[1]] == ["FINISHED"]
