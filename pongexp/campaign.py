@@ -20,6 +20,7 @@ from typing import Any
 from pongexp import workqueue
 from pongexp.config import ConfigError
 from pongexp.runtime import StopTraining
+from pongexp.stats import smoothed
 from pongexp.tracking import experiment_id, init_store, mlflow_client
 
 WATCH_EVERY_S = 30.0  # a status line this often when stdout is not a terminal
@@ -94,6 +95,25 @@ def minutes_left(deadline: float | None) -> list[str]:
     if deadline is None:
         return []
     return ["--stop-after", f"{max(0.0, deadline - time.time()) / 60.0:.4f}"]
+
+
+class ProgressAttr:
+    """``on_episode`` hook that keeps a running trial's ``progress`` attribute (episodes so far
+    and the smoothed reward, as ``grid --status`` and ``tune`` show them) at most every
+    ``every_s`` seconds, so the storage is not written at every episode."""
+
+    def __init__(self, trial, every_s: float):
+        self.trial, self.every_s, self.last = trial, every_s, -math.inf  # the first: now
+
+    def __call__(self, index: int, rewards: list[float]) -> None:
+        if time.monotonic() - self.last > self.every_s:
+            self.last = time.monotonic()
+            self.write(index + 1, rewards)
+
+    def write(self, episodes: int, rewards: list[float]) -> None:
+        value = smoothed(rewards)
+        ewma = round(value, 2) if math.isfinite(value) else 0.0
+        self.trial.set_user_attr("progress", {"episode": episodes, "ewma": ewma})
 
 
 def claim(trial) -> None:

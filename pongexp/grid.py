@@ -5,11 +5,11 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import time
 from collections import Counter
 
 from pongexp import workqueue
 from pongexp.campaign import (
+    ProgressAttr,
     claim,
     deadline_after,
     failure_reason,
@@ -21,7 +21,7 @@ from pongexp.campaign import (
     watch,
 )
 from pongexp.config import StudyConfig, make_config
-from pongexp.stats import recent_mean, smoothed
+from pongexp.stats import recent_mean
 from pongexp.tracking import resolve_uri
 
 PROGRESS_EVERY_S = 5.0
@@ -114,12 +114,7 @@ def run_worker(
             trial.set_user_attr("empty", True)
             raise optuna.TrialPruned()
         claim(trial)
-        last_shown = [0.0]
-
-        def on_episode(index: int, rewards: list[float]) -> None:
-            if time.monotonic() - last_shown[0] > PROGRESS_EVERY_S:
-                last_shown[0] = time.monotonic()
-                trial.set_user_attr("progress", _progress(index + 1, rewards))
+        on_episode = ProgressAttr(trial, PROGRESS_EVERY_S)
 
         try:  # its config or its store: the reason --status shows
             cfg = make_config(json.loads(attrs["config"]))
@@ -132,7 +127,7 @@ def run_worker(
             raise
         result = run_cell(trial, trainer)
         trial.set_user_attr("run_id", result.run_id)
-        trial.set_user_attr("progress", _progress(result.episodes or cfg.episodes, result.rewards))
+        on_episode.write(result.episodes or cfg.episodes, result.rewards)
         value = recent_mean(result.rewards, VALUE_EPISODES)
         return value if math.isfinite(value) else 0.0
 
@@ -144,12 +139,6 @@ def run_worker(
     more = lambda: workqueue.has_waiting(cell_queue)  # noqa: E731
     ran = serve(cell_queue, objective, more=more, callbacks=[record_failure], deadline=deadline)
     return ran, failed
-
-
-def _progress(episode: int, rewards: list[float]) -> dict:
-    """A running cell's progress as ``grid --status`` shows it: episode and smoothed reward."""
-    value = smoothed(rewards)
-    return {"episode": episode, "ewma": round(value, 2) if math.isfinite(value) else 0.0}
 
 
 def status_table(cell_queue) -> tuple[str, Counter]:

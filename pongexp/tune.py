@@ -18,7 +18,14 @@ from pongexp import campaign, workqueue
 from pongexp.config import ConfigError, StudyConfig
 from pongexp.tune_config import TuneSpec, parse_tune_table
 from pongexp.tune_export import export_best
-from pongexp.tune_study import best_trial, count_trials, format_params, publish, published_study
+from pongexp.tune_study import (
+    best_trial,
+    count_trials,
+    format_params,
+    publish,
+    published_study,
+    running_line,
+)
 from pongexp.tune_trial import prepare_method, run_tune_worker
 
 
@@ -111,6 +118,8 @@ def _progress(method_studies: dict, target: int) -> str:
             f"{'-'.join(method)}: {counts.finished}/{target} finished ({counts.pruned} pruned), "
             f"{counts.running} running, {counts.failed} failed"
         )
+        trials = method_study.get_trials(deepcopy=False)
+        lines += [f"  {running_line(t)}" for t in trials if t.state.name == "RUNNING"]
     return "\n".join(lines)
 
 

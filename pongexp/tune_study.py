@@ -160,14 +160,26 @@ def format_params(params: dict[str, Any]) -> str:
     )
 
 
+def running_line(trial) -> str:
+    """One line about a running trial: its episodes so far, smoothed training reward and last
+    intermediate value (what pruning judges)."""
+    line = f"trial {trial.number} ({format_params(trial.params)})"
+    progress = trial.user_attrs.get("progress")
+    if progress:
+        line += f": episode {progress['episode']}, reward(ewma) {progress['ewma']:+.2f}"
+    if trial.intermediate_values:
+        step = max(trial.intermediate_values)
+        line += f", reported {trial.intermediate_values[step]:+.2f} at {step:,}"
+    return line
+
+
 def trial_line(trial) -> str:
     """One line about a finished trial."""
     params = format_params(trial.params)
     if trial.state.name == "COMPLETE":
         return f"trial {trial.number} complete, value {trial.value:+.2f} ({params})"
     if trial.state.name == "PRUNED":
-        last = max(trial.intermediate_values, default=None)
-        at = f" after {last + 1} episode(s)" if last is not None else ""
-        return f"trial {trial.number} pruned{at} ({params})"
+        at = trial.user_attrs.get("pruned_at")  # "episode 12" or "step 150,004"
+        return f"trial {trial.number} pruned{f' at {at}' if at else ''} ({params})"
     reason = trial.user_attrs.get("error", "interrupted")
     return f"trial {trial.number} failed: {reason} ({params})"

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from pongexp import workqueue
-from pongexp.campaign import Stores, claim, failure_reason, run_cell, serve
+from pongexp.campaign import ProgressAttr, Stores, claim, failure_reason, run_cell, serve
 from pongexp.config import ConfigError, RunConfig, StudyConfig
 from pongexp.runtime import StopTraining, TrainingDiverged
 from pongexp.stats import recent_mean
@@ -34,6 +34,8 @@ from pongexp.tune_study import (
     sampler,
     trial_line,
 )
+
+PROGRESS_EVERY_S = 60.0  # a trial's progress attribute: a trial is long, the journal kept
 
 
 @dataclass(frozen=True)
@@ -106,6 +108,7 @@ class Reporter:
         self.trial.report(value, step=step)
         if self.trial.should_prune():
             self.pruned_at = (f"{TAG}pruned_at_{unit}", step)
+            self.trial.set_user_attr("pruned_at", f"{unit} {step:,}")
             raise StopTraining(f"pruned at {unit} {step} (value {value:+.2f})")
 
 
@@ -176,15 +179,24 @@ def _value_of_finished_run(trainer, tracker: RunTracker, spec: TuneSpec) -> floa
     return evaluate_net(trainer.net, trainer.cfg, spec.eval_games, spec.eval_seed)
 
 
-def _train_seed(trial, spec: TuneSpec, cfg: RunConfig, tracker: TrialTracker, reporter):
+def _train_seed(
+    trial, spec: TuneSpec, cfg: RunConfig, tracker: TrialTracker, reporter: Reporter | None
+):
     """Train one seed of ``trial`` (resumed, or taken as it is if it had finished) and return
     (its objective value, its TrainResult); ``reporter`` None: no pruning in this seed."""
     import optuna
 
     from pongexp.train import Trainer
 
-    hooks = {"on_episode": reporter.on_episode, "on_eval": reporter.on_eval} if reporter else {}
-    trainer = Trainer(cfg, tracker=tracker, progress=False, **hooks)
+    progress = ProgressAttr(trial, PROGRESS_EVERY_S)
+
+    def on_episode(index: int, rewards: list[float]) -> None:
+        progress(index, rewards)
+        if reporter:
+            reporter.on_episode(index, rewards)
+
+    on_eval = reporter.on_eval if reporter else None
+    trainer = Trainer(cfg, tracker=tracker, progress=False, on_episode=on_episode, on_eval=on_eval)
     trained = False
     try:
         result = run_cell(trial, trainer)

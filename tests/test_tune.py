@@ -12,10 +12,11 @@ from backends import stores
 from mlflow.tracking import MlflowClient
 from optuna.trial import TrialState
 
+from pongexp.campaign import ProgressAttr
 from pongexp.config import ConfigError, load_study
 from pongexp.runtime import StopTraining
 from pongexp.tune import parse_tune_table, tune
-from pongexp.tune_study import optuna_study_name
+from pongexp.tune_study import optuna_study_name, running_line, trial_line
 from pongexp.tune_trial import Reporter, curve_value
 from pongexp.workqueue import open_storage
 
@@ -113,13 +114,15 @@ def test_tuning_study_prunes_tracks_every_trial_and_exports_the_best(store, tmp_
     export = tmp_path / "tiny-tuned.toml"
     assert tune(study, None, 1, storage, store, str(export)) == 0
     out = capsys.readouterr().out
-    assert "dqn-none:" in out and "pruned" in out and "best train_reward" in out
+    assert "dqn-none:" in out and "best train_reward" in out
+    assert "dqn-none: trial 1 pruned at episode 1 (" in out  # eps_start = 0: pruned at once
 
     ts = trials_of(storage)
     assert len(ts) == 4 and all(t.state in (TrialState.COMPLETE, TrialState.PRUNED) for t in ts)
     assert ts[0].state == TrialState.COMPLETE and ts[0].params["eps_start"] == 1.0
     assert ts[1].state == TrialState.PRUNED and ts[1].params["eps_start"] == 0.0
     assert isinstance(ts[2].params["eps_decay_steps"], int)
+    assert all(t.user_attrs["progress"]["episode"] >= 1 for t in ts)  # what the status shows
 
     c, parent, kids = nested_runs(store)
     assert sorted(kids) == [0, 1, 2, 3]
@@ -303,6 +306,21 @@ def test_eval_curve_reports_its_running_mean_by_agent_step_and_prunes(tmp_path):
     with pytest.raises(StopTraining, match="pruned at step 100"):
         reporter.on_eval([(100, -21.0)])
     assert reporter.pruned_at == ("pongexp.pruned_at_step", 100)
+    study.tell(bad, state=optuna.trial.TrialState.PRUNED)
+    assert trial_line(study.trials[-1]).startswith("trial 1 pruned at step 100 (")
+
+
+def test_a_running_trial_shows_its_progress_and_last_reported_value(tmp_path):
+    study = optuna.create_study(direction="maximize")  # a real in-memory study
+    trial = study.ask({"lr": optuna.distributions.FloatDistribution(1e-5, 1e-3, log=True)})
+    progress = ProgressAttr(trial, every_s=3600.0)
+    progress(0, [-21.0])  # the first episode is written at once
+    progress(1, [-21.0, -19.0])  # then nothing for an hour
+    assert study.trials[0].user_attrs["progress"] == {"episode": 1, "ewma": -21.0}
+    trial.report(-20.5, step=150004)
+    line = running_line(study.trials[0])
+    assert line.startswith(f"trial 0 (lr={trial.params['lr']:.3g}): episode 1, reward(ewma) -21.00")
+    assert line.endswith("reported -20.50 at 150,004")
 
 
 def test_a_trial_without_a_value_fails_with_the_reason(store, tmp_path, capsys):
