@@ -87,6 +87,7 @@ def _save(ax_or_axes, path: Path, width: float = 7.0) -> Path:
 def _slices(method_study, path: Path) -> Path:
     """Value against each parameter of the complete trials, coloured by trial number."""
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import NullFormatter
 
     done = [t for t in method_study.get_trials(deepcopy=False) if t.state.name == "COMPLETE"]
     names = sorted({k for t in done for k in t.params})
@@ -104,6 +105,9 @@ def _slices(method_study, path: Path) -> Path:
         dist = have[0].distributions[name]
         if getattr(dist, "log", False):
             ax.set_xscale("log")
+            ax.xaxis.set_minor_formatter(NullFormatter())  # minor labels overlap
+        if hasattr(dist, "low"):  # the whole search space, so one sees where trials fell
+            ax.set_xlim(dist.low, dist.high)
         ax.set_xlabel(name)
         ax.grid(alpha=0.3)
     axes[0][0].set_ylabel("objective value")
