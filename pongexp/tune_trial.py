@@ -213,12 +213,6 @@ def _train_seed(
         tag, at = reporter.pruned_at
         tracker.set_tags({f"{TAG}pruned": "true", tag: at})
         raise optuna.TrialPruned(str(e)) from None
-    except KeyboardInterrupt:  # keep the params: the next call resumes this run
-        trial.study.enqueue_trial(
-            trial.params,
-            user_attrs={"requeued_from": trial.number, workqueue.QUEUED_PARAMS: trial.params},
-        )
-        raise
     except Exception as e:
         trial.set_user_attr("error", failure_reason(e))
         trainer.flush_metrics()
@@ -265,30 +259,40 @@ def _objective(
             f"{TAG}trial": trial.number,
             f"{TAG}optuna_study": name,
         }
-        reporter = Reporter(trial, spec)
-        values, run_ids, steps, episodes = [], [], 0, 0
-        for index in range(spec.seeds_per_trial):  # seeds cfg.seed, cfg.seed + 1, ...
-            seed_cfg = cfg.replace(seed=cfg.seed + index) if index else cfg
-            run_name = f"trial-{trial.number:03d}"
-            if spec.seeds_per_trial > 1:
-                run_name += f"-s{seed_cfg.seed}"
-            seed_tags = {**tags, f"{TAG}trial_seed_index": index}
-            tracker = TrialTracker(seed_cfg, stores.tracking_uri, trial, seed_tags, run_name)
-            # only the first seed reports: every trial is judged on the same seed's curve
-            value, result = _train_seed(
-                trial, spec, seed_cfg, tracker, reporter if not index else None
+        try:
+            return _run_seeds(trial, spec, cfg, stores.tracking_uri, tags)
+        except KeyboardInterrupt:  # anywhere after sampling: the next call runs these values
+            trial.study.enqueue_trial(  # again (and resumes the run if it had started)
+                trial.params,
+                user_attrs={"requeued_from": trial.number, workqueue.QUEUED_PARAMS: trial.params},
             )
-            values.append(value)
-            run_ids.append(result.run_id)
-            steps, episodes = steps + result.steps, episodes + result.episodes
-        if spec.seeds_per_trial > 1:  # run_id (the first seed's) is TrialTracker's to write
-            trial.set_user_attr("run_ids", run_ids)
-            trial.set_user_attr("seed_values", values)
-        trial.set_user_attr("episodes", episodes)
-        trial.set_user_attr("steps", steps)
-        return sum(values) / len(values)
+            raise
 
     return objective
+
+
+def _run_seeds(trial, spec: TuneSpec, cfg: RunConfig, tracking_uri: str, tags: dict) -> float:
+    """Train the ``seeds_per_trial`` runs of ``trial``; returns the mean of their values."""
+    reporter = Reporter(trial, spec)
+    values, run_ids, steps, episodes = [], [], 0, 0
+    for index in range(spec.seeds_per_trial):  # seeds cfg.seed, cfg.seed + 1, ...
+        seed_cfg = cfg.replace(seed=cfg.seed + index) if index else cfg
+        run_name = f"trial-{trial.number:03d}"
+        if spec.seeds_per_trial > 1:
+            run_name += f"-s{seed_cfg.seed}"
+        seed_tags = {**tags, f"{TAG}trial_seed_index": index}
+        tracker = TrialTracker(seed_cfg, tracking_uri, trial, seed_tags, run_name)
+        # only the first seed reports: every trial is judged on the same seed's curve
+        value, result = _train_seed(trial, spec, seed_cfg, tracker, reporter if not index else None)
+        values.append(value)
+        run_ids.append(result.run_id)
+        steps, episodes = steps + result.steps, episodes + result.episodes
+    if spec.seeds_per_trial > 1:  # run_id (the first seed's) is TrialTracker's to write
+        trial.set_user_attr("run_ids", run_ids)
+        trial.set_user_attr("seed_values", values)
+    trial.set_user_attr("episodes", episodes)
+    trial.set_user_attr("steps", steps)
+    return sum(values) / len(values)
 
 
 def prepare_method(
