@@ -64,8 +64,8 @@ def serve(
     No trial starts after ``deadline`` (a ``time.time()``; see ``deadline_after``), as with
     Optuna's ``timeout``: the one running then finishes. ``optimize(n_trials=1)`` pops a
     waiting (enqueued) trial atomically, or asks the sampler for a new one, and runs the
-    heartbeat on RDB storages. A failure is recorded on its trial,
-    not logged (the caller says it in one line)."""
+    heartbeat on RDB storages. A failure is recorded on its trial, not logged (the caller
+    says it in one line)."""
     import optuna
 
     optuna.logging.set_verbosity(optuna.logging.ERROR)
