@@ -15,7 +15,7 @@ import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 from pongexp import workqueue
 from pongexp.config import ConfigError
@@ -50,6 +50,14 @@ def open_stores(storage: str | None, tracking_uri: str | None, study: str) -> St
 
 
 # --- one worker ------------------------------------------------------------------------------
+class Served(NamedTuple):
+    """What ``serve`` did: how many trials it took, and whether ``--stop-after`` ended it
+    (False: ``more()`` said there was nothing left)."""
+
+    taken: int
+    out_of_time: bool
+
+
 def serve(
     optuna_study,
     objective: Callable,
@@ -58,8 +66,8 @@ def serve(
     catch: tuple[type[Exception], ...] = (Exception,),
     callbacks: Sequence[Callable] = (),
     deadline: float | None = None,
-) -> int:
-    """Take trials of ``optuna_study`` one at a time while ``more()``; returns how many.
+) -> Served:
+    """Take trials of ``optuna_study`` one at a time while ``more()``.
 
     No trial starts after ``deadline`` (a ``time.time()``; see ``deadline_after``), as with
     Optuna's ``timeout``: the one running then finishes. ``optimize(n_trials=1)`` pops a
@@ -73,12 +81,11 @@ def serve(
     while True:
         if deadline is not None and time.time() >= deadline:
             print("--stop-after reached: no new trial starts here", flush=True)
-            break
+            return Served(taken, out_of_time=True)
         if not more():
-            break
+            return Served(taken, out_of_time=False)
         optuna_study.optimize(objective, n_trials=1, catch=catch, callbacks=list(callbacks))
         taken += 1
-    return taken
 
 
 def deadline_after(minutes: float | None) -> float | None:

@@ -200,8 +200,8 @@ def worker(
 
     load_queue(storage, study)  # the grid must have been queued: a typo is an error
     init_store(tracking_uri)
-    ran, failed = run_worker(storage, study, tracking_uri, threads, deadline)
-    ended = "queue empty" if deadline is None or time.time() < deadline else "--stop-after reached"
+    served, failed = run_worker(storage, study, tracking_uri, threads, deadline)
+    ran, ended = served.taken, "--stop-after reached" if served.out_of_time else "queue empty"
     if failed:
         first = failed[0].splitlines()[0][:200]
         typer.echo(
@@ -310,7 +310,6 @@ def evaluate(
     tracking_uri: UriOpt = None,
 ) -> None:
     """Play greedy test games with one model and print the reward statistics."""
-    import time
 
     from pongexp.evaluate import check_writable, evaluate_model, save_gif
     from pongexp.stats import iqm

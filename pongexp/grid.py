@@ -10,6 +10,7 @@ from collections import Counter
 from pongexp import workqueue
 from pongexp.campaign import (
     ProgressAttr,
+    Served,
     claim,
     deadline_after,
     failure_reason,
@@ -94,11 +95,11 @@ def run_worker(
     tracking_uri: str | None,
     threads: int = 0,
     deadline: float | None = None,
-) -> tuple[int, list[str]]:
+) -> tuple[Served, list[str]]:
     """Take cells until none is waiting (none after ``deadline``, ``campaign.serve``);
-    returns (how many cells this worker ran, the failed ones as ``name: reason``). A failure
-    is recorded on its trial (``grid --status``), not logged: the caller reports it in one
-    line."""
+    returns (what this worker ran and why it stopped, the failed cells as ``name: reason``).
+    A failure is recorded on its trial (``grid --status``), not logged: the caller reports it
+    in one line."""
     import optuna
 
     from pongexp.tracking import RunTracker
@@ -137,8 +138,8 @@ def run_worker(
             failed.append(f"{name}: {trial.user_attrs['error']}")
 
     more = lambda: workqueue.has_waiting(cell_queue)  # noqa: E731
-    ran = serve(cell_queue, objective, more=more, callbacks=[record_failure], deadline=deadline)
-    return ran, failed
+    served = serve(cell_queue, objective, more=more, callbacks=[record_failure], deadline=deadline)
+    return served, failed
 
 
 def status_table(cell_queue) -> tuple[str, Counter]:

@@ -360,6 +360,6 @@ def run_tune_worker(
             catch=catch,
             callbacks=[after_trial],
             deadline=deadline,
-        )
+        ).taken
         log_parent(stores.client, parent_id, method_study, target)
     return ran

@@ -40,11 +40,13 @@ def test_no_trial_starts_after_the_deadline_and_the_running_one_finishes():
         time.sleep(0.8)  # the deadline passes while the first trial runs
         return 1.0
 
-    assert serve(study, objective, more=lambda: True, deadline=deadline) == 1
+    assert serve(study, objective, more=lambda: True, deadline=deadline) == (1, True)
     assert [t.state.name for t in study.trials] == ["COMPLETE"] and study.trials[0].value == 1.0
-    assert serve(study, objective, more=lambda: True, deadline=deadline_after(0)) == 0
+    assert serve(study, objective, more=lambda: True, deadline=deadline_after(0)) == (0, True)
     left = iter([True, True, False])  # no deadline: more() alone decides
-    assert serve(study, lambda t: 0.0, more=lambda: next(left)) == 2
+    assert serve(study, lambda t: 0.0, more=lambda: next(left)) == (2, False)
+    # the queue empties just before the deadline: it says so, not "out of time"
+    assert serve(study, objective, more=lambda: False, deadline=deadline_after(1)) == (0, False)
 
 
 def test_a_negative_stop_after_is_a_config_error():
