@@ -153,3 +153,22 @@ def test_compiled_update_matches_eager_and_reads_weights_loaded_after_compiling(
     # sync_target loads new weights into a target net compiled before: no stale graph
     torch.testing.assert_close(c_q_next, c_plain, rtol=1e-4, atol=1e-5)
     torch.testing.assert_close(q_next, plain, rtol=1e-4, atol=1e-5)
+
+
+def test_training_flushes_denormals_on_every_torch_thread():
+    """Adam's moments sink below 1e-38 in a long run, where x86 arithmetic is ~100x slower:
+    importing the trainer sets flush-to-zero before torch starts its threads, so a parallel
+    op on denormal inputs gives zeros on both threads' halves (a thread without it: not)."""
+    import subprocess
+    import sys
+
+    code = (
+        "import pongexp.train, torch; torch.set_num_threads(2)\n"
+        "x = torch.full((1 << 22,), 1e-39)\n"
+        "print(torch.set_flush_denormal(True), int((x * 1.0).count_nonzero()))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    supported, nonzero = out.stdout.split()
+    if supported != "True":
+        pytest.skip("this CPU cannot flush denormals")
+    assert int(nonzero) == 0
