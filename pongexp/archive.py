@@ -47,6 +47,9 @@ from pongexp.tracking import TAG, experiment_id, init_store, mlflow_client, quot
 
 __all__ = ["ArchiveError", "IMPORTED_FROM", "export_study", "import_archive", "read_archive"]
 
+# tags whose value is a run id of the same store: a trial's parent, a parent's best trial
+RUN_ID_TAGS = (PARENT_RUN, "best.run_id")
+
 
 # --- export ------------------------------------------------------------------------------------
 def _dump(value: Any) -> str:
@@ -84,8 +87,9 @@ def _model_version(client, run):
     return None
 
 
-def _export_run(client, uri: str, run, out: Path) -> None:
-    """Write ``run`` into the empty folder ``out``."""
+def _export_run(client, uri: str, run, out: Path, sources: dict[str, str]) -> None:
+    """Write ``run`` into the empty folder ``out``; ``sources`` maps this store's run ids to
+    the archive's (an imported run keeps the id it came with), for the tags naming a run."""
     import mlflow.artifacts
 
     run_id = run.info.run_id
@@ -125,7 +129,11 @@ def _export_run(client, uri: str, run, out: Path) -> None:
         "start_time": run.info.start_time,
         "end_time": run.info.end_time,
         "params": run.data.params,
-        "tags": {k: v for k, v in run.data.tags.items() if k != IMPORTED_FROM},
+        "tags": {
+            k: sources.get(v, v) if k in RUN_ID_TAGS else v
+            for k, v in run.data.tags.items()
+            if k != IMPORTED_FROM
+        },
         "model": model,
         "artifacts": evals,
     }
@@ -162,12 +170,13 @@ def export_study(
         raise ArchiveError(f"study {study!r} has no finished runs in tracking store {uri!r}")
     (root / "runs").mkdir(parents=True, exist_ok=True)
     folders = []
+    sources = {r.info.run_id: r.data.tags.get(IMPORTED_FROM, r.info.run_id) for r in runs}
     for i, run in enumerate(runs, 1):
-        source = run.data.tags.get(IMPORTED_FROM, run.info.run_id)
+        source = sources[run.info.run_id]
         folder = f"{run.info.run_name}-{source}"
         staging = Path(tempfile.mkdtemp(prefix=f".{folder}.", dir=root / "runs"))
         try:
-            _export_run(client, uri, run, staging)
+            _export_run(client, uri, run, staging, sources)
             shutil.rmtree(root / "runs" / folder, ignore_errors=True)
             staging.rename(root / "runs" / folder)
         finally:

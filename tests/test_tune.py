@@ -195,6 +195,16 @@ def test_a_tuning_study_moves_to_another_store_with_its_trials_under_one_parent(
     assert "pongexp.imported_from" not in kids[4].data.tags
     assert parent_b.info.status == "FINISHED"
 
+    # and on to a third store: the second store's archive names runs by the archive's ids
+    assert export_study("tiny", tmp_path / "arc", other, progress=lambda s: None) == 6
+    (tmp_path / "c").mkdir()
+    third = init_store(f"sqlite:///{tmp_path / 'c' / 'mlflow.db'}")
+    assert import_archive(tmp_path / "arc", third, progress=lambda s: None) == (6, 0)
+    _, parent_c, kids = nested_runs(third)
+    assert sorted(kids) == [0, 1, 2, 3, 4]  # every trial under the one parent
+    best = int(parent_c.data.tags["best.trial"])
+    assert parent_c.data.tags["best.run_id"] == kids[best].info.run_id
+
 
 def _dead_pid() -> str:
     proc = subprocess.run(
