@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import Any
 
 from pongexp.archive_read import (
+    BEST_RUN,
     EVAL_FILE,
     FORMAT,
     FORMAT_VERSION,
@@ -48,7 +49,7 @@ from pongexp.tracking import TAG, experiment_id, init_store, mlflow_client, quot
 __all__ = ["ArchiveError", "IMPORTED_FROM", "export_study", "import_archive", "read_archive"]
 
 # tags whose value is a run id of the same store: a trial's parent, a parent's best trial
-RUN_ID_TAGS = (PARENT_RUN, "best.run_id")
+RUN_ID_TAGS = (PARENT_RUN, BEST_RUN)
 
 
 # --- export ------------------------------------------------------------------------------------
@@ -321,7 +322,7 @@ def import_archive(
         progress(f"{head}: imported as run {run_id}{model}")
         imported += 1
     for run in new_parents:  # an imported parent names its best trial by its id here
-        best = run.tags.get("best.run_id")
+        best = run.tags.get(BEST_RUN)
         if best in here:
-            client.set_tag(here[run.source_run_id], "best.run_id", here[best])
+            client.set_tag(here[run.source_run_id], BEST_RUN, here[best])
     return imported, len(runs) - imported

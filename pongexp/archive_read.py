@@ -31,6 +31,7 @@ MAX_PARAM_CHARS, MAX_TAG_CHARS = 6000, 8000  # MLflow's own limits
 
 
 PARENT_RUN = "mlflow.parentRunId"
+BEST_RUN = "best.run_id"  # a tuning parent's best trial (tune_parent.log_parent writes it)
 
 
 def archive_kind(status: Any, tags: dict[str, str]) -> str | None:

@@ -12,6 +12,7 @@ import dataclasses
 import json
 import time
 
+from pongexp.archive_read import BEST_RUN
 from pongexp.tracking import TAG, log_tags, quoted
 from pongexp.tune_config import TuneSpec, is_number
 from pongexp.tune_study import TrialCounts, best_trial, count_trials
@@ -75,7 +76,7 @@ def log_parent(client, parent_id: str, method_study, target: int) -> TrialCounts
     if best is not None:
         metrics.append(Metric("best_value", float(best.value), now, step))
         tags["best.trial"] = str(best.number)
-        tags["best.run_id"] = str(best.user_attrs.get("run_id", ""))
+        tags[BEST_RUN] = str(best.user_attrs.get("run_id", ""))
         for key, value in best.params.items():
             tags[f"best.{key}"] = repr(value) if isinstance(value, float) else str(value)
             if is_number(value):
