@@ -58,6 +58,18 @@ def trials_table(method_study) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+def finished_trials(table: pd.DataFrame) -> pd.DataFrame:
+    """The complete trials, best first, then the pruned ones, by the last value they reported
+    (Optuna's value of a pruned trial; its ``last_step`` says where it was stopped)."""
+    done = table[table.state == "COMPLETE"].sort_values(
+        ["value", "number"], ascending=[False, True]
+    )
+    pruned = table[table.state == "PRUNED"].sort_values(
+        ["last_intermediate", "number"], ascending=[False, True]
+    )
+    return pd.concat([done, pruned]) if len(pruned) else done
+
+
 def importances(method_study) -> dict[str, float]:
     """fANOVA importances (seeded, so the same trials give the same figures); {} when fewer
     than two complete trials with different values exist."""
@@ -212,10 +224,7 @@ def write_tune_report(study: StudyConfig, out: Path, storage: str | None = None)
             params = format_params(best.params)
             page.append(f"Best: trial {best.number}, value {best.value:+.3f} ({params}).")
             page += _enqueued_values(method_study, spec.enqueue)
-            done = table[table.state == "COMPLETE"].sort_values(
-                ["value", "number"], ascending=[False, True]
-            )
-            page += ["", markdown_table(done.head(10))]
+            page += ["", markdown_table(finished_trials(table))]
         if weights:
             page += [
                 "",

@@ -56,6 +56,9 @@ def test_tune_report_writes_the_study_as_it_is_in_the_storage(tmp_path):
     )
     study.enqueue_trial({"lr": 1e-4, "eps_end": 0.02})
     study.optimize(objective, n_trials=12)
+    stopped = study.ask({"lr": optuna.distributions.FloatDistribution(1e-5, 1e-2, log=True)})
+    stopped.report(-7.5, 1)
+    study.tell(stopped, state=optuna.trial.TrialState.PRUNED)
     out = tmp_path / "report"
     res = subprocess.run(
         [*pongexp_cmd(), "tune-report", str(study_file), "--out", str(out), "--storage", url],
@@ -65,9 +68,11 @@ def test_tune_report_writes_the_study_as_it_is_in_the_storage(tmp_path):
     )
     assert res.returncode == 0, res.stderr
     table = pd.read_csv(out / "dqn-none-trials.csv")
-    assert list(table.number) == list(range(12))
-    assert table.value.tolist() == pytest.approx([t.value for t in study.trials])
+    assert list(table.number) == list(range(13))
+    complete = table[table.state == "COMPLETE"]
+    assert complete.value.tolist() == pytest.approx([t.value for t in study.trials[:12]])
     assert table.lr.tolist() == pytest.approx([t.params["lr"] for t in study.trials])
+    assert table.state.iloc[12] == "PRUNED" and table.value.iloc[12] == -7.5  # its last report
     weights = pd.read_csv(out / "dqn-none-importances.csv", index_col=0)["importance"]
     assert weights["lr"] > 0.5 > weights["eps_end"]  # only lr moves the value
     for name in ("history", "curves", "slices", "importances"):
@@ -76,7 +81,12 @@ def test_tune_report_writes_the_study_as_it_is_in_the_storage(tmp_path):
     best = study.best_trial
     assert f"Best: trial {best.number}, value {best.value:+.3f}" in page
     assert f"Enqueued (lr=0.0001, eps_end=0.02): {study.trials[0].value:+.3f}." in page
-    assert "12 complete, 0 pruned" in page
+    assert "12 complete, 1 pruned" in page
+    rows = [line for line in page.splitlines() if line.startswith("| ") and "number" not in line]
+    numbers = [int(row.split(" | ")[0][2:]) for row in rows]
+    by_value = sorted(study.trials[:12], key=lambda t: (-t.value, t.number))
+    assert numbers == [t.number for t in by_value] + [12]  # every trial, the pruned one last
+    assert rows[-1].startswith("| 12 | PRUNED | -7.500 | ") and "| 1 | -7.500 |" in rows[-1]
 
 
 def test_tune_report_of_an_untuned_study_is_one_line(tmp_path):
