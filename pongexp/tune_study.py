@@ -38,12 +38,16 @@ def sampler(spec: TuneSpec, offset: int):
 
 
 def pruner(spec: TuneSpec):
-    """The spec's pruner: median, hyperband (over the episode budget) or none."""
+    """The spec's pruner: median, hyperband (over the episode budget) or none. The median
+    pruner judges a trial at a step only against the median of at least
+    ``pruner_startup_trials`` complete trials that reported that same step."""
     import optuna
 
     if spec.pruner == "median":
         return optuna.pruners.MedianPruner(
-            n_startup_trials=spec.pruner_startup_trials, n_warmup_steps=spec.pruner_warmup_steps
+            n_startup_trials=spec.pruner_startup_trials,
+            n_warmup_steps=spec.pruner_warmup_steps,
+            n_min_trials=max(1, spec.pruner_startup_trials),
         )
     if spec.pruner == "hyperband":
         episodes = dict(spec.budget).get("episodes", 0)

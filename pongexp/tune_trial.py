@@ -89,10 +89,10 @@ class Reporter:
     """The trial's pruning hooks (``Trainer(on_episode=..., on_eval=...)``): report the
     objective's intermediate value and prune. ``train_reward`` and ``eval`` report the
     training curve every ``report_every`` episodes (step = episode index), ``eval_curve`` its
-    value so far at each evaluation (step = agent step)."""
+    value so far at each evaluation (step = agent step, as ``eval_step`` aligns it)."""
 
-    def __init__(self, trial, spec: TuneSpec):
-        self.trial, self.spec = trial, spec
+    def __init__(self, trial, spec: TuneSpec, eval_every: int = 0):
+        self.trial, self.spec, self.eval_every = trial, spec, eval_every
         self.pruned_at: tuple[str, int] | None = None  # (tag, episode or agent step)
 
     def on_episode(self, index: int, rewards: list[float]) -> None:
@@ -102,7 +102,7 @@ class Reporter:
 
     def on_eval(self, evals: list[tuple[int, float]]) -> None:
         if self.spec.objective == "eval_curve":
-            self._report(curve_value(evals), evals[-1][0], "step")
+            self._report(curve_value(evals), eval_step(evals, self.eval_every), "step")
 
     def _report(self, value: float, step: int, unit: str) -> None:
         self.trial.report(value, step=step)
@@ -110,6 +110,18 @@ class Reporter:
             self.pruned_at = (f"{TAG}pruned_at_{unit}", step)
             self.trial.set_user_attr("pruned_at", f"{unit} {step:,}")
             raise StopTraining(f"pruned at {unit} {step} (value {value:+.2f})")
+
+
+def eval_step(evals: list[tuple[int, float]], every: int) -> int:
+    """The step the last of ``evals`` is reported at: the multiple of ``every`` it was scheduled
+    for (it runs at the first vector step past it, a few agent steps later); the evaluation of
+    the final net after the last scheduled one at its own step. Optuna's pruners compare trials
+    at equal steps only, so unaligned steps would leave a trial judged against none or one."""
+    step = evals[-1][0]
+    if not every:
+        return step
+    scheduled = step - step % every
+    return scheduled if len(evals) < 2 or scheduled > evals[-2][0] else step
 
 
 class NoResult(RuntimeError):
@@ -273,7 +285,7 @@ def _objective(
 
 def _run_seeds(trial, spec: TuneSpec, cfg: RunConfig, tracking_uri: str, tags: dict) -> float:
     """Train the ``seeds_per_trial`` runs of ``trial``; returns the mean of their values."""
-    reporter = Reporter(trial, spec)
+    reporter = Reporter(trial, spec, cfg.eval_every)
     values, run_ids, steps, episodes = [], [], 0, 0
     for index in range(spec.seeds_per_trial):  # seeds cfg.seed, cfg.seed + 1, ...
         seed_cfg = cfg.replace(seed=cfg.seed + index) if index else cfg

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import socket
 import subprocess
 import sys
@@ -16,8 +17,8 @@ from pongexp.campaign import ProgressAttr
 from pongexp.config import ConfigError, load_study
 from pongexp.runtime import StopTraining
 from pongexp.tune import parse_tune_table, tune
-from pongexp.tune_study import optuna_study_name, running_line, trial_line
-from pongexp.tune_trial import Reporter, curve_value
+from pongexp.tune_study import optuna_study_name, pruner, running_line, trial_line
+from pongexp.tune_trial import Reporter, curve_value, eval_step
 from pongexp.workqueue import open_storage
 
 pytestmark = pytest.mark.slow
@@ -318,6 +319,52 @@ def test_eval_curve_reports_its_running_mean_by_agent_step_and_prunes(tmp_path):
     assert reporter.pruned_at == ("pongexp.pruned_at_step", 100)
     study.tell(bad, state=optuna.trial.TrialState.PRUNED)
     assert trial_line(study.trials[-1]).startswith("trial 1 pruned at step 100 (")
+
+
+def test_eval_curve_reports_at_the_scheduled_steps_so_trials_are_compared(tmp_path):
+    """Evaluations run at the first vector step past each multiple of eval_every, a few agent
+    steps later in each trial; the trials must still report, and be judged at, equal steps."""
+    spec = parse_tune_table(
+        write_study(tmp_path, 'objective = "eval_curve"\npruner = "median"', run="eval_every = 100")
+    )
+    assert eval_step([(103, -20.0)], 100) == 100
+    assert eval_step([(103, -20.0), (205, -19.0)], 100) == 200
+    assert eval_step([(103, -20.0), (205, -19.0), (250, -18.0)], 100) == 250  # the final net's
+    assert eval_step([(103, -20.0)], 0) == 103
+    study = optuna.create_study(direction="maximize", pruner=pruner(spec_with(spec, 2)))
+    for jitter in (3, 6):  # two complete trials, evaluated a few steps apart
+        good = study.ask()
+        reporter = Reporter(good, spec, 100)
+        reporter.on_eval([(100 + jitter, -18.0)])
+        reporter.on_eval([(100 + jitter, -18.0), (200 + jitter, -10.0)])
+        study.tell(good, -14.0)
+    assert [sorted(t.intermediate_values) for t in study.trials] == [[100, 200], [100, 200]]
+    bad = study.ask()
+    reporter = Reporter(bad, spec, 100)
+    with pytest.raises(StopTraining, match="pruned at step 100"):
+        reporter.on_eval([(107, -21.0)])  # below the median of both at 100
+
+
+def spec_with(spec, startup: int):
+    """``spec`` with median pruning from ``startup`` complete trials on."""
+    return dataclasses.replace(spec, pruner_startup_trials=startup)
+
+
+def test_the_median_pruner_needs_as_many_trials_at_a_step_as_its_startup_trials(tmp_path):
+    spec = parse_tune_table(
+        write_study(tmp_path, 'objective = "eval_curve"\npruner = "median"', run="eval_every = 100")
+    )
+    study = optuna.create_study(direction="maximize", pruner=pruner(spec_with(spec, 2)))
+    for steps in ((100,), (100, 200)):  # two complete trials, one of them reported step 200
+        good = study.ask()
+        for step in steps:
+            good.report(-10.0, step)
+        study.tell(good, -10.0)
+    early, late = study.ask(), study.ask()
+    early.report(-21.0, 100)
+    assert early.should_prune()
+    late.report(-21.0, 200)
+    assert not late.should_prune()  # one trial at step 200 is not a median of two
 
 
 def test_a_running_trial_shows_its_progress_and_last_reported_value(tmp_path):
