@@ -38,7 +38,8 @@ def sampler(spec: TuneSpec, offset: int):
 
 
 def pruner(spec: TuneSpec):
-    """The spec's pruner: median, hyperband (over the episode budget) or none. The median
+    """The spec's pruner: median, hyperband (over the trial budget, in episodes or, for
+    ``eval_curve``, agent steps) or none. The median
     pruner judges a trial at a step only against the median of at least
     ``pruner_startup_trials`` complete trials that reported that same step."""
     import optuna
@@ -49,11 +50,12 @@ def pruner(spec: TuneSpec):
             n_warmup_steps=spec.pruner_warmup_steps,
             n_min_trials=max(1, spec.pruner_startup_trials),
         )
-    if spec.pruner == "hyperband":
-        episodes = dict(spec.budget).get("episodes", 0)
+    if spec.pruner == "hyperband":  # resources in the unit the objective reports by
+        unit = "total_steps" if spec.objective == "eval_curve" else "episodes"
+        budget = dict(spec.budget).get(unit, 0)
         return optuna.pruners.HyperbandPruner(
             min_resource=spec.pruner_min_resource,
-            max_resource=episodes if episodes else "auto",
+            max_resource=budget or "auto",
             reduction_factor=spec.pruner_reduction_factor,
         )
     return optuna.pruners.NopPruner()

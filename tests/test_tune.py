@@ -367,6 +367,18 @@ def test_the_median_pruner_needs_as_many_trials_at_a_step_as_its_startup_trials(
     assert not late.should_prune()  # one trial at step 200 is not a median of two
 
 
+@pytest.mark.parametrize(
+    ("objective", "budget", "resource"),
+    [("eval_curve", "total_steps = 3000", 3000), ("train_reward", "episodes = 7", 7)],
+)
+def test_hyperband_counts_its_resource_in_the_unit_the_objective_reports(
+    tmp_path, objective, budget, resource
+):
+    tune_table = f'objective = "{objective}"\npruner = "hyperband"\n{budget}'
+    spec = parse_tune_table(write_study(tmp_path, tune_table, run="eval_every = 100"))
+    assert pruner(spec)._max_resource == resource  # agent steps for eval_curve, else episodes
+
+
 def test_a_running_trial_shows_its_progress_and_last_reported_value(tmp_path):
     study = optuna.create_study(direction="maximize")  # a real in-memory study
     trial = study.ask({"lr": optuna.distributions.FloatDistribution(1e-5, 1e-3, log=True)})
