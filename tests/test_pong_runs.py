@@ -192,6 +192,8 @@ def test_sigint_and_sigterm_end_the_run_killed(sig, store, cli_env, tmp_path):
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         text=True,
+        # a suite started in the background inherits SIGINT ignored; a terminal's Ctrl-C is not
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     _wait_for_checkpoint(tmp_path, proc)
     proc.send_signal(sig)
