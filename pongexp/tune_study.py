@@ -39,9 +39,9 @@ def sampler(spec: TuneSpec, offset: int):
 
 def pruner(spec: TuneSpec):
     """The spec's pruner: median, hyperband (over the trial budget, in episodes or, for
-    ``eval_curve``, agent steps) or none. The median
-    pruner judges a trial at a step only against the median of at least
-    ``pruner_startup_trials`` complete trials that reported that same step."""
+    ``eval_curve``, agent steps) or none. The median pruner judges a trial at a step only
+    against the median of at least ``pruner_startup_trials`` complete trials that reported
+    that same step."""
     import optuna
 
     if spec.pruner == "median":
