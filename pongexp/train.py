@@ -290,10 +290,21 @@ class Trainer:
             state = checkpoint.load(self.tracker.client, self.tracker.run_id, self.cfg.config_hash)
         self.tracker.start()
         result.run_id = self.tracker.run_id
+        self._tag_threads()
         if state is not None:
             self._restore(state)
             result.resumed_from = self.episodes
         return True
+
+    def _tag_threads(self) -> None:
+        """Tag the torch thread count this run trains with (``pongexp.torch_threads``; a
+        resume on another count appends it). With the seed it decides the run bit for bit:
+        kernels split their sums by thread, so another count rounds differently from the
+        first update on and the run takes its own course."""
+        key, now = "pongexp.torch_threads", str(torch.get_num_threads())
+        before = self.tracker.client.get_run(self.tracker.run_id).data.tags.get(key)
+        if before is None or before.rsplit(", then ", 1)[-1] != now:
+            self.tracker.set_tags({key: now if before is None else f"{before}, then {now}"})
 
     def _budget_left(self) -> bool:
         cfg = self.cfg

@@ -90,11 +90,24 @@ def test_short_pong_run_is_a_complete_mlflow_run(store, algorithm, memory):
     assert train(cfg, store, progress=False).status == "skipped"
 
 
-def test_same_seed_gives_the_same_first_episodes(store):
-    cfg = tiny_cfg("dqn", "none", episodes=2, register_model=False)
+def test_same_seed_and_threads_give_the_same_run(store):
+    import torch
+
+    cfg = tiny_cfg("dqn", "none", episodes=2, register_model=False, log_every=50)
     a = train(cfg, store, progress=False)
     b = train(cfg.replace(study="again"), store, progress=False)
     assert a.rewards == b.rewards and a.steps == b.steps
+    c = MlflowClient(store, store)
+    loss = [
+        [
+            (m.step, m.value)
+            for m in sorted(c.get_metric_history(r.run_id, "loss"), key=lambda m: m.step)
+        ]
+        for r in (a, b)
+    ]
+    assert len(loss[0]) >= 3 and loss[0] == loss[1]  # bit for bit, update after update
+    threads = {c.get_run(r.run_id).data.tags["pongexp.torch_threads"] for r in (a, b)}
+    assert threads == {str(torch.get_num_threads())}
 
 
 def _wait_for_checkpoint(root: Path, proc, timeout=240):
@@ -149,6 +162,7 @@ def test_kill_9_then_resume_continues_the_same_run(store, cli_env, tmp_path):
     runs = c.search_runs([c.get_experiment_by_name("demo").experiment_id])
     assert len(runs) == 1 and runs[0].info.status == "RUNNING"
     run_id = runs[0].info.run_id
+    first_threads = runs[0].data.tags["pongexp.torch_threads"]
     before = {m.step: m.value for m in c.get_metric_history(run_id, "episode_steps")}
     assert len(before) >= 2
     # the unfinished run's latest checkpoint plays test games
@@ -164,14 +178,22 @@ def test_kill_9_then_resume_continues_the_same_run(store, cli_env, tmp_path):
     assert test.returncode == 0, test.stderr[-2000:]
     assert f"{pointer['episodes']} episodes): 1 games in" in test.stdout
 
+    # resumed on one torch thread (not part of the cell): the tag keeps both counts
     out = subprocess.run(
-        args, env=cli_env, cwd=tmp_path, capture_output=True, text=True, timeout=600
+        [*args, "--set", "torch_threads=1"],
+        env=cli_env,
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=600,
     )
     assert out.returncode == 0, out.stderr[-2000:]
     assert "resumed from episode" in out.stdout
     runs = c.search_runs([c.get_experiment_by_name("demo").experiment_id])
     assert len(runs) == 1 and runs[0].info.run_id == run_id
     assert runs[0].info.status == "FINISHED"
+    threads = first_threads if first_threads == "1" else f"{first_threads}, then 1"
+    assert runs[0].data.tags["pongexp.torch_threads"] == threads
     for key in ("episode_reward", "episode_steps", "episode_length", "episode_wall_seconds"):
         steps = [m.step for m in c.get_metric_history(run_id, key)]
         assert sorted(steps) == list(range(5)), (key, steps)  # contiguous, no duplicates
