@@ -140,11 +140,17 @@ def bench_train(cfg, steps: int, acting_rate: float) -> tuple[float, int]:
     return (res.steps - warm) / max(res.wall_seconds - warm / acting_rate, 1e-9), res.updates
 
 
+def update_key(cfg) -> tuple:
+    """What an update's cost depends on: profiles alike in these share one measurement."""
+    seq = (cfg.seq_len, cfg.burn_in, cfg.n_step) if cfg.memory == "lstm" else ()
+    return (cfg.memory, cfg.precision, cfg.batch_size, cfg.compile, *seq)
+
+
 def bench_end_to_end(cfg, seconds: float, updates: dict) -> tuple[float, float, float]:
     """(steps/s of training, its bound, the serial ceiling) for one profile; ``updates``
-    caches updates/s by (memory, precision, batch size, compile)."""
+    caches updates/s by ``update_key``."""
     act = bench_acting(cfg, cfg.num_envs, seconds / 2)
-    key = (cfg.memory, cfg.precision, cfg.batch_size, cfg.compile)
+    key = update_key(cfg)
     if key not in updates:
         updates[key] = bench_updates(cfg, cfg.memory, cfg.precision, seconds)
     upd = updates[key] * cfg.train_every  # agent steps/s that learning alone allows
@@ -157,7 +163,9 @@ def _profile_label(label: str, c) -> str:
     return (
         f"{label} ({c.memory}, {c.precision}{', compiled' if c.compile else ''}, "
         f"{c.num_envs} games, "
-        f"{c.batch_size} every {c.train_every} steps)"
+        f"{c.batch_size} every {c.train_every} steps"
+        + (f", sequences of {c.burn_in} + {c.seq_len}" if c.memory == "lstm" else "")
+        + ")"
     )
 
 
@@ -202,7 +210,7 @@ def run_bench(
     for mem in ("none", "lstm"):
         for prec in ("fp32", "bf16"):
             rate = bench_updates(cfg, mem, prec, seconds)
-            ups[mem, prec, cfg.batch_size, cfg.compile] = rate
+            ups[update_key(with_memory(cfg, mem).replace(precision=prec))] = rate
             tab.add_row(
                 f"updates ({mem}, {prec}{', compiled' if cfg.compile else ''}), "
                 f"batch {cfg.batch_size}",

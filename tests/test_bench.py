@@ -33,11 +33,40 @@ def test_bench_prints_every_figure_for_the_fast_profile_beside_its_baseline(caps
         r"updates \(none, fp32\), batch 64" + S + r"[\d,.]+ updates/s",
         r"updates \(lstm, bf16\), batch 64" + S + r"[\d,.]+ updates/s",
         r"study profile \(none, bf16, 2 games, 64 every 4 steps\)" + E2E,
-        r"study profile \(lstm, bf16, 2 games, 64 every 4 steps\)" + E2E,
+        r"study profile \(lstm, bf16, 2 games, 64 every 4 steps, sequences of 4 \+ 8\)" + E2E,
         # --set changes the study only: the baseline is its file (8 games)
         r"baseline fast-batch32 \(none, bf16, 8 games, 32 every 2 steps\)" + E2E + RATIO,
-        r"baseline fast-batch32 \(lstm, bf16, 8 games, 32 every 2 steps\)" + E2E + RATIO,
+        r"baseline fast-batch32 \(lstm, bf16, 8 games, 32 every 2 steps, sequences of 4 \+ 8\)"
+        + E2E
+        + RATIO,
         r"paper profile \(none, fp32, 1 games, 128 every 1 steps\)" + E2E,
-        r"paper profile \(lstm, fp32, 1 games, 128 every 1 steps\)" + E2E,
+        r"paper profile \(lstm, fp32, 1 games, 128 every 1 steps, sequences of 4 \+ 8\)" + E2E,
     ):
         assert re.search(row, out), f"{row!r} not in:\n{out}"
+
+
+def test_a_baseline_with_other_sequences_gets_its_own_update_figure(capsys, monkeypatch):
+    # the bound of a profile comes from its own updates: a baseline that differs in seq_len
+    # once reused the study's update rate, so its bound ratio read 1.00x whatever it was
+    import dataclasses
+
+    from pongexp import bench
+
+    monkeypatch.setenv("COLUMNS", "250")  # one table row per line
+    measured = []
+    real = bench.bench_updates
+
+    def spy(cfg, memory, precision, seconds):
+        measured.append((memory, precision, cfg.batch_size, cfg.seq_len))
+        return real(cfg, memory, precision, seconds)
+
+    monkeypatch.setattr(bench, "bench_updates", spy)
+    monkeypatch.setattr(bench, "bench_train", lambda cfg, steps, rate: (1.0, 0))
+    study = load_study(str(REPO / "studies" / "fast.toml"))
+    baseline = dataclasses.replace(study, name="seq16", base={**study.base, "seq_len": 16})
+    run_bench(study, {"num_envs": 2}, num_envs=2, seconds=0.05, baseline=baseline)
+    assert ("lstm", "bf16", 64, 16) in measured and ("lstm", "bf16", 64, 8) in measured
+    assert measured.count(("lstm", "bf16", 64, 8)) == 1  # the study's, measured once
+    assert measured.count(("none", "bf16", 64, 16)) == 0  # no sequences: the study's figure
+    out = capsys.readouterr().out
+    assert "sequences of 4 + 16" in out
