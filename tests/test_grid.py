@@ -14,7 +14,7 @@ from conftest import pongexp_cmd
 from mlflow.tracking import MlflowClient
 from optuna.trial import TrialState
 
-from pongexp.workqueue import open_storage
+from pongexp.workqueue import StorageError, open_storage
 
 pytestmark = pytest.mark.slow
 
@@ -64,9 +64,13 @@ def env():
 
 
 def trials(s):
+    # read only: a polling reader that created the tables itself raced the grid doing so (on
+    # PostgreSQL a busy machine failed the test with "An exception is raised during the commit")
     try:
-        study = optuna.load_study(study_name="tiny:grid", storage=open_storage(s.storage))
-    except KeyError:  # not created yet
+        study = optuna.load_study(
+            study_name="tiny:grid", storage=open_storage(s.storage, read_only=True)
+        )
+    except (KeyError, StorageError):  # not created yet (study, tables or journal file)
         return []
     return [t for t in study.get_trials() if "cell" in t.user_attrs]
 
