@@ -19,11 +19,17 @@ from pongexp.env import FrameStacker, PongVecEnv
 from pongexp.learner import Learner, epsilon_greedy
 from pongexp.nets import HIDDEN, QNetwork
 from pongexp.replay import ReplayBuffer
+from pongexp.runtime import native_bf16, resolve_precision
 
 
 def with_memory(cfg, memory: str):
     """``cfg`` with another memory (same n-step returns, same batch of loss-bearing steps)."""
     return cfg.replace(memory=memory)
+
+
+def resolved(cfg):
+    """``cfg`` with ``precision = "auto"`` replaced by what this machine computes in."""
+    return cfg.replace(precision=resolve_precision(cfg.precision, torch.device("cpu")))
 
 
 def _timed(fn, seconds: float) -> float:
@@ -183,11 +189,13 @@ def run_bench(
     from rich.console import Console
     from rich.table import Table
 
-    cfg = study.run_config(overrides)
+    cfg = resolved(study.run_config(overrides))
     con = Console()
+    bf16 = "yes" if native_bf16(torch.device("cpu")) else "no (emulated, slow)"
     con.print(
-        f"torch {torch.__version__}, {torch.get_num_threads()} threads; study {study.name}: "
-        f"batch {cfg.batch_size}, train_every {cfg.train_every}, num_envs {cfg.num_envs}"
+        f"torch {torch.__version__}, {torch.get_num_threads()} threads, bf16 in hardware: "
+        f"{bf16}; study {study.name}: batch {cfg.batch_size}, train_every {cfg.train_every}, "
+        f"num_envs {cfg.num_envs}"
     )
     tab = Table("measure", "figure", "note")
     raw = bench_env_raw(cfg, num_envs, seconds)
@@ -221,7 +229,7 @@ def run_bench(
     paper = cfg.replace(num_envs=1, batch_size=128, train_every=1, precision="fp32", compile=False)
     profiles = [("study profile", cfg)]
     if baseline is not None:
-        profiles.append((f"baseline {baseline.name}", baseline.run_config()))
+        profiles.append((f"baseline {baseline.name}", resolved(baseline.run_config())))
     profiles.append(("paper profile", paper))
     tab = Table("end-to-end profile", "steps/s", "bound", "of bound", "study / baseline")
     figures = {}

@@ -87,7 +87,8 @@ class RunConfig:
 
     # compute
     device: str = field(default="auto", metadata=_choice("auto", "cpu", "cuda"))
-    precision: str = field(default="fp32", metadata=_choice("fp32", "bf16"))
+    # "auto": bf16 autocast where the hardware does bf16 (AMX, AVX512-BF16, CUDA), else fp32
+    precision: str = field(default="fp32", metadata=_choice("fp32", "bf16", "auto"))
     torch_threads: int = field(default=0, metadata=_range(0))
     compile: bool = False  # torch.compile the update's forward passes (README "Speed")
 

@@ -15,6 +15,7 @@ import torch.nn.functional as F
 from pongexp.config import RunConfig
 from pongexp.nets import QNetwork
 from pongexp.replay import Batch, SequenceBatch
+from pongexp.runtime import resolve_precision
 
 
 def epsilon_at(step: int, cfg: RunConfig) -> float:
@@ -88,6 +89,7 @@ class Learner:
         self.cfg = cfg
         self.net, self.target = net, target
         self.device = device
+        self.precision = resolve_precision(cfg.precision, device)  # "fp32" or "bf16"
         self.opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, fused=True)
         self.gen = torch.Generator().manual_seed(cfg.seed + 1)
         self.updates = 0
@@ -99,7 +101,7 @@ class Learner:
         self.target.load_state_dict(self.net.state_dict())
 
     def _autocast(self):
-        if self.cfg.precision == "bf16":
+        if self.precision == "bf16":
             return torch.autocast(device_type=self.device.type, dtype=torch.bfloat16)
         return contextlib.nullcontext()
 

@@ -57,6 +57,26 @@ def resolve_device(name: str):
     return torch.device(name)
 
 
+def native_bf16(device) -> bool:
+    """Whether ``device`` does bf16 matrix maths in hardware: a CUDA GPU that supports it, or
+    an x86 CPU with AMX or AVX512-BF16. Elsewhere torch emulates bf16 autocast, which was
+    13-16x slower than fp32 on an AVX2-only CPU (README, "Speed")."""
+    import torch
+
+    if device.type == "cuda":
+        return torch.cuda.is_bf16_supported()
+    checks = ("_is_amx_tile_supported", "_is_avx512_bf16_supported")  # torch.cpu, private
+    return any(getattr(torch.cpu, name, lambda: False)() for name in checks)
+
+
+def resolve_precision(name: str, device) -> str:
+    """The precision a run computes in: ``auto`` is bf16 where ``device`` has it in hardware
+    (``native_bf16``), else fp32; ``fp32`` and ``bf16`` are taken as asked."""
+    if name == "auto":
+        return "bf16" if native_bf16(device) else "fp32"
+    return name
+
+
 class Progress:
     """Episodes, smoothed reward and steps/s: a live bar on a terminal, else a line every 30 s."""
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -22,6 +23,7 @@ from pongexp.runtime import (
     StopTraining,
     Terminated,
     TrainingDiverged,
+    native_bf16,
     resolve_device,
     sigterm_interrupts,
 )
@@ -98,6 +100,13 @@ class Trainer:
         self.net = QNetwork(obs_shape, self.env.n_actions, cfg.memory).to(self.device)
         self.target = QNetwork(obs_shape, self.env.n_actions, cfg.memory).to(self.device)
         self.learner = Learner(cfg, self.net, self.target, self.device)
+        if cfg.precision == "bf16" and not native_bf16(self.device):
+            print(
+                f"pongexp: warning: precision bf16 on a {self.device.type.upper()} without bf16 "
+                'in hardware: torch emulates it, 13-16x slower than fp32; precision = "auto" '
+                "picks fp32 here",
+                file=sys.stderr,
+            )
         self.buffer = ReplayBuffer(
             self.env.num_envs,
             cfg.replay_size,
@@ -290,21 +299,30 @@ class Trainer:
             state = checkpoint.load(self.tracker.client, self.tracker.run_id, self.cfg.config_hash)
         self.tracker.start()
         result.run_id = self.tracker.run_id
-        self._tag_threads()
+        self._tag_compute()
         if state is not None:
             self._restore(state)
             result.resumed_from = self.episodes
         return True
 
-    def _tag_threads(self) -> None:
-        """Tag the torch thread count this run trains with (``pongexp.torch_threads``; a
-        resume on another count appends it). With the seed it decides the run bit for bit:
-        kernels split their sums by thread, so another count rounds differently from the
-        first update on and the run takes its own course."""
-        key, now = "pongexp.torch_threads", str(torch.get_num_threads())
-        before = self.tracker.client.get_run(self.tracker.run_id).data.tags.get(key)
-        if before is None or before.rsplit(", then ", 1)[-1] != now:
-            self.tracker.set_tags({key: now if before is None else f"{before}, then {now}"})
+    def _tag_compute(self) -> None:
+        """Tag how this run computes: its torch thread count (``pongexp.torch_threads``) and
+        precision (``pongexp.precision``, ``auto`` resolved); a resume that differs appends
+        its value (``2, then 1``). With the seed they decide the run bit for bit: kernels
+        split their sums by thread, so another count rounds differently from the first update
+        on and the run takes its own course."""
+        now = {
+            "pongexp.torch_threads": str(torch.get_num_threads()),
+            "pongexp.precision": self.learner.precision,
+        }
+        tags = self.tracker.client.get_run(self.tracker.run_id).data.tags
+        changed = {}
+        for key, value in now.items():
+            before = tags.get(key)
+            if before is None or before.rsplit(", then ", 1)[-1] != value:
+                changed[key] = value if before is None else f"{before}, then {value}"
+        if changed:
+            self.tracker.set_tags(changed)
 
     def _budget_left(self) -> bool:
         cfg = self.cfg

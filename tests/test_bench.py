@@ -2,6 +2,7 @@
 
 import re
 
+import pytest
 from conftest import REPO
 
 from pongexp.bench import run_bench
@@ -13,6 +14,14 @@ E2E = S + r"[\d,]+" + S + r"[\d,]+ \(serial [\d,]+\)" + S + r"\d+%"  # steps/s, 
 RATIO = S + r"study [\d.]+x \(bound [\d.]+x\)"
 
 
+def bf16_in_hardware(monkeypatch, present: bool) -> None:
+    """Make this CPU look as if it had (or lacked) bf16 arithmetic: fast.toml's "auto"."""
+    import torch
+
+    for name in ("_is_amx_tile_supported", "_is_avx512_bf16_supported"):
+        monkeypatch.setattr(torch.cpu, name, lambda: present, raising=False)
+
+
 def test_bench_prints_every_figure_for_the_fast_profile_beside_its_baseline(capsys, monkeypatch):
     # the fast profile's 10-step returns once crashed bench's end-to-end run (learning from step 0)
     monkeypatch.setenv("COLUMNS", "250")  # one table row per line
@@ -21,6 +30,7 @@ def test_bench_prints_every_figure_for_the_fast_profile_beside_its_baseline(caps
         raise AssertionError("bench played evaluation games inside its timed training")
 
     monkeypatch.setattr(Trainer, "evaluate", no_games)
+    bf16_in_hardware(monkeypatch, True)
     study = load_study(str(REPO / "studies" / "fast.toml"))
     baseline = load_study(str(REPO / "studies" / "fast-batch32.toml"))
     run_bench(study, {"num_envs": 2}, num_envs=2, seconds=0.1, baseline=baseline)
@@ -45,9 +55,11 @@ def test_bench_prints_every_figure_for_the_fast_profile_beside_its_baseline(caps
         assert re.search(row, out), f"{row!r} not in:\n{out}"
 
 
-def test_a_baseline_with_other_sequences_gets_its_own_update_figure(capsys, monkeypatch):
+@pytest.mark.parametrize("present", [True, False])
+def test_a_baseline_with_other_sequences_gets_its_own_update_figure(capsys, monkeypatch, present):
     # the bound of a profile comes from its own updates: a baseline that differs in seq_len
-    # once reused the study's update rate, so its bound ratio read 1.00x whatever it was
+    # once reused the study's update rate, so its bound ratio read 1.00x whatever it was;
+    # and "auto" is measured as what it computes in on this CPU (fp32 without bf16 hardware)
     import dataclasses
 
     from pongexp import bench
@@ -62,11 +74,15 @@ def test_a_baseline_with_other_sequences_gets_its_own_update_figure(capsys, monk
 
     monkeypatch.setattr(bench, "bench_updates", spy)
     monkeypatch.setattr(bench, "bench_train", lambda cfg, steps, rate: (1.0, 0))
+    bf16_in_hardware(monkeypatch, present)
+    p = "bf16" if present else "fp32"
     study = load_study(str(REPO / "studies" / "fast.toml"))
     baseline = dataclasses.replace(study, name="seq16", base={**study.base, "seq_len": 16})
     run_bench(study, {"num_envs": 2}, num_envs=2, seconds=0.05, baseline=baseline)
-    assert ("lstm", "bf16", 64, 16) in measured and ("lstm", "bf16", 64, 8) in measured
-    assert measured.count(("lstm", "bf16", 64, 8)) == 1  # the study's, measured once
-    assert measured.count(("none", "bf16", 64, 16)) == 0  # no sequences: the study's figure
+    assert ("lstm", p, 64, 16) in measured and ("lstm", p, 64, 8) in measured
+    assert measured.count(("lstm", p, 64, 8)) == 1  # the study's, measured once
+    assert measured.count(("none", p, 64, 16)) == 0  # no sequences: the study's figure
     out = capsys.readouterr().out
     assert "sequences of 4 + 16" in out
+    assert f"study profile (lstm, {p}, 2 games" in out
+    assert f"bf16 in hardware: {'yes' if present else 'no'}" in out

@@ -172,3 +172,49 @@ def test_training_flushes_denormals_on_every_torch_thread():
     if supported != "True":
         pytest.skip("this CPU cannot flush denormals")
     assert int(nonzero) == 0
+
+
+def _bf16_in_hardware(monkeypatch, present: bool) -> None:
+    for name in ("_is_amx_tile_supported", "_is_avx512_bf16_supported"):
+        monkeypatch.setattr(torch.cpu, name, lambda: present, raising=False)
+
+
+def _first_loss(precision: str) -> float:
+    torch.manual_seed(0)
+    cfg = make_config({"precision": precision, "n_step": 2})
+    net = QNetwork((1, 36, 36), 6, "none")
+    learner = Learner(cfg, net, QNetwork((1, 36, 36), 6, "none"), torch.device("cpu"))
+    buf = ReplayBuffer(1, 100, (36, 36), 1, seed=0)
+    episodes_with_known_ends(buf, (36, 36))
+    return learner.update(buf.sample(8, n_step=2, gamma=0.5), epsilon=0.0)["loss"]
+
+
+@pytest.mark.parametrize("present", [True, False])
+def test_auto_precision_is_bf16_only_where_the_cpu_has_it(monkeypatch, present):
+    """bf16 autocast on a CPU without AMX or AVX512-BF16 is emulated, 13-16x slower than
+    fp32: "auto" computes in bf16 where the hardware has it and in fp32 elsewhere."""
+    from pongexp.runtime import resolve_precision
+
+    _bf16_in_hardware(monkeypatch, present)
+    cpu = torch.device("cpu")
+    assert resolve_precision("auto", cpu) == ("bf16" if present else "fp32")
+    assert resolve_precision("bf16", cpu) == "bf16" and resolve_precision("fp32", cpu) == "fp32"
+    fp32, bf16, auto = (_first_loss(p) for p in ("fp32", "bf16", "auto"))
+    assert bf16 != fp32  # bf16 rounds the convolutions: another loss
+    assert auto == (bf16 if present else fp32)
+
+
+@pytest.mark.parametrize("precision, warned", [("bf16", True), ("auto", False), ("fp32", False)])
+def test_bf16_asked_of_a_cpu_without_it_gets_one_warning_line(
+    monkeypatch, capsys, precision, warned
+):
+    from envs import CueEnv
+
+    from pongexp.train import Trainer
+
+    _bf16_in_hardware(monkeypatch, False)
+    cfg = make_config({"precision": precision, "episodes": 1})
+    Trainer(cfg, env=CueEnv(2), progress=False)
+    err = capsys.readouterr().err
+    assert ("warning: precision bf16" in err) is warned
+    assert err.count("\n") == int(warned)

@@ -106,8 +106,9 @@ def test_same_seed_and_threads_give_the_same_run(store):
         for r in (a, b)
     ]
     assert len(loss[0]) >= 3 and loss[0] == loss[1]  # bit for bit, update after update
-    threads = {c.get_run(r.run_id).data.tags["pongexp.torch_threads"] for r in (a, b)}
-    assert threads == {str(torch.get_num_threads())}
+    tags = [c.get_run(r.run_id).data.tags for r in (a, b)]
+    assert {t["pongexp.torch_threads"] for t in tags} == {str(torch.get_num_threads())}
+    assert {t["pongexp.precision"] for t in tags} == {"fp32"}  # how it computed, tagged
 
 
 def _wait_for_checkpoint(root: Path, proc, timeout=240):
