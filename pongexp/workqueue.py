@@ -74,12 +74,35 @@ def open_storage(url: str | None = None, read_only: bool = False):
         engine = {"pool_pre_ping": True}
         if url.startswith("postgresql"):  # fail in seconds, not after the driver's retries
             engine["connect_args"] = {"connect_timeout": 10}
+        if read_only:
+            _require_schema(url, engine)
         return RDBStorage(url, engine_kwargs=engine, **kwargs)
     except StorageError:
         raise
     except Exception as e:  # noqa: BLE001 - any failure here means "storage unusable"
         first = (str(e).strip().splitlines() or [type(e).__name__])[0]
         raise StorageError(f"storage {url!r} is not reachable: {first[:200]}") from None
+
+
+def _require_schema(url: str, engine_kwargs: dict) -> None:
+    """Raise StorageError unless Optuna has finished creating its tables in the database at
+    ``url``. Even with ``skip_table_creation`` an RDBStorage writes to a database whose schema
+    is not yet stamped (a version row, the alembic_version table): a reader doing so while
+    ``pongexp grid`` created the tables failed the grid on PostgreSQL (a duplicate type)."""
+    import sqlalchemy as sa
+
+    if url.startswith("sqlite:///") and not Path(url[len("sqlite:///") :]).is_file():
+        raise StorageError(f"storage {url!r}: the file does not exist (nothing queued yet)")
+    eng = sa.create_engine(url, **engine_kwargs)
+    try:
+        with eng.connect() as conn:
+            stamped = sa.inspect(conn).has_table("alembic_version") and (
+                conn.execute(sa.text("SELECT version_num FROM alembic_version")).first()
+            )
+    finally:
+        eng.dispose()
+    if not stamped:
+        raise StorageError(f"storage {url!r}: no Optuna tables yet (nothing queued yet)")
 
 
 def _proc_start(pid: int) -> str:

@@ -59,3 +59,29 @@ def test_a_negative_stop_after_is_a_config_error():
         with pytest.raises(ConfigError, match="^--stop-after: must be"):
             deadline_after(bad)
     assert deadline_after(None) is None
+
+
+def test_a_read_only_look_writes_nothing_into_a_schema_being_created(tmp_path):
+    # `grid --status` (or a test's poller) between the grid's CREATE TABLEs and its schema
+    # stamp: an RDBStorage, even with skip_table_creation, stamped the schema itself, and on
+    # PostgreSQL the grid's own stamp then failed on a duplicate type. Now the look fails.
+    import optuna
+    import pytest
+    import sqlalchemy as sa
+    from optuna.storages._rdb import models
+
+    from pongexp.workqueue import StorageError, open_storage
+
+    url = f"sqlite:///{tmp_path / 'optuna.db'}"
+    with pytest.raises(StorageError, match="does not exist"):
+        open_storage(url, read_only=True)
+    assert not (tmp_path / "optuna.db").exists()
+    engine = sa.create_engine(url)
+    models.BaseModel.metadata.create_all(engine)  # the grid, half way through
+    with pytest.raises(StorageError, match="no Optuna tables yet"):
+        open_storage(url, read_only=True)
+    assert not sa.inspect(engine).has_table("alembic_version")  # nothing written
+    with engine.connect() as conn:
+        assert conn.execute(sa.text("SELECT count(*) FROM version_info")).scalar() == 0
+    optuna.create_study(study_name="q", storage=open_storage(url))  # the grid, done
+    assert optuna.load_study(study_name="q", storage=open_storage(url, read_only=True))
