@@ -30,25 +30,24 @@ def test_bench_prints_every_figure_for_the_fast_profile_beside_its_baseline(caps
         raise AssertionError("bench played evaluation games inside its timed training")
 
     monkeypatch.setattr(Trainer, "evaluate", no_games)
-    bf16_in_hardware(monkeypatch, True)
     study = load_study(str(REPO / "studies" / "fast.toml"))
     baseline = load_study(str(REPO / "studies" / "fast-batch32.toml"))
     run_bench(study, {"num_envs": 2}, num_envs=2, seconds=0.1, baseline=baseline)
     out = capsys.readouterr().out
+    p = "(bf16|fp32)"  # "auto": what this CPU computes in (the next test checks which)
     for row in (
         r"ale-py vector env, 2 games" + S + r"[\d,]+ steps/s",
         r"acting path \(none\), 2 games" + S + r"[\d,]+ steps/s",
         r"acting path \(lstm\), 2 games" + S + r"[\d,]+ steps/s",
-        r"network forward \(none, bf16\), 2 obs" + S + r"[\d.]+ ms",
+        r"network forward \(none, " + p + r"\), 2 obs" + S + r"[\d.]+ ms",
         r"updates \(none, fp32\), batch 64" + S + r"[\d,.]+ updates/s",
         r"updates \(lstm, bf16\), batch 64" + S + r"[\d,.]+ updates/s",
-        r"study profile \(none, bf16, 2 games, 64 every 4 steps\)" + E2E,
-        r"study profile \(lstm, bf16, 2 games, 64 every 4 steps, sequences of 4 \+ 8\)" + E2E,
+        r"study profile \(none, " + p + r", 2 games, 64 every 4 steps\)" + E2E,
+        r"study profile \(lstm, " + p + r", 2 games, 64 every 4 steps, sequences of 4 \+ 8\)" + E2E,
         # --set changes the study only: the baseline is its file (8 games)
-        r"baseline fast-batch32 \(none, bf16, 8 games, 32 every 2 steps\)" + E2E + RATIO,
-        r"baseline fast-batch32 \(lstm, bf16, 8 games, 32 every 2 steps, sequences of 4 \+ 8\)"
-        + E2E
-        + RATIO,
+        r"baseline fast-batch32 \(none, " + p + r", 8 games, 32 every 2 steps\)" + E2E + RATIO,
+        r"baseline fast-batch32 \(lstm, " + p + r", 8 games, 32 every 2 steps, "
+        r"sequences of 4 \+ 8\)" + E2E + RATIO,
         r"paper profile \(none, fp32, 1 games, 128 every 1 steps\)" + E2E,
         r"paper profile \(lstm, fp32, 1 games, 128 every 1 steps, sequences of 4 \+ 8\)" + E2E,
     ):
@@ -66,11 +65,10 @@ def test_a_baseline_with_other_sequences_gets_its_own_update_figure(capsys, monk
 
     monkeypatch.setenv("COLUMNS", "250")  # one table row per line
     measured = []
-    real = bench.bench_updates
 
-    def spy(cfg, memory, precision, seconds):
+    def spy(cfg, memory, precision, seconds):  # which updates are measured, not how fast
         measured.append((memory, precision, cfg.batch_size, cfg.seq_len))
-        return real(cfg, memory, precision, seconds)
+        return 10.0
 
     monkeypatch.setattr(bench, "bench_updates", spy)
     monkeypatch.setattr(bench, "bench_train", lambda cfg, steps, rate: (1.0, 0))
