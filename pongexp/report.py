@@ -272,7 +272,10 @@ def plot_actions(table: pd.DataFrame) -> bytes:
     fig, (left, right) = plt.subplots(1, 2, figsize=(11, 4))
     x = np.arange(len(table))
     rate = table["changes_per_step"].to_numpy()
-    err = [rate - table["seed_min"].to_numpy(), table["seed_max"].to_numpy() - rate]
+    # the pooled mean lies within the seeds' range, up to rounding: clip that to 0 (seeds that
+    # played alike, e.g. demo agents that lose every game the same way, failed the report)
+    low, high = table["seed_min"].to_numpy(), table["seed_max"].to_numpy()
+    err = np.clip([rate - low, high - rate], 0.0, None)
     left.bar(x, rate, yerr=err, capsize=4, color="tab:blue")
     left.set_xticks(x, table["method"])
     left.set_ylabel("action changes per step (bars: seed range)")

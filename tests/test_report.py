@@ -135,3 +135,15 @@ def test_cli_errors_for_missing_models(models, tmp_path):
         )
         lines = out.stderr.strip().splitlines()
         assert out.returncode != 0 and len(lines) == 1 and needle in lines[0], out.stderr
+
+
+def test_action_plot_takes_seeds_that_played_alike():
+    # `make demo` (2026-12-17): its agents lost every game alike, the pooled change rate came
+    # out one rounding step below the seeds' minimum, and matplotlib refused the negative bar
+    import pandas as pd
+
+    rate = 0.1 + 0.2  # 0.30000000000000004
+    row = {"method": "DQN", "changes_per_step": 0.3, "seed_min": rate, "seed_max": rate}
+    table = pd.DataFrame([row | {"NOOP": 1.0}])
+    assert table["changes_per_step"][0] < table["seed_min"][0]
+    assert rep.plot_actions(table)[:8] == b"\x89PNG\r\n\x1a\n"
