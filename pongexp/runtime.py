@@ -57,6 +57,10 @@ def resolve_device(name: str):
     return torch.device(name)
 
 
+# torch.cpu's (private) checks for bf16 arithmetic in hardware, read with getattr
+CPU_BF16_CHECKS = ("_is_amx_tile_supported", "_is_avx512_bf16_supported")
+
+
 def native_bf16(device) -> bool:
     """Whether ``device`` does bf16 matrix maths in hardware: a CUDA GPU that supports it, or
     an x86 CPU with AMX or AVX512-BF16. Elsewhere torch emulates bf16 autocast, which was
@@ -65,8 +69,7 @@ def native_bf16(device) -> bool:
 
     if device.type == "cuda":
         return torch.cuda.is_bf16_supported()
-    checks = ("_is_amx_tile_supported", "_is_avx512_bf16_supported")  # torch.cpu, private
-    return any(getattr(torch.cpu, name, lambda: False)() for name in checks)
+    return any(getattr(torch.cpu, name, lambda: False)() for name in CPU_BF16_CHECKS)
 
 
 def resolve_precision(name: str, device) -> str:

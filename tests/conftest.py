@@ -16,6 +16,14 @@ torch.set_num_threads(1)
 REPO = Path(__file__).resolve().parents[1]
 
 
+def bf16_in_hardware(monkeypatch, present: bool) -> None:
+    """Make this CPU look as if it had (or lacked) bf16 arithmetic, for ``precision = "auto"``."""
+    from pongexp.runtime import CPU_BF16_CHECKS
+
+    for name in CPU_BF16_CHECKS:
+        monkeypatch.setattr(torch.cpu, name, lambda: present, raising=False)
+
+
 @pytest.fixture
 def store(tmp_path, monkeypatch):
     """A fresh SQLite MLflow store in a temporary directory; the test runs inside it."""

@@ -3,7 +3,7 @@
 import re
 
 import pytest
-from conftest import REPO
+from conftest import REPO, bf16_in_hardware
 
 from pongexp.bench import run_bench
 from pongexp.config import load_study
@@ -12,14 +12,6 @@ from pongexp.train import Trainer
 S = r"[\s│]+"  # between two cells
 E2E = S + r"[\d,]+" + S + r"[\d,]+ \(serial [\d,]+\)" + S + r"\d+%"  # steps/s, bound, of bound
 RATIO = S + r"study [\d.]+x \(bound [\d.]+x\)"
-
-
-def bf16_in_hardware(monkeypatch, present: bool) -> None:
-    """Make this CPU look as if it had (or lacked) bf16 arithmetic: fast.toml's "auto"."""
-    import torch
-
-    for name in ("_is_amx_tile_supported", "_is_avx512_bf16_supported"):
-        monkeypatch.setattr(torch.cpu, name, lambda: present, raising=False)
 
 
 def test_bench_prints_every_figure_for_the_fast_profile_beside_its_baseline(capsys, monkeypatch):

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 import torch
+from conftest import bf16_in_hardware
 from test_replay import TWO_STEP, episodes_with_known_ends
 
 from pongexp.config import make_config
@@ -174,11 +175,6 @@ def test_training_flushes_denormals_on_every_torch_thread():
     assert int(nonzero) == 0
 
 
-def _bf16_in_hardware(monkeypatch, present: bool) -> None:
-    for name in ("_is_amx_tile_supported", "_is_avx512_bf16_supported"):
-        monkeypatch.setattr(torch.cpu, name, lambda: present, raising=False)
-
-
 def _first_loss(precision: str) -> float:
     torch.manual_seed(0)
     cfg = make_config({"precision": precision, "n_step": 2})
@@ -195,7 +191,7 @@ def test_auto_precision_is_bf16_only_where_the_cpu_has_it(monkeypatch, present):
     fp32: "auto" computes in bf16 where the hardware has it and in fp32 elsewhere."""
     from pongexp.runtime import resolve_precision
 
-    _bf16_in_hardware(monkeypatch, present)
+    bf16_in_hardware(monkeypatch, present)
     cpu = torch.device("cpu")
     assert resolve_precision("auto", cpu) == ("bf16" if present else "fp32")
     assert resolve_precision("bf16", cpu) == "bf16" and resolve_precision("fp32", cpu) == "fp32"
@@ -212,7 +208,7 @@ def test_bf16_asked_of_a_cpu_without_it_gets_one_warning_line(
 
     from pongexp.train import Trainer
 
-    _bf16_in_hardware(monkeypatch, False)
+    bf16_in_hardware(monkeypatch, False)
     cfg = make_config({"precision": precision, "episodes": 1})
     Trainer(cfg, env=CueEnv(2), progress=False)
     err = capsys.readouterr().err
