@@ -23,22 +23,66 @@ class Terminated(KeyboardInterrupt):
     kept, a tuning trial re-queued)."""
 
 
+class _Shield(threading.local):
+    depth = 0  # how deep in ``uninterrupted`` blocks the main thread is
+    pending: KeyboardInterrupt | None = None  # the interrupt that came while inside one
+
+
+_shield = _Shield()
+
+
+def _interrupt(exc: KeyboardInterrupt) -> None:
+    if _shield.depth:
+        _shield.pending = _shield.pending or exc
+        return
+    raise exc
+
+
 @contextlib.contextmanager
-def sigterm_interrupts():
-    """While inside, SIGTERM raises ``Terminated`` in the main thread (elsewhere: no change)."""
+def stop_signals():
+    """While inside, SIGTERM raises ``Terminated`` and Ctrl-C ``KeyboardInterrupt`` in the
+    main thread, except inside an ``uninterrupted`` block, which they wait for. A SIGINT
+    that was ignored (a job started in the background) stays ignored; elsewhere than in the
+    main thread nothing changes."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
 
-    def handler(signum, frame):
+    def on_sigterm(signum, frame):
         signal.signal(signal.SIGTERM, signal.SIG_IGN)  # once: let the run end cleanly
-        raise Terminated("terminated (SIGTERM)")
+        _interrupt(Terminated("terminated (SIGTERM)"))
 
-    previous = signal.signal(signal.SIGTERM, handler)
+    def on_sigint(signum, frame):
+        _interrupt(KeyboardInterrupt())
+
+    previous = signal.signal(signal.SIGTERM, on_sigterm)
+    previous_int = signal.getsignal(signal.SIGINT)
+    if previous_int is signal.default_int_handler:
+        signal.signal(signal.SIGINT, on_sigint)
     try:
         yield
     finally:
         signal.signal(signal.SIGTERM, previous)
+        signal.signal(signal.SIGINT, previous_int)
+
+
+@contextlib.contextmanager
+def uninterrupted():
+    """A block that Ctrl-C and SIGTERM (under ``stop_signals``) wait for: a store write is
+    done whole. An interrupt raised inside SQLAlchemy's session code can leave its SQLite
+    connection holding the write lock, and the run could then not be ended KILLED. Usable
+    as a decorator; blocks nest; outside the main thread it changes nothing."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    _shield.depth += 1
+    try:
+        yield
+    finally:
+        _shield.depth -= 1
+        if not _shield.depth and _shield.pending is not None:
+            exc, _shield.pending = _shield.pending, None
+            raise exc
 
 
 class StopTraining(Exception):

@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from pongexp.config import RunConfig
+from pongexp.runtime import uninterrupted
 
 DEFAULT_TRACKING_URI = "sqlite:///mlflow.db"
 TAG = "pongexp."
@@ -270,6 +271,7 @@ class RunTracker:
             self.status = "finished" if run.info.status == "FINISHED" else "resume"
         return self.status
 
+    @uninterrupted()
     def start(self) -> None:
         """Mark the found run RUNNING again (clearing how it ended before), or create it with
         the cell's tags and every config field as a param."""
@@ -310,6 +312,7 @@ class RunTracker:
             self._last_step[key] = max((m.step for m in hist), default=-1)
         return self._last_step[key]
 
+    @uninterrupted()
     def log_records(self, records: list[tuple[str, float, int, int]]) -> None:
         """Log (key, value, step, timestamp_ms) records in batches; a record whose step is not
         past what the run already holds for that key is skipped, so re-logging after a crash
@@ -323,22 +326,26 @@ class RunTracker:
         for k, _, s, _ in fresh:
             self._last_step[k] = max(self._last_step.get(k, -1), s)
 
+    @uninterrupted()
     def set_tags(self, tags: dict[str, Any]) -> None:
         log_tags(self.client, self.run_id, tags)
 
     # --- end ---------------------------------------------------------------------------
+    @uninterrupted()
     def finish(self, totals: dict[str, float]) -> None:
         """Final metrics (logged at step 0), status FINISHED."""
         now = int(time.time() * 1000)
         self.log_records([(k, v, 0, now) for k, v in totals.items()])
         self.client.set_terminated(self.run_id, status="FINISHED")
 
+    @uninterrupted()
     def fail(self, reason: str) -> None:
         """End the run FAILED, the reason as tag ``pongexp.failure``."""
         if self.run_id:
             self.set_tags({f"{TAG}failure": reason[:4000]})
             self.client.set_terminated(self.run_id, status="FAILED")
 
+    @uninterrupted()
     def stop(self, reason: str) -> None:
         """End the run KILLED (stopped on purpose), the reason as tag ``pongexp.stopped``."""
         if self.run_id:

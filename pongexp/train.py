@@ -25,7 +25,8 @@ from pongexp.runtime import (
     TrainingDiverged,
     native_bf16,
     resolve_device,
-    sigterm_interrupts,
+    stop_signals,
+    uninterrupted,
 )
 from pongexp.stats import recent_mean, smoothed
 
@@ -187,13 +188,32 @@ class Trainer:
         if self.tracker is None:
             return
         state = self._training_state(wall)
-        checkpoint.save(self.tracker.client, self.tracker.run_id, state, self.episodes)
-        self._checkpointed_at = time.monotonic()
-        self.flush_metrics()
-        smooth = smoothed(self.rewards)
-        self.tracker.set_tags(
-            {"pongexp.progress": f"episode {self.episodes}, reward(ewma) {smooth:+.2f}"}
-        )
+        with uninterrupted():  # the checkpoint and the metrics it covers go in whole
+            checkpoint.save(self.tracker.client, self.tracker.run_id, state, self.episodes)
+            self._checkpointed_at = time.monotonic()
+            self.flush_metrics()
+            smooth = smoothed(self.rewards)
+            self.tracker.set_tags(
+                {"pongexp.progress": f"episode {self.episodes}, reward(ewma) {smooth:+.2f}"}
+            )
+
+    @uninterrupted()
+    def _finish(self, result: TrainResult, wall: float) -> None:
+        """The last checkpoint, the registered model and status FINISHED, done whole."""
+        self._checkpoint(wall)
+        totals = {
+            "total_steps": self.steps,
+            "total_episodes": self.episodes,
+            "wall_seconds": wall,
+            "total_updates": self.learner.updates,
+        }
+        if self.cfg.register_model:
+            from pongexp.model_io import log_policy, policy_meta
+
+            net, snapshot = self._net_to_register()
+            meta = {**policy_meta(self.cfg, self.env.frame_shape, self.env.n_actions), **snapshot}
+            result.model_version = log_policy(self.tracker, net, meta)
+        self.tracker.finish(totals)
 
     # --- acting ------------------------------------------------------------------------
     def _act(self, stack: np.ndarray, state, eps: float):
@@ -265,7 +285,7 @@ class Trainer:
 
         Ctrl-C and SIGTERM end the run KILLED (``pongexp.stopped``), a failure ends it FAILED
         (``pongexp.failure``); either way its last checkpoint is kept for a resume."""
-        with sigterm_interrupts():
+        with stop_signals():
             result = TrainResult(status="finished")
             if self.tracker is not None and not self._open(result):
                 return result
@@ -410,20 +430,7 @@ class Trainer:
                 self._eval_env, self._made_eval_env = None, False
         wall = self.wall_before + time.monotonic() - t_start
         if self.tracker is not None:
-            self._checkpoint(wall)
-            totals = {
-                "total_steps": self.steps,
-                "total_episodes": self.episodes,
-                "wall_seconds": wall,
-                "total_updates": self.learner.updates,
-            }
-            if cfg.register_model:
-                from pongexp.model_io import log_policy, policy_meta
-
-                net, snapshot = self._net_to_register()
-                meta = {**policy_meta(cfg, env.frame_shape, env.n_actions), **snapshot}
-                result.model_version = log_policy(self.tracker, net, meta)
-            self.tracker.finish(totals)
+            self._finish(result, wall)
         result.episodes, result.steps = self.episodes, self.steps
         result.updates, result.wall_seconds = self.learner.updates, wall
         result.rewards = list(self.rewards)
