@@ -14,7 +14,6 @@ from typing import Any, Literal
 
 import numpy as np
 import pandas as pd
-from scipy import stats as sps
 
 PAIRWISE_COLUMNS: list[str] = [
     "a",
@@ -31,6 +30,14 @@ PAIRWISE_COLUMNS: list[str] = [
     "rank_biserial",
     "prob_improvement",
 ]
+
+
+def _sps():
+    """scipy.stats, imported on first use: a training process needs none of it, and it would
+    cost each one about 2 s at start."""
+    from scipy import stats
+
+    return stats
 
 
 def _as_1d(x: Any, name: str = "x") -> np.ndarray:
@@ -57,7 +64,7 @@ def mann_whitney_one_sided(x: Any, y: Any) -> dict[str, Any]:
         better, hi, lo = "x", xa, ya
     else:
         better, hi, lo = "y", ya, xa
-    res = sps.mannwhitneyu(hi, lo, alternative="greater")
+    res = _sps().mannwhitneyu(hi, lo, alternative="greater")
     u = float(res.statistic)
     prob = u / (hi.size * lo.size)
     return {
@@ -179,7 +186,16 @@ def recent_mean(x: Sequence[float], k: int) -> float:
 
 def iqm(x: Any) -> float:
     """Interquartile mean: the mean of the middle 50% (``trim_mean(x, 0.25)``, flattened)."""
-    return float(sps.trim_mean(_as_1d(x), 0.25))
+    return float(_trim_mean(_as_1d(x)))
+
+
+def _trim_mean(a: np.ndarray, axis: int = -1) -> np.ndarray:
+    """The mean of the middle half along ``axis``, as ``scipy.stats.trim_mean(a, 0.25, axis)``
+    computes it (the same partition, so the same bits) without importing scipy."""
+    n = a.shape[axis]
+    cut = int(0.25 * n)
+    part = np.partition(a, (cut, n - cut - 1), axis=axis)
+    return np.mean(np.take(part, np.arange(cut, n - cut), axis=axis), axis=axis)
 
 
 def _stat_fn(statistic: str):
@@ -187,7 +203,7 @@ def _stat_fn(statistic: str):
     if statistic == "mean":
         return lambda a, axis=-1: np.mean(a, axis=axis)
     if statistic == "iqm":
-        return lambda a, axis=-1: sps.trim_mean(a, 0.25, axis=axis)
+        return _trim_mean
     raise ValueError(f"statistic must be 'mean' or 'iqm', got {statistic!r}")
 
 
@@ -229,7 +245,7 @@ def stratified_bootstrap_ci(
             parts.append(np.broadcast_to(fixed, parts[0].shape[:-1] + fixed.shape))
         return fn(np.concatenate(parts, axis=-1), axis=-1)
 
-    res = sps.bootstrap(
+    res = _sps().bootstrap(
         tuple(varying),
         pooled_stat,
         n_resamples=n_resamples,
@@ -246,7 +262,7 @@ def stratified_bootstrap_ci(
 def probability_of_improvement(x: Any, y: Any) -> float:
     """P(X > Y) + 0.5 P(X = Y) over all pairs (x_i, y_j), exact, computed from mid-ranks."""
     xa, ya = _as_1d(x, "x"), _as_1d(y, "y")
-    ranks = sps.rankdata(np.concatenate([xa, ya]))
+    ranks = _sps().rankdata(np.concatenate([xa, ya]))
     u = ranks[: xa.size].sum() - xa.size * (xa.size + 1) / 2.0
     return float(u / (xa.size * ya.size))
 

@@ -181,6 +181,25 @@ def test_ewma_hand_values_and_errors():
         ewma([1.0, np.nan], 0.5)
 
 
+@pytest.mark.parametrize("n", [1, 2, 3, 4, 5, 7, 8, 9, 100, 101])
+def test_iqm_and_bootstrap_iqm_equal_scipys_trim_mean(n):
+    a = np.random.default_rng(n).normal(size=(3, n)).round(1)  # ties too
+    assert iqm(a[0]) == sps.trim_mean(a[0], 0.25)
+    if n < 3:
+        return
+    # one stratum: the bootstrap is scipy's own, with scipy's trim_mean as the statistic
+    ours = stratified_bootstrap_ci([a[1]], statistic="iqm", n_resamples=200, seed=3)
+    theirs = sps.bootstrap(
+        (a[1],),
+        lambda x, axis=-1: sps.trim_mean(x, 0.25, axis=axis),
+        n_resamples=200,
+        vectorized=True,
+        method="percentile",
+        rng=np.random.default_rng(3),
+    ).confidence_interval
+    assert ours[1:] == (theirs.low, theirs.high)
+
+
 def test_iqm_hand_values():
     assert iqm(np.arange(1.0, 9.0)) == pytest.approx(4.5)  # mean of 3, 4, 5, 6
     assert iqm([[100.0, 1.0], [2.0, -50.0]]) == pytest.approx(1.5)  # flattened: mean of 1, 2
