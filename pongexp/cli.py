@@ -33,14 +33,21 @@ MAX_GAME_SEED = 2**31 - 2**20  # ALE seeds are int32; game i of a batch gets see
 USER_ERRORS: tuple[type[Exception], ...] = (ConfigError, CheckpointError)
 
 
-def _user_errors() -> tuple[type[Exception], ...]:
-    from pongexp.archive import ArchiveError
-    from pongexp.model_io import ModelLoadError
-    from pongexp.report import ReportError
-    from pongexp.tracking import TrackingError
-    from pongexp.workqueue import StorageError
+# the other errors a user can fix, by module: only a module that was imported can have raised
+# its error, so they are looked up, not imported (model_io alone would load torch, seconds
+# before a one-line error about a config value)
+LAZY_USER_ERRORS = {
+    "pongexp.archive_read": "ArchiveError",
+    "pongexp.model_io": "ModelLoadError",
+    "pongexp.report": "ReportError",
+    "pongexp.tracking": "TrackingError",
+    "pongexp.workqueue": "StorageError",
+}
 
-    return (*USER_ERRORS, TrackingError, ModelLoadError, StorageError, ReportError, ArchiveError)
+
+def _user_errors() -> tuple[type[Exception], ...]:
+    loaded = [getattr(sys.modules[m], e) for m, e in LAZY_USER_ERRORS.items() if m in sys.modules]
+    return (*USER_ERRORS, *loaded)
 
 
 def one_line_errors(fn: Callable) -> Callable:
@@ -103,10 +110,11 @@ def train(
 ) -> None:
     """Train one cell (algorithm × memory × seed) as an MLflow run; resumes if interrupted."""
     from pongexp.preflight import check_cell
-    from pongexp.train import train as run_train
 
     cfg = run_config(study, set_, algorithm=algorithm, memory=memory, seed=seed)
-    check_cell(cfg)  # before any store is touched
+    check_cell(cfg)  # before any store is touched, and before torch and MLflow load (seconds)
+    from pongexp.train import train as run_train
+
     res = run_train(cfg, tracking_uri, progress=not quiet)
     if res.status == "skipped":
         typer.echo(f"{cfg.run_name}: already finished (run {res.run_id}); nothing to do")
@@ -151,9 +159,9 @@ def grid(
     stop_after: StopAfterOpt = None,
 ) -> None:
     """Run every cell of a study (crash-safe: run it again to finish what is left)."""
+    spec = load_study(study)  # a bad study file is an error before the imports' seconds
     from pongexp import grid as g
 
-    spec = load_study(study)
     if status:  # reads the storage, never writes it
         text, _ = g.status_table(g.load_queue(storage, spec.name))
         typer.echo(text)
@@ -184,11 +192,11 @@ def worker(
 ) -> None:
     """Join a grid or a tuning study from any machine: take queued cells or trials until none
     is left."""
+    if threads < 0:
+        raise ConfigError(f"--threads: {threads} is out of range (must be >= 0)")
     from pongexp.campaign import deadline_after
     from pongexp.tracking import init_store
 
-    if threads < 0:
-        raise ConfigError(f"--threads: {threads} is out of range (must be >= 0)")
     deadline = deadline_after(stop_after)
     if tune:
         from pongexp.tune import serve_tuning
@@ -230,10 +238,11 @@ def tune(
 ) -> None:
     """Tune lr and the ε schedule with Optuna (crash-safe: run it again to continue)."""
     from pongexp.preflight import check_cell
-    from pongexp.tune import tune as run_tune
 
     spec = load_study(study)
     check_cell(spec.run_config())  # the trials run on this machine
+    from pongexp.tune import tune as run_tune
+
     raise typer.Exit(run_tune(spec, trials, workers, storage, tracking_uri, export, stop_after))
 
 
@@ -310,11 +319,10 @@ def evaluate(
     tracking_uri: UriOpt = None,
 ) -> None:
     """Play greedy test games with one model and print the reward statistics."""
-
+    _check_game_seed(seed)
     from pongexp.evaluate import check_writable, evaluate_model, save_gif
     from pongexp.stats import iqm
 
-    _check_game_seed(seed)
     if gif:
         check_writable(gif)  # before the games, not after them
     t0 = time.perf_counter()
@@ -349,13 +357,14 @@ def report(
     """Registered models -> test games -> the paper's tables, figures and better statistics."""
     from pathlib import Path
 
-    from pongexp.report import build, log_report_run
     from pongexp.report_files import check_out, print_tables, write
 
     _check_game_seed(seed)
     name = _study_name(study)
     folder = Path(out or f"reports/{name}")
     check_out(folder)  # before the games, not after them
+    from pongexp.report import build, log_report_run
+
     built = build(name, games, tracking_uri, seed, ewma, replay, gif)
     write(built, folder)
     print_tables(built)
