@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import shutil
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -24,15 +25,32 @@ def bf16_in_hardware(monkeypatch, present: bool) -> None:
         monkeypatch.setattr(torch.cpu, name, lambda: present, raising=False)
 
 
-@pytest.fixture
-def store(tmp_path, monkeypatch):
-    """A fresh SQLite MLflow store in a temporary directory; the test runs inside it."""
-    monkeypatch.chdir(tmp_path)
-    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
-    monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
+@pytest.fixture(scope="session")
+def empty_store(tmp_path_factory) -> Callable[[Path], str]:
+    """``empty_store(folder)``: a new, empty MLflow SQLite store ``folder/mlflow.db``, its URI.
+
+    Each is a copy of one store migrated once per test process: migrating a new database costs
+    4-7 s, dozens of times over in the suite. (The grid tests start from nothing, and so test
+    a store's creation.)"""
     from pongexp.tracking import init_store
 
-    init_store(uri)
+    template = tmp_path_factory.mktemp("migrated") / "mlflow.db"
+    init_store(f"sqlite:///{template}")
+
+    def make(folder: Path) -> str:
+        folder.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(template, folder / "mlflow.db")
+        return init_store(f"sqlite:///{folder / 'mlflow.db'}")
+
+    return make
+
+
+@pytest.fixture
+def store(tmp_path, monkeypatch, empty_store):
+    """A new SQLite MLflow store in a temporary directory; the test runs inside it."""
+    monkeypatch.chdir(tmp_path)
+    uri = empty_store(tmp_path)
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
     return uri
 
 

@@ -22,7 +22,6 @@ from pongexp import report as rep
 from pongexp.archive import IMPORTED_FROM, ArchiveError, export_study, import_archive
 from pongexp.config import load_study
 from pongexp.model_io import load_policy
-from pongexp.tracking import init_store
 from pongexp.train import train
 
 pytestmark = pytest.mark.slow
@@ -65,14 +64,6 @@ def new_store(folder: Path) -> str:
     return f"sqlite:///{folder / 'mlflow.db'}"
 
 
-def empty_store(source, folder: Path) -> str:
-    """A new, empty store in ``folder``: a copy of the fixture's migrated empty database
-    (migrating a new one costs seconds)."""
-    uri = new_store(folder)
-    shutil.copyfile(source[0] / "empty" / "mlflow.db", folder / "mlflow.db")
-    return uri
-
-
 def runs_of(uri: str) -> dict:
     """Run name -> run, for every training run of study ``arc``."""
     client = MlflowClient(uri, uri)
@@ -99,13 +90,12 @@ def version_of(client, run_id: str):
 
 
 @pytest.fixture(scope="module")
-def source(tmp_path_factory):
+def source(tmp_path_factory, empty_store):
     """A store with the study's two tiny finished runs, their test games cached by a report,
     exported (through the CLI) into an archive."""
     root = tmp_path_factory.mktemp("archive")
     (root / "arc.toml").write_text(STUDY)
-    init_store(new_store(root / "empty"))
-    uri = empty_store([root], root / "a")
+    uri = empty_store(root / "a")
     for cfg in load_study(root / "arc.toml").cells():
         assert train(cfg, uri, progress=False).status == "finished"
     rep.build("arc", games=GAMES, tracking_uri=uri, gifs=False, progress=lambda s: None)
@@ -138,9 +128,9 @@ def test_archive_holds_runs_games_and_models_but_no_checkpoints(source):
     assert {p: p.read_bytes() for p in archive.rglob("*") if p.is_file()} == before
 
 
-def test_import_into_an_empty_store_recreates_runs_and_models(source, tmp_path):
+def test_import_into_an_empty_store_recreates_runs_and_models(source, tmp_path, empty_store):
     root, uri_a, archive = source
-    uri_b = empty_store(source, tmp_path / "b")
+    uri_b = empty_store(tmp_path / "b")
     out = run_cli(["import", str(archive)], uri_b)
     assert out.exit_code == 0, out.output
     assert out.stdout.count("imported as run") == 2 and "imported 2 run(s)" in out.stdout
@@ -193,9 +183,9 @@ def assert_same_tree(left: Path, right: Path) -> None:
         stack.extend(c.subdirs.values())
 
 
-def test_grid_train_and_report_use_the_imported_runs(source, tmp_path, monkeypatch):
+def test_grid_train_and_report_use_the_imported_runs(source, tmp_path, monkeypatch, empty_store):
     root, _, archive = source
-    uri = empty_store(source, tmp_path / "b")
+    uri = empty_store(tmp_path / "b")
     import_archive(archive, uri, progress=lambda s: None)
     before = {name: r.info.run_id for name, r in runs_of(uri).items()}
     study = str(root / "arc.toml")
@@ -227,7 +217,7 @@ def test_grid_train_and_report_use_the_imported_runs(source, tmp_path, monkeypat
     assert len(r.table1) == 2 and (r.table1["steps"] > 0).all()
 
 
-def test_grid_queues_only_the_cells_the_archive_lacks(source, tmp_path):
+def test_grid_queues_only_the_cells_the_archive_lacks(source, tmp_path, empty_store):
     from pongexp import grid
 
     root, _, archive = source
@@ -236,7 +226,7 @@ def test_grid_queues_only_the_cells_the_archive_lacks(source, tmp_path):
     manifest = json.loads((part / "manifest.json").read_text())
     manifest["runs"] = [name for name in manifest["runs"] if name.startswith("dqn-")]
     (part / "manifest.json").write_text(json.dumps(manifest))
-    uri = empty_store(source, tmp_path / "b")
+    uri = empty_store(tmp_path / "b")
     assert import_archive(part, uri, progress=lambda s: None) == (1, 0)
     storage = f"journal:{tmp_path / 'optuna.journal'}"
     cell_queue, queued, _ = grid.prepare(load_study(root / "arc.toml"), storage, uri)
@@ -371,9 +361,9 @@ def test_export_into_an_archive_of_another_study_is_refused(source, tmp_path):
     assert_same_tree(archive, copy)
 
 
-def test_refused_import_leaves_a_store_as_it_was(source, tmp_path):
+def test_refused_import_leaves_a_store_as_it_was(source, tmp_path, empty_store):
     _, _, archive = source
-    uri = empty_store(source, tmp_path / "b")
+    uri = empty_store(tmp_path / "b")
     import_archive(archive, uri, progress=lambda s: None)
     db = tmp_path / "b" / "mlflow.db"
     files = {p: p.read_bytes() for p in (tmp_path / "b").rglob("*") if p.is_file()}
@@ -386,12 +376,14 @@ def test_refused_import_leaves_a_store_as_it_was(source, tmp_path):
     assert db.exists()
 
 
-def test_make_grid_imports_the_study_archive_first_and_trains_nothing(source, tmp_path):
+def test_make_grid_imports_the_study_archive_first_and_trains_nothing(
+    source, tmp_path, empty_store
+):
     root, _, archive = source
     venv = Path(sys.executable).parent.parent
     if not (venv / ".done").exists():
         pytest.skip("not run from the Makefile's virtual environment")
-    uri = empty_store(source, tmp_path / "m")
+    uri = empty_store(tmp_path / "m")
     make = [
         "make",
         "-s",

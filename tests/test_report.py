@@ -31,10 +31,10 @@ TINY = {
 
 
 @pytest.fixture(scope="module")
-def models(tmp_path_factory):
+def models(tmp_path_factory, empty_store):
     """One tiny trained and registered model per method, in a store of the module's own."""
     root = tmp_path_factory.mktemp("report")
-    uri = f"sqlite:///{root / 'mlflow.db'}"
+    uri = empty_store(root)
     study = load_study(REPO / "studies" / "demo.toml")
     for cfg in study.cells(TINY | {"seed": 0}):
         assert train(cfg.replace(study="rep"), uri, progress=False).status == "finished"

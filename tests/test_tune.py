@@ -161,12 +161,11 @@ def test_tuning_study_prunes_tracks_every_trial_and_exports_the_best(store, tmp_
 
 
 def test_a_tuning_study_moves_to_another_store_with_its_trials_under_one_parent(
-    store, tmp_path, capsys
+    store, tmp_path, capsys, empty_store
 ):
     """Export the study's trials (complete and pruned) and their parent, import them into an
     empty store, and tuning there goes on under the imported parent (one study, one parent)."""
     from pongexp.archive import export_study, import_archive
-    from pongexp.tracking import init_store
 
     study = write_study(tmp_path)
     storage = f"journal:{tmp_path / 'optuna.journal'}"
@@ -174,8 +173,7 @@ def test_a_tuning_study_moves_to_another_store_with_its_trials_under_one_parent(
     _, parent_a, kids_a = nested_runs(store)
     assert export_study("tiny", tmp_path / "arc", store, progress=lambda s: None) == 5
 
-    (tmp_path / "b").mkdir()
-    other = init_store(f"sqlite:///{tmp_path / 'b' / 'mlflow.db'}")
+    other = empty_store(tmp_path / "b")
     assert import_archive(tmp_path / "arc", other, progress=lambda s: None) == (5, 0)
     c, parent, kids = nested_runs(other)
     assert sorted(kids) == sorted(kids_a) == [0, 1, 2, 3]
@@ -198,8 +196,7 @@ def test_a_tuning_study_moves_to_another_store_with_its_trials_under_one_parent(
 
     # and on to a third store: the second store's archive names runs by the archive's ids
     assert export_study("tiny", tmp_path / "arc", other, progress=lambda s: None) == 6
-    (tmp_path / "c").mkdir()
-    third = init_store(f"sqlite:///{tmp_path / 'c' / 'mlflow.db'}")
+    third = empty_store(tmp_path / "c")
     assert import_archive(tmp_path / "arc", third, progress=lambda s: None) == (6, 0)
     _, parent_c, kids = nested_runs(third)
     assert sorted(kids) == [0, 1, 2, 3, 4]  # every trial under the one parent

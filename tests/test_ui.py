@@ -11,7 +11,7 @@ import urllib.request
 from backends import free_port
 from conftest import headless_chromium
 
-from pongexp.tracking import EXPERIMENT_KIND, experiment_id, init_store, mlflow_client
+from pongexp.tracking import EXPERIMENT_KIND, experiment_id, mlflow_client
 
 
 def _rendered_dom(url: str, profile) -> str:
@@ -22,9 +22,9 @@ def _rendered_dom(url: str, profile) -> str:
     return out.stdout
 
 
-def test_ui_opens_on_the_study_runs_not_on_genai_pages(tmp_path):
+def test_ui_opens_on_the_study_runs_not_on_genai_pages(tmp_path, empty_store):
     headless_chromium(tmp_path / "chrome")  # skips where Chromium is missing
-    uri = init_store(f"sqlite:///{tmp_path / 'mlflow.db'}")
+    uri = empty_store(tmp_path)
     client = mlflow_client(uri)
     exp = experiment_id(client, "uistudy", uri)
     assert client.get_experiment(exp).tags[EXPERIMENT_KIND[0]] == EXPERIMENT_KIND[1]
