@@ -75,8 +75,9 @@ lint: setup
 	$(BIN)/ruff check pongexp tests
 	$(BIN)/ruff format --check pongexp tests
 
-# the suite runs in two processes (pytest-xdist); PYTEST_ARGS="" runs it in one
-PYTEST_ARGS ?= -n 2
+# the suite runs in two processes (pytest-xdist; a module whose fixture is costly stays on one
+# of them: loadgroup); PYTEST_ARGS="" runs it in one
+PYTEST_ARGS ?= -n 2 --dist loadgroup
 test: lint
 	$(BIN)/pytest -q $(PYTEST_ARGS)
 

@@ -24,7 +24,8 @@ from pongexp.config import load_study
 from pongexp.model_io import load_policy
 from pongexp.train import train
 
-pytestmark = pytest.mark.slow
+# one worker builds the module fixture once (make test: --dist loadgroup)
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("archive")]
 
 STUDY = """
 [study]

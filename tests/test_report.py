@@ -13,7 +13,8 @@ from pongexp.report_files import write
 from pongexp.tracking import mlflow_client
 from pongexp.train import train
 
-pytestmark = pytest.mark.slow
+# one worker builds the module fixture once (make test: --dist loadgroup)
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("report")]
 
 TINY = {
     "num_envs": 1,
