@@ -257,6 +257,7 @@ class RunTracker:
         self.extra_tags = extra_tags or {}
         self.run_id: str = ""
         self.status = "new"
+        self.started = False  # whether this process started (or resumed) the run
         self._found = None
         self._last_step: dict[str, int] = {}
 
@@ -275,6 +276,7 @@ class RunTracker:
     def start(self) -> None:
         """Mark the found run RUNNING again (clearing how it ended before), or create it with
         the cell's tags and every config field as a param."""
+        self.started = True  # from here on the run is this process's to end, however it ends
         if self.status == "resume":
             self.client.update_run(self.run_id, status="RUNNING")
             for key in (f"{TAG}failure", f"{TAG}stopped"):  # how it ended before

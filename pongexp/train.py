@@ -287,9 +287,9 @@ class Trainer:
         (``pongexp.failure``); either way its last checkpoint is kept for a resume."""
         with stop_signals():
             result = TrainResult(status="finished")
-            if self.tracker is not None and not self._open(result):
-                return result
             try:
+                if self.tracker is not None and not self._open(result):
+                    return result
                 self._loop(result)
             except StopTraining as e:
                 self.flush_metrics()  # the run ends here for good: keep its curve
@@ -297,18 +297,21 @@ class Trainer:
                     self.tracker.stop(str(e))
                 raise
             except KeyboardInterrupt as e:  # metrics since the checkpoint are redone on resume
-                if self.tracker is not None:
+                if self.tracker is not None and self.tracker.started:
                     self.tracker.stop(str(e) if isinstance(e, Terminated) else "interrupted")
                 raise
-            except Exception as e:
-                if self.tracker is not None:
+            except Exception as e:  # a run not yet started (a bad checkpoint) is left as it was
+                if self.tracker is not None and self.tracker.started:
                     self.tracker.fail(f"{type(e).__name__}: {e}")
                 raise
             return result
 
+    @uninterrupted()
     def _open(self, result: TrainResult) -> bool:
         """Find the cell's run and start it, restored from its checkpoint when it has one
-        (read and verified before the run is touched). False if it had finished already."""
+        (read and verified before the run is touched). False if it had finished already.
+        Done whole: Ctrl-C waits for it (seconds, for a large checkpoint), then stops the
+        run it started."""
         status = self.tracker.find()
         result.run_id = self.tracker.run_id
         if status == "finished":

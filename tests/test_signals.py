@@ -7,6 +7,7 @@ signal inside the write itself, every time."""
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 
@@ -57,13 +58,12 @@ def test_sigterm_is_restored_and_nothing_is_left_pending():
         pass
 
 
-@pytest.mark.parametrize(("sig", "exc"), SIGNALS, ids=IDS)
-def test_signal_inside_a_metrics_write_ends_the_run_killed(sig, exc, store):
-    cfg = make_config(
+def _cfg(episodes: int):
+    return make_config(
         dict(
             study="signals",
             num_envs=2,
-            episodes=50,
+            episodes=episodes,
             total_steps=0,
             batch_size=16,
             replay_size=400,
@@ -73,27 +73,59 @@ def test_signal_inside_a_metrics_write_ends_the_run_killed(sig, exc, store):
             register_model=False,
         )
     )
+
+
+@contextlib.contextmanager
+def signal_inside(statement_start: str, sig: int):
+    """Send ``sig`` to this process once, inside the first SQL statement that starts so:
+    delivered inside SQLAlchemy, mid-transaction."""
     sent = []
 
-    def signal_inside_the_write(conn, cursor, statement, *args):
-        if not sent and statement.lstrip().upper().startswith("INSERT INTO METRICS"):
+    def send(conn, cursor, statement, *args):
+        if not sent and statement.lstrip().upper().startswith(statement_start):
             sent.append(statement)
-            os.kill(os.getpid(), sig)  # delivered inside SQLAlchemy, mid-transaction
+            os.kill(os.getpid(), sig)
 
-    sqlalchemy.event.listen(sqlalchemy.Engine, "after_cursor_execute", signal_inside_the_write)
+    sqlalchemy.event.listen(sqlalchemy.Engine, "after_cursor_execute", send)
     try:
-        tracker = RunTracker(cfg, store)
-        with pytest.raises(exc):
-            Trainer(cfg, env=CueEnv(2), tracker=tracker, progress=False).run()
+        yield
     finally:
-        sqlalchemy.event.remove(sqlalchemy.Engine, "after_cursor_execute", signal_inside_the_write)
-    assert sent
-    run = MlflowClient(store, store).get_run(tracker.run_id)
+        sqlalchemy.event.remove(sqlalchemy.Engine, "after_cursor_execute", send)
+    assert sent, f"no {statement_start} statement ran"
+
+
+def _ended_killed(store, run_id: str, sig: int):
+    run = MlflowClient(store, store).get_run(run_id)
     assert run.info.status == "KILLED"
     reason = "interrupted" if sig == signal.SIGINT else "terminated (SIGTERM)"
     assert run.data.tags["pongexp.stopped"] == reason
-    steps = sorted(
-        m.step
-        for m in MlflowClient(store, store).get_metric_history(run.info.run_id, "episode_reward")
-    )
+    return run
+
+
+@pytest.mark.parametrize(("sig", "exc"), SIGNALS, ids=IDS)
+def test_signal_inside_a_metrics_write_ends_the_run_killed(sig, exc, store):
+    cfg = _cfg(episodes=50)
+    tracker = RunTracker(cfg, store)
+    with signal_inside("INSERT INTO METRICS", sig), pytest.raises(exc):
+        Trainer(cfg, env=CueEnv(2), tracker=tracker, progress=False).run()
+    _ended_killed(store, tracker.run_id, sig)
+    history = MlflowClient(store, store).get_metric_history(tracker.run_id, "episode_reward")
+    steps = sorted(m.step for m in history)
     assert steps == list(range(len(steps))) and steps  # the interrupted write was done whole
+
+
+def test_signal_while_a_run_is_created_or_resumed_ends_it_killed(store):
+    """Once as the run is created, once as it is marked RUNNING again: never left RUNNING."""
+    cfg = _cfg(episodes=4)
+    first = RunTracker(cfg, store)
+    with signal_inside("INSERT INTO RUNS", signal.SIGTERM), pytest.raises(Terminated):
+        Trainer(cfg, env=CueEnv(2), tracker=first, progress=False).run()
+    _ended_killed(store, first.run_id, signal.SIGTERM)
+    again = RunTracker(cfg, store)
+    with signal_inside("UPDATE RUNS", signal.SIGINT), pytest.raises(KeyboardInterrupt):
+        Trainer(cfg, env=CueEnv(2), tracker=again, progress=False).run()
+    assert again.run_id == first.run_id
+    _ended_killed(store, first.run_id, signal.SIGINT)
+    res = Trainer(cfg, env=CueEnv(2), tracker=RunTracker(cfg, store), progress=False).run()
+    assert res.run_id == first.run_id and res.episodes == 4
+    assert MlflowClient(store, store).get_run(res.run_id).info.status == "FINISHED"
