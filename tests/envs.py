@@ -99,3 +99,24 @@ class MemoryEnv(_Base):
                 self.ended[e] = True
             self.t[e] += 1
         return self._frames(), rew, term, np.zeros(n, dtype=bool)
+
+
+def bookkeeping_config(study: str, episodes: int, checkpoint_every: int = 1):
+    """A run on ``CueEnv(2)`` that makes no updates: for tests of a run's bookkeeping
+    (checkpoints, metrics, how it ends), not of its learning."""
+    from pongexp.config import make_config
+
+    return make_config(
+        dict(
+            study=study,
+            num_envs=2,
+            episodes=episodes,
+            total_steps=0,
+            batch_size=16,
+            replay_size=400,
+            learning_starts=10**6,  # no updates
+            checkpoint_every=checkpoint_every,
+            log_every=10**9,
+            register_model=False,
+        )
+    )

@@ -214,22 +214,9 @@ def test_in_memory_sqlite_is_refused(uri, cli_env, tmp_path):
 
 # --- 4. checkpoint pointers -------------------------------------------------------------------
 def _cue_cfg(episodes: int = 4):
-    from pongexp.config import make_config
+    from envs import bookkeeping_config
 
-    return make_config(
-        dict(
-            study="ckpt",
-            num_envs=2,
-            episodes=episodes,
-            total_steps=0,
-            batch_size=16,
-            replay_size=400,
-            learning_starts=10**6,  # no updates: these tests are about the bookkeeping
-            checkpoint_every=1,
-            log_every=10**9,
-            register_model=False,
-        )
-    )
+    return bookkeeping_config("ckpt", episodes)
 
 
 def _train(cfg, uri):

@@ -13,10 +13,9 @@ import signal
 
 import pytest
 import sqlalchemy
-from envs import CueEnv
+from envs import CueEnv, bookkeeping_config
 from mlflow.tracking import MlflowClient
 
-from pongexp.config import make_config
 from pongexp.runtime import Terminated, stop_signals, uninterrupted
 from pongexp.tracking import RunTracker
 from pongexp.train import Trainer
@@ -59,20 +58,7 @@ def test_sigterm_is_restored_and_nothing_is_left_pending():
 
 
 def _cfg(episodes: int):
-    return make_config(
-        dict(
-            study="signals",
-            num_envs=2,
-            episodes=episodes,
-            total_steps=0,
-            batch_size=16,
-            replay_size=400,
-            learning_starts=10**6,
-            checkpoint_every=2,
-            log_every=10**9,
-            register_model=False,
-        )
-    )
+    return bookkeeping_config("signals", episodes, checkpoint_every=2)
 
 
 @contextlib.contextmanager
