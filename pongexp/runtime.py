@@ -23,7 +23,10 @@ class Terminated(KeyboardInterrupt):
     kept, a tuning trial re-queued)."""
 
 
-class _Shield(threading.local):
+class _Shield:
+    """The main thread's place in ``uninterrupted`` blocks (only it receives signals, and
+    the blocks change nothing elsewhere, so one instance serves)."""
+
     depth = 0  # how deep in ``uninterrupted`` blocks the main thread is
     pending: KeyboardInterrupt | None = None  # the interrupt that came while inside one
 
