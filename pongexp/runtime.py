@@ -119,6 +119,24 @@ def native_bf16(device) -> bool:
     return any(getattr(torch.cpu, name, lambda: False)() for name in CPU_BF16_CHECKS)
 
 
+def cpu_name() -> str:
+    """This machine's CPU as ``lscpu`` names it (``/proc/cpuinfo``'s model name), with
+    whether it does bf16 in hardware: what a run's wall time and precision depend on."""
+    import platform
+
+    import torch
+
+    model = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as info:
+            names = [line.split(":", 1)[1].strip() for line in info if line[:10] == "model name"]
+        model = names[0] if names else model
+    except OSError:
+        pass
+    bf16 = "yes" if native_bf16(torch.device("cpu")) else "no"
+    return f"{model} (bf16 in hardware: {bf16})"
+
+
 def resolve_precision(name: str, device) -> str:
     """The precision a run computes in: ``auto`` is bf16 where ``device`` has it in hardware
     (``native_bf16``), else fp32; ``fp32`` and ``bf16`` are taken as asked."""

@@ -23,6 +23,7 @@ from pongexp.runtime import (
     StopTraining,
     Terminated,
     TrainingDiverged,
+    cpu_name,
     native_bf16,
     resolve_device,
     stop_signals,
@@ -329,14 +330,15 @@ class Trainer:
         return True
 
     def _tag_compute(self) -> None:
-        """Tag how this run computes: its torch thread count (``pongexp.torch_threads``) and
-        precision (``pongexp.precision``, ``auto`` resolved); a resume that differs appends
-        its value (``2, then 1``). With the seed they decide the run bit for bit: kernels
-        split their sums by thread, so another count rounds differently from the first update
-        on and the run takes its own course."""
+        """Tag how this run computes: its torch thread count (``pongexp.torch_threads``),
+        precision (``pongexp.precision``, ``auto`` resolved) and CPU (``pongexp.cpu``); a
+        resume that differs appends its value (``2, then 1``). With the seed they decide the
+        run bit for bit: kernels split their sums by thread, so another count rounds
+        differently from the first update on and the run takes its own course."""
         now = {
             "pongexp.torch_threads": str(torch.get_num_threads()),
             "pongexp.precision": self.learner.precision,
+            "pongexp.cpu": cpu_name(),
         }
         tags = self.tracker.client.get_run(self.tracker.run_id).data.tags
         changed = {}

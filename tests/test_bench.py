@@ -67,6 +67,7 @@ def test_a_baseline_with_other_sequences_gets_its_own_update_figure(capsys, monk
     bf16_in_hardware(monkeypatch, present)
     p = "bf16" if present else "fp32"
     study = load_study(str(REPO / "studies" / "fast.toml"))
+    study = dataclasses.replace(study, base={**study.base, "precision": "auto"})
     baseline = dataclasses.replace(study, name="seq16", base={**study.base, "seq_len": 16})
     run_bench(study, {"num_envs": 2}, num_envs=2, seconds=0.05, baseline=baseline)
     assert ("lstm", p, 64, 16) in measured and ("lstm", p, 64, 8) in measured

@@ -12,6 +12,7 @@ from conftest import REPO, pongexp_cmd
 from mlflow.tracking import MlflowClient
 
 from pongexp.config import load_study
+from pongexp.runtime import cpu_name
 from pongexp.train import train
 
 pytestmark = pytest.mark.slow
@@ -109,6 +110,8 @@ def test_same_seed_and_threads_give_the_same_run(store):
     tags = [c.get_run(r.run_id).data.tags for r in (a, b)]
     assert {t["pongexp.torch_threads"] for t in tags} == {str(torch.get_num_threads())}
     assert {t["pongexp.precision"] for t in tags} == {"fp32"}  # how it computed, tagged
+    assert {t["pongexp.cpu"] for t in tags} == {cpu_name()}
+    assert cpu_name().endswith(("(bf16 in hardware: yes)", "(bf16 in hardware: no)"))
 
 
 def _wait_for_checkpoint(root: Path, proc, timeout=240):
