@@ -22,6 +22,9 @@ from pathlib import Path
 DEFAULT_STORAGE = "journal:optuna.journal"
 HEARTBEAT_S = 20
 GRACE_S = 60
+# the most connections one process holds to a PostgreSQL queue: no pool, so one for its
+# requests and one for the heartbeat thread, and none while idle
+CONNECTIONS_PER_PROCESS = 2
 # user attribute of an enqueued trial holding the params it was enqueued with (Optuna keeps
 # them only in a private system attribute)
 QUEUED_PARAMS = "queued_params"
@@ -71,9 +74,13 @@ def open_storage(url: str | None = None, read_only: bool = False):
                 grace_period=GRACE_S,
                 heartbeat_stale_trial_callback=RetryHeartbeatStaleTrialCallback(max_retry=3),
             )
-        engine = {"pool_pre_ping": True}
-        if url.startswith("postgresql"):  # fail in seconds, not after the driver's retries
-            engine["connect_args"] = {"connect_timeout": 10}
+        engine: dict = {"pool_pre_ping": True}
+        if url.startswith("postgresql"):
+            # a worker makes a request every few seconds at most: a connection per request
+            # (no pool) keeps a fleet far below the server's max_connections
+            from sqlalchemy.pool import NullPool
+
+            engine = {"poolclass": NullPool, "connect_args": {"connect_timeout": 10}}
         if read_only:
             _require_schema(url, engine)
         return RDBStorage(url, engine_kwargs=engine, **kwargs)

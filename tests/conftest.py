@@ -17,6 +17,36 @@ torch.set_num_threads(1)
 REPO = Path(__file__).resolve().parents[1]
 
 
+def _postgres_tests_left_out() -> str:
+    """Why the tests marked ``postgres`` are not run here ("" when they are): no server at
+    $PONGEXP_TEST_PG outside CI. Under CI (``CI=true``) they run, and a missing server fails
+    them: a silent skip there would hide the scale-out tests."""
+    from backends import PG, postgres_unreachable
+
+    if os.environ.get("CI") == "true":
+        return ""
+    why = postgres_unreachable()
+    return why and f"needs PostgreSQL at {PG} ($PONGEXP_TEST_PG): {why}"
+
+
+def pytest_collection_modifyitems(config, items):
+    if not _postgres_tests_left_out():
+        return
+    left_out = [item for item in items if "postgres" in item.keywords]
+    if left_out:
+        config.hook.pytest_deselected(items=left_out)
+        items[:] = [item for item in items if "postgres" not in item.keywords]
+
+
+def pytest_terminal_summary(terminalreporter):
+    why = _postgres_tests_left_out()
+    if why:  # one line for all of them
+        terminalreporter.write_line(
+            f"SKIPPED the PostgreSQL tests (-m postgres): {why}; "
+            "`bash .ci/postgres` (as root) installs and starts one"
+        )
+
+
 def bf16_in_hardware(monkeypatch, present: bool) -> None:
     """Make this CPU look as if it had (or lacked) bf16 arithmetic, for ``precision = "auto"``."""
     from pongexp.runtime import CPU_BF16_CHECKS

@@ -9,12 +9,12 @@ import time
 
 import optuna
 import pytest
-from backends import stores
+from backends import SERVER_CONNECTIONS, connections, stores
 from conftest import pongexp_cmd
 from mlflow.tracking import MlflowClient
 from optuna.trial import TrialState
 
-from pongexp.workqueue import StorageError, open_storage
+from pongexp.workqueue import CONNECTIONS_PER_PROCESS, StorageError, open_storage
 
 pytestmark = pytest.mark.slow
 
@@ -81,7 +81,7 @@ def runs(s):
     return c, c.search_runs([exp.experiment_id])
 
 
-@pytest.fixture(params=["local", "postgres"])
+@pytest.fixture(params=["local", pytest.param("postgres", marks=pytest.mark.postgres)])
 def backend(request, tmp_path):
     with stores(request.param, tmp_path) as s:
         yield s
@@ -164,6 +164,39 @@ def test_kill_9_of_a_worker_then_grid_again_finishes(backend, tmp_path):
     assert steps == [0, 1, 2]
     states = [t.state for t in trials(backend) if t.user_attrs["cell"] == victim[2]]
     assert states.count(TrialState.COMPLETE) == 1 and TrialState.FAIL in states
+
+
+@pytest.mark.postgres
+def test_a_grid_of_four_workers_stays_within_the_connection_bound(tmp_path):
+    # every process of a grid holds at most CONNECTIONS_PER_PROCESS to the Optuna database,
+    # and the mlflow server its pool; sampled from pg_stat_activity while the grid runs
+    study = write_study(tmp_path)
+    workers = 4
+    with stores("postgres", tmp_path) as s:
+        optuna_db, mlflow_db = s.databases
+        proc = subprocess.Popen(
+            grid_cmd(study, s, workers=workers),
+            cwd=tmp_path,
+            env=env(),
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+        peak = {optuna_db: 0, mlflow_db: 0}
+        t0 = time.time()
+        while proc.poll() is None and time.time() - t0 < 600:
+            for name, count in connections(s.databases).items():
+                peak[name] = max(peak[name], count)
+            time.sleep(0.1)
+        out = proc.communicate(timeout=60)[0]
+    assert proc.returncode == 0, out[-3000:]
+    print(
+        f"grid of {workers} workers: peak {peak[optuna_db]} Optuna connections "
+        f"(bound {(workers + 1) * CONNECTIONS_PER_PROCESS}), {peak[mlflow_db]} MLflow server "
+        f"connections (bound {SERVER_CONNECTIONS})"
+    )
+    assert 1 <= peak[optuna_db] <= (workers + 1) * CONNECTIONS_PER_PROCESS
+    assert 1 <= peak[mlflow_db] <= SERVER_CONNECTIONS
 
 
 def _has_experiment(s):

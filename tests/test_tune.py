@@ -442,7 +442,7 @@ def test_no_tune_table_is_a_config_error(tmp_path):
         parse_tune_table(load_study(p))
 
 
-@pytest.mark.parametrize("kind", ["local", "postgres"])
+@pytest.mark.parametrize("kind", ["local", pytest.param("postgres", marks=pytest.mark.postgres)])
 def test_two_workers_share_one_study(kind, tmp_path, monkeypatch):
     # local: journal file + SQLite; postgres: Optuna RDB (heartbeats) + an MLflow server on PG
     monkeypatch.chdir(tmp_path)  # a SQLite store keeps its artifacts under ./mlruns
