@@ -16,6 +16,7 @@ from typing import Annotated, Any
 
 import typer
 
+from pongexp.cell_lock import CellBusy
 from pongexp.checkpoint import CheckpointError
 from pongexp.config import ConfigError, RunConfig, check_study_name, load_study, parse_override
 from pongexp.runtime import Terminated
@@ -30,7 +31,7 @@ app = typer.Typer(
 
 MAX_GAME_SEED = 2**31 - 2**20  # ALE seeds are int32; game i of a batch gets seed + i
 
-USER_ERRORS: tuple[type[Exception], ...] = (ConfigError, CheckpointError)
+USER_ERRORS: tuple[type[Exception], ...] = (ConfigError, CheckpointError, CellBusy)
 
 
 # the other errors a user can fix, by module: only a module that was imported can have raised

@@ -16,6 +16,7 @@ import warnings
 from pathlib import Path
 from typing import Any
 
+from pongexp import cell_lock
 from pongexp.config import RunConfig
 from pongexp.runtime import uninterrupted
 
@@ -260,17 +261,39 @@ class RunTracker:
         self.started = False  # whether this process started (or resumed) the run
         self._found = None
         self._last_step: dict[str, int] = {}
+        sqlite = sqlite_path(self.uri)
+        store = str(sqlite.resolve()) if sqlite is not None else self.uri
+        self._lock = cell_lock.lock_path(store, cfg.study, cfg.cell_key)
 
     def find(self) -> str:
-        """Look for the cell's run, writing nothing. Returns "new", "resume" or "finished"."""
-        run = find_run(self.client, self.exp_id, self.cfg.cell_key)
+        """Take the cell (``cell_lock``: one process trains it at a time, CellBusy when
+        another does) and look for its run, writing nothing. Returns "new", "resume" or
+        "finished" (then the cell is let go at once)."""
+        what = f"cell {self.cfg.run_name} of study {self.cfg.study!r}"
+        cell_lock.acquire(self._lock, what)
+        try:
+            run = find_run(self.client, self.exp_id, self.cfg.cell_key)
+            if run is not None and run.info.status == "RUNNING":
+                cell_lock.check_holder(run.data.tags, f"{what} (run {run.info.run_id})")
+        except BaseException:
+            self.release()
+            raise
         self._found = run
         if run is None:
             self.run_id, self.status = "", "new"
         else:
             self.run_id = run.info.run_id
             self.status = "finished" if run.info.status == "FINISHED" else "resume"
+        if self.status == "finished":
+            self.release()
         return self.status
+
+    def release(self) -> None:
+        """Let go of the cell (its run has ended, or was never started here)."""
+        cell_lock.release(self._lock)
+
+    def _holder_tags(self) -> dict[str, str]:
+        return {cell_lock.HOLDER_TAG: cell_lock.holder(), cell_lock.HEARTBEAT_TAG: _now()}
 
     @uninterrupted()
     def start(self) -> None:
@@ -279,6 +302,7 @@ class RunTracker:
         self.started = True  # from here on the run is this process's to end, however it ends
         if self.status == "resume":
             self.client.update_run(self.run_id, status="RUNNING")
+            log_tags(self.client, self.run_id, self._holder_tags())
             for key in (f"{TAG}failure", f"{TAG}stopped"):  # how it ended before
                 if key in self._found.data.tags:
                     self.client.delete_tag(self.run_id, key)
@@ -288,6 +312,7 @@ class RunTracker:
             **cell_tags(cfg),
             f"{TAG}config_hash": cfg.config_hash,
             "mlflow.runName": cfg.run_name,
+            **self._holder_tags(),
             **{k: str(v) for k, v in self.extra_tags.items()},
         }
         commit = _git_commit()
@@ -319,12 +344,13 @@ class RunTracker:
         """Log (key, value, step, timestamp_ms) records in batches; a record whose step is not
         past what the run already holds for that key is skipped, so re-logging after a crash
         never duplicates a step."""
-        from mlflow.entities import Metric
+        from mlflow.entities import Metric, RunTag
 
         fresh = [r for r in records if r[2] > self._logged_until(r[0])]
         metrics = [Metric(k, float(v), int(ts), int(s)) for k, v, s, ts in fresh]
-        for i in range(0, len(metrics), 1000):
-            self.client.log_batch(self.run_id, metrics=metrics[i : i + 1000])
+        heartbeat = [RunTag(cell_lock.HEARTBEAT_TAG, _now())]  # the holder is alive
+        for i in range(0, max(len(metrics), 1), 1000):
+            self.client.log_batch(self.run_id, metrics=metrics[i : i + 1000], tags=heartbeat)
         for k, _, s, _ in fresh:
             self._last_step[k] = max(self._last_step.get(k, -1), s)
 
@@ -339,6 +365,7 @@ class RunTracker:
         now = int(time.time() * 1000)
         self.log_records([(k, v, 0, now) for k, v in totals.items()])
         self.client.set_terminated(self.run_id, status="FINISHED")
+        self.release()
 
     @uninterrupted()
     def fail(self, reason: str) -> None:
@@ -346,6 +373,7 @@ class RunTracker:
         if self.run_id:
             self.set_tags({f"{TAG}failure": reason[:4000]})
             self.client.set_terminated(self.run_id, status="FAILED")
+        self.release()
 
     @uninterrupted()
     def stop(self, reason: str) -> None:
@@ -353,3 +381,8 @@ class RunTracker:
         if self.run_id:
             self.set_tags({f"{TAG}stopped": reason[:4000]})
             self.client.set_terminated(self.run_id, status="KILLED")
+        self.release()
+
+
+def _now() -> str:
+    return f"{time.time():.0f}"

@@ -305,6 +305,9 @@ class Trainer:
                 if self.tracker is not None and self.tracker.started:
                     self.tracker.fail(f"{type(e).__name__}: {e}")
                 raise
+            finally:
+                if self.tracker is not None:  # the cell is free for another process
+                    self.tracker.release()
             return result
 
     @uninterrupted()

@@ -19,6 +19,8 @@ import socket
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from pongexp.cell_lock import process_start
+
 DEFAULT_STORAGE = "journal:optuna.journal"
 HEARTBEAT_S = 20
 GRACE_S = 60
@@ -112,13 +114,6 @@ def _require_schema(url: str, engine_kwargs: dict) -> None:
         raise StorageError(f"storage {url!r}: no Optuna tables yet (nothing queued yet)")
 
 
-def _proc_start(pid: int) -> str:
-    try:
-        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[19]
-    except (OSError, IndexError):
-        return ""
-
-
 def worker_threads(workers: int) -> tuple[int, dict[str, str]]:
     """Torch threads per local worker process (cores // workers, at least 1) and the
     environment to start it with, so OpenMP does not oversubscribe the cores."""
@@ -131,7 +126,7 @@ def worker_identity() -> dict[str, str]:
     pid = os.getpid()
     # written in this order, one attribute at a time: "pid" last, so a reader that sees it
     # also sees the start time it is checked against
-    return {"host": socket.gethostname(), "pid_start": _proc_start(pid), "pid": str(pid)}
+    return {"host": socket.gethostname(), "pid_start": process_start(pid), "pid": str(pid)}
 
 
 def is_alive_here(attrs: dict) -> bool | None:
@@ -141,7 +136,7 @@ def is_alive_here(attrs: dict) -> bool | None:
     if "pid_start" not in attrs:  # its worker is still writing who it is
         return None
     pid = int(attrs["pid"])
-    return _proc_start(pid) != "" and _proc_start(pid) == attrs.get("pid_start", "")
+    return process_start(pid) != "" and process_start(pid) == attrs.get("pid_start", "")
 
 
 @dataclass
