@@ -8,6 +8,7 @@ both stand on this module, which imports neither.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import subprocess
@@ -63,17 +64,55 @@ def init_store(uri: str | None = None) -> str:
         raise TrackingError(
             f"tracking URI {uri!r}: use sqlite:///PATH, postgresql://... or http://"
         )
+    existed = False
     if uri.startswith("sqlite:"):
-        _check_sqlite(uri)
+        existed = _check_sqlite(uri)
     try:
         if uri.startswith(("http:", "https:")):
             _ping_server(uri)  # MLflow itself retries an unreachable server for minutes
         elif not uri.startswith("sqlite:"):
             _ping_database(uri)  # MLflow itself retries a dead database for many seconds
+        if uri.startswith("sqlite:") and not existed:
+            _create_sqlite_store(sqlite_path(uri))
         mlflow_client(uri).search_experiments(max_results=1)
     except Exception as e:  # noqa: BLE001 - any failure here means "store unusable"
-        raise TrackingError(f"tracking store {uri!r} is not reachable: {first_line(e)}") from None
+        line = first_line(e)
+        if existed and "out-of-date database schema" not in line:
+            raise TrackingError(
+                f"tracking store {uri!r} is half-migrated ({line}): a command cut short while "
+                "it created or migrated the store leaves it so; restore a copy, or move the "
+                "file away and run again (`pongexp import` brings a study's archive back)"
+            ) from None
+        raise TrackingError(f"tracking store {uri!r} is not reachable: {line}") from None
     return uri
+
+
+CREATING = ".creating-"  # ``.NAME.creating-PID``: a store being created beside NAME
+
+
+def _create_sqlite_store(path: Path) -> None:
+    """Create and migrate a new SQLite store all at once: into a temporary file beside
+    ``path``, linked into place only when complete (a signal waits for it, and a process cut
+    short leaves no store behind, only its temporary file, removed by the next creation). If
+    another process put a store there first, that one is kept."""
+    from pongexp.cell_lock import process_start
+
+    for stale in path.parent.glob(f".{path.name}{CREATING}*"):
+        pid = stale.name.rsplit("-", 1)[1]
+        if not (pid.isdigit() and process_start(int(pid))):
+            stale.unlink(missing_ok=True)
+    tmp = path.with_name(f".{path.name}{CREATING}{os.getpid()}")
+    tmp.unlink(missing_ok=True)
+    try:
+        with uninterrupted():
+            mlflow_client(f"sqlite:///{tmp}").search_experiments(max_results=1)
+            if path.exists() and path.stat().st_size == 0:  # an empty file holds nothing
+                os.replace(tmp, path)
+            else:
+                with contextlib.suppress(FileExistsError):  # another process's store wins
+                    os.link(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 def sqlite_path(uri: str) -> Path | None:
@@ -86,7 +125,9 @@ def sqlite_path(uri: str) -> Path | None:
     return Path(raw)
 
 
-def _check_sqlite(uri: str) -> None:
+def _check_sqlite(uri: str) -> bool:
+    """Raise TrackingError unless ``uri`` names a usable SQLite file or a new one in an
+    existing folder; whether the file exists (and is not empty), creating nothing."""
     import sqlite3
 
     path = sqlite_path(uri)
@@ -99,14 +140,17 @@ def _check_sqlite(uri: str) -> None:
         raise TrackingError(f"tracking URI {uri!r}: {str(path)!r} is a folder, not a database")
     if not path.parent.is_dir():
         raise TrackingError(f"tracking URI {uri!r}: folder {str(path.parent)!r} does not exist")
+    if not path.is_file() or path.stat().st_size == 0:
+        return False
     try:  # MLflow retries an unusable file for about 100 s; sqlite3 says why at once
-        con = sqlite3.connect(str(path), timeout=5)
+        con = sqlite3.connect(f"file:{path}?mode=rw", uri=True, timeout=5)
         try:
             con.execute("pragma schema_version").fetchone()
         finally:
             con.close()
     except sqlite3.Error as e:
         raise TrackingError(f"tracking URI {uri!r}: not a usable SQLite database: {e}") from None
+    return True
 
 
 def _ping_server(uri: str, timeout: float = 10.0) -> None:
