@@ -50,7 +50,7 @@ def open_storage(url: str | None = None, read_only: bool = False):
 
     import optuna
     from optuna.storages import JournalStorage, RDBStorage, RetryHeartbeatStaleTrialCallback
-    from optuna.storages.journal import JournalFileBackend
+    from optuna.storages.journal import JournalFileBackend, JournalFileSymlinkLock
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     warnings.filterwarnings("ignore", category=optuna.exceptions.ExperimentalWarning)
@@ -66,7 +66,8 @@ def open_storage(url: str | None = None, read_only: bool = False):
                 raise StorageError(
                     f"storage {url!r}: {str(path)!r} does not exist (nothing queued yet)"
                 )
-            return JournalStorage(JournalFileBackend(str(path)))
+            lock = RepairingLock(JournalFileSymlinkLock(str(path)), path)
+            return JournalStorage(JournalFileBackend(str(path), lock_obj=lock))
         if "://" not in url:
             raise StorageError(f"storage {url!r}: use journal:PATH or postgresql://...")
         kwargs: dict = {"skip_table_creation": True} if read_only else {}
@@ -91,6 +92,63 @@ def open_storage(url: str | None = None, read_only: bool = False):
     except Exception as e:  # noqa: BLE001 - any failure here means "storage unusable"
         first = (str(e).strip().splitlines() or [type(e).__name__])[0]
         raise StorageError(f"storage {url!r} is not reachable: {first[:200]}") from None
+
+
+class RepairingLock:
+    """Optuna's journal lock, which also drops a last record cut short by a crash before the
+    holder appends: every committed record ends with a newline and is written under this
+    lock, so a last line without one was never committed, and the next record glued onto it
+    would make both unreadable (and every record after them, for every reader). The cut
+    bytes are kept in ``PATH.cut``."""
+
+    def __init__(self, lock, path: Path):
+        self.lock, self.path = lock, path
+
+    def acquire(self) -> bool:
+        got = self.lock.acquire()
+        drop_cut_record(self.path)
+        return got
+
+    def release(self) -> None:
+        self.lock.release()
+
+
+def drop_cut_record(path: Path) -> int:
+    """Cut ``path`` back to its last newline, appending what was cut to ``PATH.cut``; returns
+    how many bytes were cut (0 when the file ends with a whole record, or is empty)."""
+    import sys
+
+    try:
+        f = open(path, "rb+")
+    except FileNotFoundError:
+        return 0
+    with f:
+        size = f.seek(0, os.SEEK_END)
+        end = size
+        while end > 0:  # back to the last newline, a block at a time
+            start = max(0, end - 65536)
+            f.seek(start)
+            block = f.read(end - start)
+            at = block.rfind(b"\n")
+            if at >= 0:
+                end = start + at + 1
+                break
+            end = start
+        if end == size:
+            return 0
+        f.seek(end)
+        cut = f.read()
+        with open(f"{path}.cut", "ab") as kept:
+            kept.write(cut + b"\n")
+        f.truncate(end)
+        f.flush()
+        os.fsync(f.fileno())
+    print(
+        f"storage {str(path)!r}: dropped a last record cut short by a crash ({len(cut)} bytes, "
+        f"kept in {str(path)}.cut)",
+        file=sys.stderr,
+    )
+    return len(cut)
 
 
 def _require_schema(url: str, engine_kwargs: dict) -> None:

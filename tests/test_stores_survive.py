@@ -46,3 +46,28 @@ def test_a_half_migrated_store_is_named_so_with_what_to_do(tmp_path):
         init_store(f"sqlite:///{db}")
     assert "\n" not in str(e.value)
     assert db.stat().st_size > 0  # left as it was, for the user to restore or move
+
+
+def test_a_journal_whose_last_record_was_cut_keeps_every_record_after_it(tmp_path):
+    import optuna
+
+    from pongexp.workqueue import open_storage
+
+    journal = tmp_path / "optuna.journal"
+    url = f"journal:{journal}"
+    optuna.create_study(study_name="q", storage=open_storage(url)).enqueue_trial(
+        {"x": 1.0}, user_attrs={"n": 1}
+    )
+    cut = b'{"op_code":5,"worker_id":"w-1","trial_id":0,"us'  # a crash mid-record
+    with open(journal, "ab") as f:
+        f.write(cut)
+    optuna.load_study(study_name="q", storage=open_storage(url)).enqueue_trial(
+        {"x": 2.0}, user_attrs={"n": 2}
+    )
+    optuna.load_study(study_name="q", storage=open_storage(url)).enqueue_trial(
+        {"x": 3.0}, user_attrs={"n": 3}
+    )
+    again = optuna.load_study(study_name="q", storage=open_storage(url, read_only=True))
+    assert [t.user_attrs["n"] for t in again.get_trials()] == [1, 2, 3]
+    assert (tmp_path / "optuna.journal.cut").read_bytes() == cut + b"\n"  # kept aside
+    assert journal.read_bytes().endswith(b"}\n")
