@@ -41,9 +41,11 @@ grid: setup
 archive: setup
 	$(BIN)/pongexp export $(STUDY) "$(ARCHIVE)"
 
+# the whole pipeline in minutes: studies/demo.toml's four cells on 2 workers, then the report
+# on 16 test games per model
 demo: setup
 	$(BIN)/pongexp grid studies/demo.toml --workers 2
-	$(BIN)/pongexp report studies/demo.toml
+	$(BIN)/pongexp report studies/demo.toml --games 16
 
 # like grid: the trials (and their parent run) of earlier machines come in from ARCHIVE first
 tune: setup
