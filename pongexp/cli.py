@@ -453,6 +453,18 @@ def bench(
     run_bench(load_study(study), _overrides(set_), num_envs, seconds, base)
 
 
+@app.command("config")
+def config_fields(
+    markdown: Annotated[
+        bool, typer.Option("--markdown", help="as docs/configuration.md (a Markdown table)")
+    ] = False,
+) -> None:
+    """Every run config field with its default, values, unit and meaning."""
+    from pongexp.config_docs import render_markdown, render_text
+
+    typer.echo(render_markdown() if markdown else render_text(), nl=False)
+
+
 def main() -> None:  # pragma: no cover - console entry point
     app()
 

@@ -27,84 +27,315 @@ class ConfigError(ValueError):
     """A bad configuration value; the message is one line naming the key."""
 
 
-def _choice(*options: str) -> dict[str, Any]:
-    return {"choices": options}
+def _doc(doc: str, unit: str = "", values: str = "") -> dict[str, Any]:
+    """A field's one-line meaning, its unit and, where no check below gives it, the values it
+    takes: what ``pongexp config`` and docs/configuration.md show (``pongexp.config_docs``)."""
+    return {"doc": doc, "unit": unit, "values": values}
 
 
-def _range(lo: float | None = None, hi: float | None = None, *, lo_open: bool = False):
-    return {"lo": lo, "hi": hi, "lo_open": lo_open}
+def _choice(*options: str, doc: str = "") -> dict[str, Any]:
+    return {"choices": options, **_doc(doc)}
+
+
+def _range(
+    lo: float | None = None,
+    hi: float | None = None,
+    *,
+    lo_open: bool = False,
+    doc: str = "",
+    unit: str = "",
+) -> dict[str, Any]:
+    return {"lo": lo, "hi": hi, "lo_open": lo_open, **_doc(doc, unit)}
+
+
+MAX_SEED = 20_000  # ALE seeds are int32: the trainer seeds game i with seed * 100_003 + ...
+MAX_REPLAY = 50_000_000  # ~256 GB of frames at 80x64
 
 
 @dataclass(frozen=True)
 class RunConfig:
-    """Every knob of one training run. Defaults are the paper's settings (DESIGN.md)."""
+    """Every knob of one training run; the defaults are the paper's settings. Each field's
+    metadata holds its meaning, unit and range (``_doc``, ``_range``, ``_choice``)."""
 
     # identity of the cell
-    study: str = "paper"
-    algorithm: str = field(default="dqn", metadata=_choice("dqn", "sarsa"))
-    memory: str = field(default="none", metadata=_choice("none", "lstm"))
-    seed: int = field(default=0, metadata=_range(0))
+    study: str = field(
+        default="paper",
+        metadata=_doc(
+            "the study the run belongs to: its MLflow experiment and its folder under "
+            "mlartifacts/ and reports/ (a study file's [study] name)",
+            values="letters, digits, _ . - (at most 100)",
+        ),
+    )
+    algorithm: str = field(
+        default="dqn",
+        metadata=_choice(
+            "dqn",
+            "sarsa",
+            doc="the bootstrap action a′ of the TD target: argmax (DQN) or Deep SARSA's",
+        ),
+    )
+    memory: str = field(
+        default="none",
+        metadata=_choice(
+            "none", "lstm", doc="the network's core: FC-256 or LSTM-256 (replay of sequences)"
+        ),
+    )
+    seed: int = field(
+        default=0,
+        metadata=_range(
+            0, MAX_SEED, doc="seeds the games, the networks, ε-greedy and replay sampling"
+        ),
+    )
 
     # environment (ALE v5 protocol by default)
-    game: str = "pong"
-    num_envs: int = field(default=1, metadata=_range(1, 256))
-    frame_skip: int = field(default=4, metadata=_range(1, 16))
-    repeat_action_probability: float = field(default=0.25, metadata=_range(0.0, 1.0))
-    max_episode_frames: int = field(default=108_000, metadata=_range(1))
-    noop_max: int = field(default=0, metadata=_range(0))
-    frame_stack: int = field(default=4, metadata=_range(1, 16))
+    game: str = field(
+        default="pong", metadata=_doc("the Atari game", values="an ALE ROM id (pong, breakout)")
+    )
+    num_envs: int = field(
+        default=1,
+        metadata=_range(1, 256, doc="games stepped together in one vector env", unit="games"),
+    )
+    frame_skip: int = field(
+        default=4,
+        metadata=_range(
+            1, 16, doc="emulator frames per agent step (the action repeats)", unit="frames"
+        ),
+    )
+    repeat_action_probability: float = field(
+        default=0.25,
+        metadata=_range(
+            0.0,
+            1.0,
+            doc="sticky actions: chance that the emulator repeats the previous action instead",
+            unit="probability",
+        ),
+    )
+    max_episode_frames: int = field(
+        default=108_000,
+        metadata=_range(
+            1, doc="an episode is cut (truncated) after this many emulator frames", unit="frames"
+        ),
+    )
+    noop_max: int = field(
+        default=0,
+        metadata=_range(
+            0, doc="up to this many no-op actions at each episode start (0: none)", unit="actions"
+        ),
+    )
+    frame_stack: int = field(
+        default=4,
+        metadata=_range(1, 16, doc="frames stacked into one observation", unit="frames"),
+    )
 
-    # budget: stop at whichever comes first; 0 disables a limit
-    episodes: int = field(default=400, metadata=_range(0))
-    total_steps: int = field(default=0, metadata=_range(0))
-    # or once the mean reward of the last `stop_window` episodes reaches `stop_reward`
-    stop_reward: float = math.inf
-    stop_window: int = field(default=20, metadata=_range(1))
+    # budget: stop at whichever comes first
+    episodes: int = field(
+        default=400,
+        metadata=_range(
+            0,
+            doc="stop after this many episodes, all games together (0: no limit)",
+            unit="episodes",
+        ),
+    )
+    total_steps: int = field(
+        default=0,
+        metadata=_range(
+            0,
+            doc="stop after this many agent steps, all games together (0: no limit)",
+            unit="agent steps",
+        ),
+    )
+    stop_reward: float = field(
+        default=math.inf,
+        metadata=_doc(
+            "stop once the mean reward of the last stop_window episodes reaches this",
+            unit="points (agent − opponent)",
+            values="a number (inf: no target)",
+        ),
+    )
+    stop_window: int = field(
+        default=20,
+        metadata=_range(1, doc="episodes averaged for stop_reward", unit="episodes"),
+    )
 
     # learning
-    gamma: float = field(default=0.99, metadata=_range(0.0, 1.0))
-    n_step: int = field(default=1, metadata=_range(1, 20))  # 1: the paper's one-step target
-    lr: float = field(default=1e-4, metadata=_range(0.0, 1.0, lo_open=True))
-    loss: str = field(default="mse", metadata=_choice("mse", "huber"))
-    batch_size: int = field(default=128, metadata=_range(1))
-    replay_size: int = field(default=10_000, metadata=_range(16))
-    learning_starts: int = field(default=128, metadata=_range(0))
-    train_every: int = field(default=1, metadata=_range(1))
-    target_update: int = field(default=0, metadata=_range(0))
-    sarsa_next_action: str = field(
-        default="epsilon_greedy", metadata=_choice("epsilon_greedy", "stored")
+    gamma: float = field(
+        default=0.99, metadata=_range(0.0, 1.0, doc="discount per agent step", unit="factor")
     )
-    grad_clip: float = field(default=0.0, metadata=_range(0.0))
+    n_step: int = field(
+        default=1,
+        metadata=_range(
+            1,
+            20,
+            doc="rewards summed into a target before it bootstraps (1: the paper's one-step)",
+            unit="agent steps",
+        ),
+    )
+    lr: float = field(
+        default=1e-4, metadata=_range(0.0, 1.0, lo_open=True, doc="Adam's learning rate")
+    )
+    loss: str = field(
+        default="mse",
+        metadata=_choice("mse", "huber", doc="TD loss: squared error (the paper) or Huber"),
+    )
+    batch_size: int = field(
+        default=128,
+        metadata=_range(
+            1,
+            doc="loss-bearing steps per update (LSTM: batch_size // seq_len sequences)",
+            unit="transitions",
+        ),
+    )
+    replay_size: int = field(
+        default=10_000,
+        metadata=_range(
+            16,
+            MAX_REPLAY,
+            doc="replay capacity over all games (replay_size // num_envs each), one frame each",
+            unit="entries",
+        ),
+    )
+    learning_starts: int = field(
+        default=128,
+        metadata=_range(0, doc="agent steps before the first update", unit="agent steps"),
+    )
+    train_every: int = field(
+        default=1,
+        metadata=_range(
+            1,
+            doc="agent steps (all games) per update: 8 games, train_every 4 = 2 updates a step",
+            unit="agent steps",
+        ),
+    )
+    target_update: int = field(
+        default=0,
+        metadata=_range(
+            0,
+            doc="agent steps between target-net syncs (0: at each episode start, the paper)",
+            unit="agent steps",
+        ),
+    )
+    sarsa_next_action: str = field(
+        default="epsilon_greedy",
+        metadata=_choice(
+            "epsilon_greedy",
+            "stored",
+            doc="Deep SARSA's a′: ε-greedy at update time (the paper) or the action taken in s′",
+        ),
+    )
+    grad_clip: float = field(
+        default=0.0,
+        metadata=_range(0.0, doc="clip the gradient's L2 norm to this (0: no clipping)"),
+    )
 
     # exploration: linear schedule over agent steps
-    eps_start: float = field(default=1.0, metadata=_range(0.0, 1.0))
-    eps_end: float = field(default=0.02, metadata=_range(0.0, 1.0))
-    eps_decay_steps: int = field(default=200_000, metadata=_range(1))
+    eps_start: float = field(
+        default=1.0, metadata=_range(0.0, 1.0, doc="ε at the first step", unit="probability")
+    )
+    eps_end: float = field(
+        default=0.02,
+        metadata=_range(
+            0.0, 1.0, doc="ε from the end of the decay on (at most eps_start)", unit="probability"
+        ),
+    )
+    eps_decay_steps: int = field(
+        default=200_000,
+        metadata=_range(
+            1, doc="agent steps over which ε falls linearly to eps_end", unit="agent steps"
+        ),
+    )
 
     # recurrent replay (memory = "lstm")
-    seq_len: int = field(default=8, metadata=_range(1))
-    burn_in: int = field(default=4, metadata=_range(0))
+    seq_len: int = field(
+        default=8,
+        metadata=_range(1, doc="loss-bearing steps of a replayed sequence", unit="agent steps"),
+    )
+    burn_in: int = field(
+        default=4,
+        metadata=_range(
+            0,
+            doc="steps unrolled before them from the stored LSTM state, without loss",
+            unit="agent steps",
+        ),
+    )
 
     # compute
-    device: str = field(default="auto", metadata=_choice("auto", "cpu", "cuda"))
-    # "auto": bf16 autocast where the hardware does bf16 (AMX, AVX512-BF16, CUDA), else fp32
-    precision: str = field(default="fp32", metadata=_choice("fp32", "bf16", "auto"))
-    torch_threads: int = field(default=0, metadata=_range(0))
-    compile: bool = False  # torch.compile the update's forward passes (README "Speed")
+    device: str = field(
+        default="auto",
+        metadata=_choice(
+            "auto", "cpu", "cuda", doc="where torch runs (auto: CUDA if torch sees a GPU)"
+        ),
+    )
+    precision: str = field(
+        default="fp32",
+        metadata=_choice(
+            "fp32",
+            "bf16",
+            "auto",
+            doc="bf16 autocast or fp32; auto: bf16 where the hardware does it (AMX, "
+            "AVX512-BF16, CUDA), fp32 elsewhere",
+        ),
+    )
+    torch_threads: int = field(
+        default=0,
+        metadata=_range(
+            0,
+            doc="torch threads (0: torch's default; a grid's worker: cores / workers)",
+            unit="threads",
+        ),
+    )
+    compile: bool = field(
+        default=False,
+        metadata=_doc("torch.compile the update's forward passes (docs/measurements.md)"),
+    )
 
     # bookkeeping
-    checkpoint_every: int = field(default=10, metadata=_range(1))
-    # also checkpoint (and so flush the metrics) at the first episode end this many minutes
-    # after the last checkpoint (0: only every `checkpoint_every` episodes)
-    checkpoint_minutes: float = field(default=10.0, metadata=_range(0.0))
-    log_every: int = field(default=1000, metadata=_range(1))
-    register_model: bool = True
+    checkpoint_every: int = field(
+        default=10,
+        metadata=_range(
+            1, doc="checkpoint, and write the metrics to MLflow, every this many", unit="episodes"
+        ),
+    )
+    checkpoint_minutes: float = field(
+        default=10.0,
+        metadata=_range(
+            0.0,
+            doc="also checkpoint at the first episode end this long after the last (0: off)",
+            unit="minutes",
+        ),
+    )
+    log_every: int = field(
+        default=1000,
+        metadata=_range(
+            1, doc="step metrics (loss, q_mean, epsilon, ...) every this many", unit="agent steps"
+        ),
+    )
+    register_model: bool = field(
+        default=True,
+        metadata=_doc("register the run's net in the Model Registry (tuning trials: false)"),
+    )
 
-    # evaluation during training: `eval_games` greedy games on their own env every
-    # `eval_every` agent steps (0: never); register the final net (the paper) or the best one
-    eval_every: int = field(default=0, metadata=_range(0))
-    eval_games: int = field(default=8, metadata=_range(1, 1000))
-    register: str = field(default="final", metadata=_choice("final", "best"))
+    # evaluation during training
+    eval_every: int = field(
+        default=0,
+        metadata=_range(
+            0,
+            doc="play eval_games greedy games on an env of its own every this many, and at the "
+            "end (0: never)",
+            unit="agent steps",
+        ),
+    )
+    eval_games: int = field(
+        default=8,
+        metadata=_range(1, 1000, doc="greedy games per evaluation during training", unit="games"),
+    )
+    register: str = field(
+        default="final",
+        metadata=_choice(
+            "final",
+            "best",
+            doc="the net registered: the final one (the paper) or the best-evaluated snapshot",
+        ),
+    )
 
     # --- derived -------------------------------------------------------------------------
     @property
@@ -170,8 +401,6 @@ def _check_value(key: str, value: Any) -> Any:
 
 
 STUDY_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,99}")
-MAX_SEED = 20_000  # ALE seeds are int32: the trainer seeds game i with seed * 100_003 + ...
-MAX_REPLAY = 50_000_000  # ~256 GB of frames at 80x64
 
 
 def check_study_name(name: Any) -> str:
@@ -187,12 +416,6 @@ def check_study_name(name: Any) -> str:
 
 def _check_runnable(cfg: RunConfig) -> None:
     """Values each field accepts alone but that cannot run."""
-    if cfg.seed > MAX_SEED:
-        raise ConfigError(f"seed: {cfg.seed} is out of range (must be <= {MAX_SEED})")
-    if cfg.replay_size > MAX_REPLAY:
-        raise ConfigError(
-            f"replay_size: {cfg.replay_size} is out of range (must be <= {MAX_REPLAY})"
-        )
     if cfg.replay_size < cfg.batch_size:
         raise ConfigError(
             f"replay_size: {cfg.replay_size} is below batch_size {cfg.batch_size} "
