@@ -480,6 +480,10 @@ def parse_override(text: str) -> tuple[str, Any]:
     key, raw = (s.strip() for s in text.split("=", 1))
     if key not in FIELDS:
         raise ConfigError(f"unknown config key {key!r}")
+    if key == "study":
+        raise ConfigError(
+            "--set study: a run's study is its file's [study] name (copy the file to name another)"
+        )
     try:
         value = tomllib.loads(f"v = {raw}")["v"]
     except tomllib.TOMLDecodeError:
@@ -517,6 +521,9 @@ class StudyConfig:
         return make_config({**self.base, **first, **(overrides or {}), "study": self.name})
 
 
+MAX_CELLS = 10_000  # a grid larger than this is a typo, not a study
+
+
 def load_study(path: str | Path) -> StudyConfig:
     """Load and validate a study TOML file."""
     p = Path(path)
@@ -540,21 +547,38 @@ def load_study(path: str | Path) -> StudyConfig:
     for table in ("study", "run", "grid", "tune"):
         if not isinstance(data.get(table, {}), dict):
             raise ConfigError(f"{table}: expected a table [{table}], got {data[table]!r}")
+    unknown = set(data.get("study", {})) - {"name"}
+    if unknown:
+        raise ConfigError(f"study: unknown key {sorted(unknown)[0]!r} (a [study] table has name)")
     name = data.get("study", {}).get("name", p.stem)
     if not isinstance(name, str) or not name:
         raise ConfigError("study.name: expected a non-empty string")
     check_study_name(name)
     base = dict(data.get("run", {}))
+    if "study" in base:
+        raise ConfigError("run.study: a run's study is the file's [study] name")
     axes: dict[str, list[Any]] = {}
     for key, values in data.get("grid", {}).items():
         if key not in FIELDS:
             raise ConfigError(f"grid: unknown config key {key!r}")
+        if key in base:
+            raise ConfigError(f"grid.{key}: also set in [run]; give it in one of them")
         if not isinstance(values, list):
             values = [values]
         if not values:
             raise ConfigError(f"grid.{key}: empty axis")
+        for i, value in enumerate(values):
+            if any(value == v and type(value) is type(v) for v in values[:i]):
+                raise ConfigError(f"grid.{key}: {value!r} is repeated (a cell is run once)")
         axes[key] = values
+    cells = math.prod(len(v) for v in axes.values())
+    if cells > MAX_CELLS:
+        raise ConfigError(f"grid: {cells:,} cells; a study has at most {MAX_CELLS:,}")
     study = StudyConfig(name, base, axes, dict(data.get("tune", {})), str(p))
     make_config({**base, "study": name})  # base values alone must be valid
-    study.cells()  # and so must every cell
+    seen: set[str] = set()
+    for cell in study.cells():  # every cell must be valid, and come once
+        if cell.cell_key in seen:
+            raise ConfigError(f"grid: cell {cell.run_name} comes twice; a cell is run once")
+        seen.add(cell.cell_key)
     return study

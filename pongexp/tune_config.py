@@ -30,6 +30,12 @@ class ParamSpace:
     step: float | int | None = None
     choices: tuple[Any, ...] = ()
 
+    def contains(self, value: Any) -> bool:
+        """Whether ``value`` lies in this dimension (its range, or among its choices)."""
+        if self.kind == "categorical":
+            return value in self.choices
+        return isinstance(value, int | float) and self.low <= value <= self.high
+
     def suggest(self, trial) -> Any:
         """Sample (or take the enqueued value of) this dimension in ``trial``."""
         if self.kind == "categorical":
@@ -237,6 +243,9 @@ def parse_tune_table(study: StudyConfig) -> TuneSpec:
         for name, value in item.items():
             if name not in names:
                 raise ConfigError(f"tune.enqueue[{i}].{name}: not in tune.space")
+            dim = next(p for p in space if p.name == name)
+            if not dim.contains(value):
+                raise ConfigError(f"tune.enqueue[{i}].{name}: {value!r} is outside tune.space")
             try:
                 study.run_config({name: value})
             except ConfigError as e:

@@ -97,3 +97,35 @@ def test_a_runs_logged_params_read_back_as_its_config():
         config_from_params({"frame_skip": "three"}, keys)
     with pytest.raises(ConfigError, match="memory: 'gru' is not one of"):
         config_from_params({"memory": "gru"}, keys)
+
+
+@pytest.mark.parametrize(
+    "text, needle",
+    [
+        ("[grid]\nseed = [0, 0]\n", r"grid.seed: 0 is repeated"),
+        ("[grid]\nlr = [1e-4, 0.0001]\n", r"grid.lr: 0.0001 is repeated"),
+        ('[study]\nnmae = "typo"\n', r"study: unknown key 'nmae'"),
+        ("[run]\nseed = 5\n[grid]\nseed = [0, 1]\n", r"grid.seed: also set in \[run\]"),
+        ('[run]\nstudy = "other"\n', r"run.study: a run's study is the file's"),
+        (
+            "[grid]\nseed = "
+            + str(list(range(101)))
+            + "\nlr = "
+            + str([i * 1e-5 + 1e-5 for i in range(100)])
+            + "\n",
+            r"grid: 10,100 cells; a study has at most 10,000",
+        ),
+    ],
+)
+def test_a_study_file_that_would_be_misread_is_refused(text, needle, tmp_path):
+    # each of these once ran something other than what the file says (a cell twice that
+    # never counted as done, a name from the file's name, a [run] value silently replaced)
+    p = tmp_path / "s.toml"
+    p.write_text(text)
+    with pytest.raises(ConfigError, match=needle):
+        load_study(p)
+
+
+def test_set_study_is_refused():
+    with pytest.raises(ConfigError, match="--set study: a run's study is its file's"):
+        parse_override("study=other")

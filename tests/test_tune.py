@@ -421,6 +421,7 @@ def test_a_trial_without_a_value_fails_with_the_reason(store, tmp_path, capsys):
         ('methods = [["dqn", "gru"]]', "", "tune.methods"),
         ("report_every = 0", "", "tune.report_every"),
         ("enqueue = [{ gamma = 0.9 }]", "", "tune.enqueue[0].gamma"),
+        ("enqueue = [{ lr = 0.5 }]", "", "tune.enqueue[0].lr"),  # outside its low..high
     ],
 )
 def test_bad_tune_table_is_one_line_naming_the_key_before_any_trial(
