@@ -138,7 +138,7 @@ def bench_train(cfg, steps: int, acting_rate: float) -> tuple[float, int]:
     # vector steps before replay can give a batch (Trainer.can_learn)
     needed = ReplayBuffer.entries_needed(*replay_margins(cfg))
     warm = max(-(-cfg.batch_size // cfg.num_envs), needed) * cfg.num_envs
-    # no evaluation games: the final one would be timed as training (it was, until 2026-12-14)
+    # no evaluation games: the final one would be timed as training
     cfg = cfg.replace(
         total_steps=steps + warm, episodes=0, learning_starts=0, eval_every=0, register="final"
     )

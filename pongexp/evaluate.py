@@ -11,9 +11,9 @@ import torch
 from pongexp.env import FrameStacker
 from pongexp.nets import HIDDEN
 
-# One torch thread for the batch-16 forward pass: on 2 cores 100 games took 33 s with 1 thread
-# and 36 s with 2 on a quiet machine, and 40 s vs 144 s beside a training run (OpenMP threads
-# spin-wait for a busy core).
+# One torch thread for the batch-16 forward pass: on 2 cores it is a little faster than two on
+# a quiet machine and several times faster beside a training run, where OpenMP threads
+# spin-wait for a busy core (docs/measurements.md).
 EVAL_THREADS = 1
 
 

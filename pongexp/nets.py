@@ -7,12 +7,13 @@ from torch import nn
 
 # Flush denormal floats to zero (FTZ/DAZ). Adam's moment estimates of weights whose gradients
 # stay tiny (most of the LSTM's input projection) sink below 1e-38, where x86 arithmetic is
-# ~100x slower: a trained run's Adam step took 10x as long, its LSTM update 1.4x (README,
-# "Speed"). Set at import, before torch starts its thread pool, whose threads inherit it.
+# ~100x slower: flushed, a trained run's Adam step is ~10x and its LSTM update ~1.4x faster
+# (docs/measurements.md). Set at import, before torch starts its thread pool, whose threads
+# inherit it.
 torch.set_flush_denormal(True)
 
 HIDDEN = 256
-CHANNELS_LAST = False  # measured by `pongexp bench`; see README "Speed"
+CHANNELS_LAST = False  # no consistent gain in `pongexp bench` (docs/measurements.md)
 
 State = tuple[torch.Tensor, torch.Tensor]
 

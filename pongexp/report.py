@@ -272,8 +272,8 @@ def plot_actions(table: pd.DataFrame) -> bytes:
     fig, (left, right) = plt.subplots(1, 2, figsize=(11, 4))
     x = np.arange(len(table))
     rate = table["changes_per_step"].to_numpy()
-    # the pooled mean lies within the seeds' range, up to rounding: clip that to 0 (seeds that
-    # played alike, e.g. demo agents that lose every game the same way, failed the report)
+    # the pooled mean lies within the seeds' range, up to rounding: clip that to 0 (when seeds
+    # play alike, e.g. agents that lose every game the same way, it falls just outside)
     low, high = table["seed_min"].to_numpy(), table["seed_max"].to_numpy()
     err = np.clip([rate - low, high - rate], 0.0, None)
     left.bar(x, rate, yerr=err, capsize=4, color="tab:blue")

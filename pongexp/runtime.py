@@ -110,8 +110,8 @@ CPU_BF16_CHECKS = ("_is_amx_tile_supported", "_is_avx512_bf16_supported")
 
 def native_bf16(device) -> bool:
     """Whether ``device`` does bf16 matrix maths in hardware: a CUDA GPU that supports it, or
-    an x86 CPU with AMX or AVX512-BF16. Elsewhere torch emulates bf16 autocast, which was
-    13-16x slower than fp32 on an AVX2-only CPU (README, "Speed")."""
+    an x86 CPU with AMX or AVX512-BF16. Elsewhere torch emulates bf16 autocast: an update
+    is 13-16x slower than in fp32 on an AVX2-only CPU (docs/measurements.md)."""
     import torch
 
     if device.type == "cuda":

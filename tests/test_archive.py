@@ -1,4 +1,4 @@
-"""Moving a study between stores (issue 12): export, import into an empty store, then grid,
+"""Moving a study between stores: export, import into an empty store, then grid,
 train, report and evaluate use the imported runs; importing twice adds nothing; a hostile
 archive is one line and writes nothing."""
 

@@ -1,7 +1,7 @@
-"""Bad input and hostile files (issue 14): no code runs from a model file, no path leaves its
-folder, every refusal is one line and a non-zero exit, nothing recorded is lost.
+"""Bad input and hostile files: no code runs from a model file, no path leaves its folder,
+every refusal is one line and a non-zero exit, nothing recorded is lost.
 
-The README's "Bad input -> what you get" table names the test of each case."""
+The table of docs/bad-input.md names the test of each case."""
 
 from __future__ import annotations
 

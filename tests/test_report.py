@@ -139,8 +139,8 @@ def test_cli_errors_for_missing_models(models, tmp_path):
 
 
 def test_action_plot_takes_seeds_that_played_alike():
-    # `make demo` (2026-12-17): its agents lost every game alike, the pooled change rate came
-    # out one rounding step below the seeds' minimum, and matplotlib refused the negative bar
+    # agents that lose every game alike: the pooled change rate comes out one rounding step
+    # below the seeds' minimum, and matplotlib refuses a negative error bar
     import pandas as pd
 
     rate = 0.1 + 0.2  # 0.30000000000000004
