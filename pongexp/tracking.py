@@ -267,14 +267,17 @@ def cell_tags(cfg: RunConfig) -> dict[str, str]:
 
 
 def find_run(client, exp_id: str, cell_key: str):
-    """The newest run of ``cell_key`` in the experiment, or None."""
+    """The run of ``cell_key`` in the experiment: its FINISHED run if it has one (a cell is
+    done once: an archive imported beside an interrupted run of the same cell brings one),
+    else its newest; None if it has none."""
     runs = client.search_runs(
         [exp_id],
         filter_string=f"tags.`{TAG}cell` = '{quoted(cell_key)}'",
-        max_results=5,
+        max_results=50,
         order_by=["attributes.start_time DESC"],
     )
-    return runs[0] if runs else None
+    finished = [r for r in runs if r.info.status == "FINISHED"]
+    return (finished or runs or [None])[0]
 
 
 def _git_commit() -> str | None:

@@ -1,5 +1,6 @@
-"""One process trains a cell at a time: a second one is refused in one line naming the first,
-and a holder that died (here, or silent on another host) is taken over."""
+"""One cell, one run, one process: a second process on a cell is refused in one line naming
+the first, a holder that died (here, or silent on another host) is taken over, and a cell
+with a finished run is done."""
 
 from __future__ import annotations
 
@@ -98,3 +99,23 @@ def test_two_train_commands_on_one_cell_one_is_refused(cli_env, store, tmp_path)
     assert f"being trained by process {first.pid} on this host" in lines[0]
     (run,) = client.search_runs([client.get_experiment_by_name("demo").experiment_id])
     assert run.info.status == "KILLED"  # the first one's, ended by its own SIGTERM
+
+
+def test_a_cell_with_a_finished_run_beside_an_interrupted_one_is_done(store):
+    # an archive imported into a store where the same cell was interrupted brings a
+    # FINISHED run beside a newer KILLED one: the cell is done, nothing trains it again
+    cfg = bookkeeping_config("lock", 1)
+    client = MlflowClient(store, store)
+    tracker = RunTracker(cfg, store)
+    tracker.open()
+    tracker.finish({})
+    finished = tracker.run_id
+    time.sleep(0.01)  # the interrupted run starts later
+    later = RunTracker(cfg, store)
+    later.find()
+    later.status = "new"
+    later.start()
+    later.stop("interrupted")
+    assert client.get_run(later.run_id).info.start_time > client.get_run(finished).info.start_time
+    again = RunTracker(cfg, store)
+    assert again.find() == "finished" and again.run_id == finished
