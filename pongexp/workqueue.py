@@ -193,6 +193,8 @@ def is_alive_here(attrs: dict) -> bool | None:
         return None
     if "pid_start" not in attrs:  # its worker is still writing who it is
         return None
+    if not str(attrs["pid"]).isdigit():  # not written by a worker of ours
+        return None
     pid = int(attrs["pid"])
     return process_start(pid) != "" and process_start(pid) == attrs.get("pid_start", "")
 
@@ -217,7 +219,7 @@ def cell_states(study) -> list[CellState]:
     best: dict[str, object] = {}
     for t in study.get_trials(deepcopy=False):
         key = t.user_attrs.get("cell")
-        if key is None:
+        if not isinstance(key, str):  # not a cell (a tuning trial), or not one of ours
             continue
         old = best.get(key)
         if old is None or (rank.get(t.state, 0), t.number) > (rank.get(old.state, 0), old.number):
@@ -229,17 +231,36 @@ def cell_states(study) -> list[CellState]:
     }
     out = []
     for key, t in best.items():
+        name = t.user_attrs.get("name", key)
+        error = t.user_attrs.get("error", "")
         out.append(
             CellState(
-                key=key,
-                name=t.user_attrs.get("name", key),
+                key=str(key),
+                name=name if isinstance(name, str) else str(key),
                 state=names.get(t.state, "failed"),
                 trial=t.number,
-                progress=t.user_attrs.get("progress", {}),
-                error=t.user_attrs.get("error", ""),
+                progress=_progress(t.user_attrs.get("progress")),
+                error=error if isinstance(error, str) else repr(error)[:200],
             )
         )
     return sorted(out, key=lambda c: c.name)
+
+
+def _progress(raw) -> dict:
+    """A trial's ``progress`` attribute as the status view reads it: ``episode`` an int and
+    ``ewma`` a finite number, each left out when the storage holds something else (any writer
+    of the storage can put any JSON there)."""
+    import math
+
+    if not isinstance(raw, dict):
+        return {}
+    out = {}
+    episode, ewma = raw.get("episode"), raw.get("ewma")
+    if isinstance(episode, int) and not isinstance(episode, bool):
+        out["episode"] = episode
+    if isinstance(ewma, int | float) and not isinstance(ewma, bool) and math.isfinite(ewma):
+        out["ewma"] = float(ewma)
+    return out
 
 
 def recover_dead_local(study) -> list[str]:

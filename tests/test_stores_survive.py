@@ -71,3 +71,25 @@ def test_a_journal_whose_last_record_was_cut_keeps_every_record_after_it(tmp_pat
     assert [t.user_attrs["n"] for t in again.get_trials()] == [1, 2, 3]
     assert (tmp_path / "optuna.journal.cut").read_bytes() == cut + b"\n"  # kept aside
     assert journal.read_bytes().endswith(b"}\n")
+
+
+def test_queue_records_of_the_wrong_shape_do_not_break_grid_status(cli_env, tmp_path):
+    # any writer of the storage can put any JSON in a trial's attributes
+    from pongexp.grid import open_queue
+
+    journal = tmp_path / "optuna.journal"
+    queue = open_queue(f"journal:{journal}", "shapes")
+    queue.enqueue_trial({}, user_attrs={"cell": "a", "name": 5, "progress": "nope"})
+    queue.enqueue_trial({}, user_attrs={"cell": [1], "name": "list-cell"})
+    queue.enqueue_trial({}, user_attrs={"cell": "c", "error": {"x": 1}})
+    running = queue.ask()  # takes the first waiting one: cell "a"
+    running.set_user_attr("progress", {"episode": "3", "ewma": "x"})
+    running.set_user_attr("host", __import__("socket").gethostname())
+    running.set_user_attr("pid_start", "1")
+    running.set_user_attr("pid", "abc")
+    study = tmp_path / "shapes.toml"
+    study.write_text('[study]\nname = "shapes"\n[run]\nepisodes = 1\n')
+    args = [*pongexp_cmd(), "grid", str(study), "--status", "--storage", f"journal:{journal}"]
+    out = subprocess.run(args, cwd=tmp_path, env=cli_env, capture_output=True, text=True)
+    assert out.returncode == 0 and "Traceback" not in out.stderr, out.stderr[-2000:]
+    assert "running  5" not in out.stdout and "running  a " in out.stdout, out.stdout
