@@ -30,6 +30,7 @@ app = typer.Typer(
 )
 
 MAX_GAME_SEED = 2**31 - 2**20  # ALE seeds are int32; game i of a batch gets seed + i
+MAX_GAMES = 100_000  # test games per model: about a week of play on one core
 
 USER_ERRORS: tuple[type[Exception], ...] = (ConfigError, CheckpointError, CellBusy)
 
@@ -278,7 +279,7 @@ def tune_check(
     steps: Annotated[
         int | None, typer.Option(min=1, help="agent steps per run (default: the [tune] budget)")
     ] = None,
-    games: Annotated[int, typer.Option(min=1, help="test games per model")] = 100,
+    games: Annotated[int, typer.Option(min=1, max=MAX_GAMES, help="test games per model")] = 100,
     workers: Annotated[int, typer.Option(min=1, help="local worker processes")] = 1,
     out: Annotated[str | None, typer.Option(help="output folder (default results/STUDY)")] = None,
     storage: StorageOpt = None,
@@ -314,7 +315,7 @@ def evaluate(
             help="e.g. models:/pong-sarsa-lstm/3; runs:/RUN_ID plays that run's latest checkpoint"
         ),
     ],
-    games: Annotated[int, typer.Option(min=1, help="test games")] = 100,
+    games: Annotated[int, typer.Option(min=1, max=MAX_GAMES, help="test games")] = 100,
     seed: Annotated[int, typer.Option(help="seed of the test games")] = 0,
     gif: Annotated[str | None, typer.Option(help="write one game as an animated GIF")] = None,
     tracking_uri: UriOpt = None,
@@ -347,7 +348,7 @@ def evaluate(
 @one_line_errors
 def report(
     study: Annotated[str, typer.Argument(help="study TOML file (or a study name)")],
-    games: Annotated[int, typer.Option(min=1, help="test games per model")] = 100,
+    games: Annotated[int, typer.Option(min=1, max=MAX_GAMES, help="test games per model")] = 100,
     out: Annotated[str | None, typer.Option(help="output folder (default reports/STUDY)")] = None,
     seed: Annotated[int, typer.Option(help="seed of the test games")] = 0,
     ewma: Annotated[float, typer.Option(min=0.001, max=1.0, help="EWMA factor")] = 0.1,
@@ -435,8 +436,10 @@ def ui(
 @one_line_errors
 def bench(
     study: StudyOpt = "studies/paper.toml",
-    num_envs: Annotated[int, typer.Option(help="games stepped together")] = 8,
-    seconds: Annotated[float, typer.Option(help="seconds per measurement")] = 5.0,
+    num_envs: Annotated[int, typer.Option(min=1, max=256, help="games stepped together")] = 8,
+    seconds: Annotated[
+        float, typer.Option(min=0.1, max=3600.0, help="seconds per measurement")
+    ] = 5.0,
     set_: SetOpt = None,
     baseline: Annotated[
         str | None,

@@ -62,6 +62,8 @@ def open_storage(url: str | None = None, read_only: bool = False):
                 raise StorageError(f"storage {url!r}: folder {str(path.parent)!r} does not exist")
             if path.is_dir():
                 raise StorageError(f"storage {url!r}: {str(path)!r} is a folder, not a file")
+            if path.exists() and not path.is_file():  # /dev/null, /dev/full, a pipe
+                raise StorageError(f"storage {url!r}: {str(path)!r} is not a regular file")
             if read_only and not path.is_file():
                 raise StorageError(
                     f"storage {url!r}: {str(path)!r} does not exist (nothing queued yet)"

@@ -36,6 +36,26 @@ def test_bad_input_is_one_line_and_non_zero(args, needle, cli_env, tmp_path):
     assert len(lines) == 1 and lines[0].startswith("error:") and needle in lines[0], out.stderr
 
 
+@pytest.mark.parametrize(
+    "args, needle",
+    [
+        (["evaluate", "x", "--games", str(10**30)], "'--games': Input should be less than"),
+        (["evaluate", "x", "--games", str(10**20)], "'--games': Input should be less than"),
+        (["bench", "--num-envs", "0"], "'--num-envs': Input should be greater"),
+        (["bench", "--num-envs", "-3"], "'--num-envs': Input should be greater"),
+        (["bench", "--seconds", "-1"], "'--seconds': Input should be greater"),
+        (["grid", DEMO, "--status", "--storage", "journal:/dev/null"], "not a regular file"),
+        (["grid", DEMO, "--storage", "journal:/dev/full"], "not a regular file"),
+    ],
+)
+def test_a_value_without_bounds_is_refused_before_any_work(args, needle, cli_env, tmp_path):
+    # each once overflowed, ran without end, crashed (a segmentation fault at 0 games), or
+    # read /dev/full until the kernel killed it
+    out = run(args, cli_env, tmp_path)
+    assert out.returncode == 2 and "Traceback" not in out.stderr, out.stderr[-2000:]
+    assert needle in out.stderr, out.stderr
+
+
 def test_corrupted_checkpoint_is_a_clear_error(tmp_path):
     from pongexp.checkpoint import CheckpointError, read_checkpoint
 
