@@ -6,6 +6,7 @@ print one line ``error: ...`` and exit with status 2.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import sys
@@ -19,7 +20,7 @@ import typer
 from pongexp.cell_lock import CellBusy
 from pongexp.checkpoint import CheckpointError
 from pongexp.config import ConfigError, RunConfig, check_study_name, load_study, parse_override
-from pongexp.runtime import Terminated
+from pongexp.runtime import Terminated, stop_signals
 
 app = typer.Typer(
     add_completion=False,
@@ -428,8 +429,45 @@ def ui(
     if server:
         return
     cmd = [sys.executable, "-m", "mlflow", "ui", "--backend-store-uri", uri]
-    sys.stdout.flush()  # execv drops what is buffered
-    os.execv(sys.executable, [*cmd, "--host", "127.0.0.1", "--port", str(port)])
+    serve_until_stopped([*cmd, "--host", "127.0.0.1", "--port", str(port)])
+
+
+def serve_until_stopped(cmd: list[str], grace_s: float = 15.0) -> None:
+    """Run the server ``cmd`` in a process group of its own until it exits or this process
+    gets Ctrl-C or SIGTERM; then the whole group (the server's workers and job runners too)
+    is stopped, so nothing keeps holding its port."""
+    import subprocess
+
+    sys.stdout.flush()
+    proc = subprocess.Popen(cmd, start_new_session=True)
+    code = 0
+    try:
+        with stop_signals():
+            code = proc.wait()
+    except KeyboardInterrupt as e:
+        code = 128 + (signal.SIGTERM if isinstance(e, Terminated) else signal.SIGINT)
+    finally:
+        _stop_group(proc, grace_s)
+    if code:
+        raise typer.Exit(code if code > 0 else 128 - code)
+
+
+def _stop_group(proc, grace_s: float) -> None:
+    """SIGTERM to ``proc``'s process group, SIGKILL to what is left of it after ``grace_s``."""
+    group = proc.pid
+    with contextlib.suppress(ProcessLookupError):
+        os.killpg(group, signal.SIGTERM)
+    deadline = time.monotonic() + grace_s
+    while time.monotonic() < deadline:
+        proc.poll()  # reap the server itself
+        try:
+            os.killpg(group, 0)
+        except ProcessLookupError:
+            return
+        time.sleep(0.1)
+    with contextlib.suppress(ProcessLookupError):
+        os.killpg(group, signal.SIGKILL)
+    proc.wait()
 
 
 @app.command()

@@ -3,11 +3,13 @@
 import os
 import re
 import signal
+import socket
 import subprocess
 import sys
 import time
 import urllib.request
 
+import pytest
 from backends import free_port
 from conftest import headless_chromium
 
@@ -66,3 +68,47 @@ def test_ui_opens_on_the_study_runs_not_on_genai_pages(tmp_path, empty_store):
             proc.wait(60)
         except subprocess.TimeoutExpired:
             os.killpg(proc.pid, signal.SIGKILL)
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_ui_stopped_by_a_signal_leaves_no_server_on_its_port(sig, tmp_path, empty_store):
+    # the server (and its workers) once outlived `pongexp ui`, holding the port
+    uri = empty_store(tmp_path)
+    port = free_port()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "pongexp.cli", "ui", "--study", "uistudy"]
+        + ["--port", str(port), "--tracking-uri", uri],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,  # only the signal below reaches it, as from a terminal
+    )
+    try:
+        t0 = time.time()
+        while not _answers(port):
+            assert proc.poll() is None and time.time() - t0 < 240, "mlflow ui did not start"
+            time.sleep(0.5)
+        proc.send_signal(sig)  # to pongexp alone, not its group
+        assert proc.wait(60) == 128 + sig
+        t0 = time.time()
+        while _answers(port) or not _free(port):  # every process of the server is gone
+            assert time.time() - t0 < 30, f"port {port} still held after `pongexp ui` ended"
+            time.sleep(0.2)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+
+
+def _answers(port: int) -> bool:
+    try:
+        return bool(urllib.request.urlopen(f"http://127.0.0.1:{port}/health", timeout=2))
+    except OSError:
+        return False
+
+
+def _free(port: int) -> bool:
+    with socket.socket() as s:
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError:
+            return False
+    return True
