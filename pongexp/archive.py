@@ -41,6 +41,7 @@ from pongexp.archive_read import (
     ArchivedRun,
     ArchiveError,
     archive_kind,
+    check_run_folder,
     read_archive,
     read_manifest,
 )
@@ -169,12 +170,16 @@ def export_study(
     runs = archived_runs(client, exp.experiment_id)
     if not runs:
         raise ArchiveError(f"study {study!r} has no finished runs in tracking store {uri!r}")
+    sources = {r.info.run_id: r.data.tags.get(IMPORTED_FROM, r.info.run_id) for r in runs}
+    names = {}
+    for run in runs:  # every folder name checked before anything is written
+        label = f"run {run.info.run_id} (named {run.info.run_name[:60]!r} in MLflow)"
+        folder = f"{run.info.run_name}-{sources[run.info.run_id]}"
+        names[run.info.run_id] = check_run_folder(folder, label)
     (root / "runs").mkdir(parents=True, exist_ok=True)
     folders = []
-    sources = {r.info.run_id: r.data.tags.get(IMPORTED_FROM, r.info.run_id) for r in runs}
     for i, run in enumerate(runs, 1):
-        source = sources[run.info.run_id]
-        folder = f"{run.info.run_name}-{source}"
+        folder = names[run.info.run_id]
         staging = Path(tempfile.mkdtemp(prefix=f".{folder}.", dir=root / "runs"))
         try:
             _export_run(client, uri, run, staging, sources)

@@ -127,11 +127,21 @@ def read_manifest(root: Path) -> dict[str, Any]:
     if not isinstance(runs, list) or len(runs) > MAX_RUNS:
         raise ArchiveError(f"{label}: runs is not a list of at most {MAX_RUNS} folders")
     for name in runs:
-        if not isinstance(name, str) or not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,200}", name):
-            raise ArchiveError(f"{label}: run folder {str(name)[:60]!r} is not a plain name")
-        if ".." in name:
-            raise ArchiveError(f"{label}: run folder {name!r} leaves runs/")
+        check_run_folder(name, label)
     return manifest
+
+
+RUN_FOLDER = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,200}")
+
+
+def check_run_folder(name: object, label: str) -> str:
+    """``name`` if it is a plain folder name under ``runs/`` (letters, digits, ``_ . -``; no
+    ``..``), the one rule export writes by and import reads by; else ArchiveError."""
+    if not isinstance(name, str) or not RUN_FOLDER.fullmatch(name):
+        raise ArchiveError(f"{label}: run folder {str(name)[:60]!r} is not a plain name")
+    if ".." in name:
+        raise ArchiveError(f"{label}: run folder {name!r} leaves runs/")
+    return name
 
 
 def _read_run(root: Path, name: str, study: str) -> ArchivedRun:

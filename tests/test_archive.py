@@ -362,6 +362,26 @@ def test_export_into_an_archive_of_another_study_is_refused(source, tmp_path):
     assert_same_tree(archive, copy)
 
 
+@pytest.mark.parametrize("name", ["x/../../victim", "x y?"])
+def test_a_run_renamed_to_no_plain_folder_name_is_refused_before_export_writes(
+    source, tmp_path, name
+):
+    # run names are editable in the UI: one with /../ once had export delete a folder outside
+    # the archive and write there; one with other characters made an archive import refuses
+    root, _, _ = source
+    shutil.copytree(root / "a", tmp_path / "a")
+    uri = f"sqlite:///{tmp_path / 'a' / 'mlflow.db'}"
+    client = MlflowClient(uri, uri)
+    client.update_run(next(iter(runs_of(uri).values())).info.run_id, name=name)
+    victim = tmp_path / "victim-" / "kept.txt"
+    victim.parent.mkdir()
+    victim.write_text("mine")
+    with pytest.raises(ArchiveError, match=r"is not a plain name|leaves runs/") as e:
+        export_study("arc", tmp_path / "archive", uri, progress=lambda s: None)
+    assert "\n" not in str(e.value) and "named" in str(e.value)
+    assert victim.read_text() == "mine" and not (tmp_path / "archive" / "runs").exists()
+
+
 def test_refused_import_leaves_a_store_as_it_was(source, tmp_path, empty_store):
     _, _, archive = source
     uri = empty_store(tmp_path / "b")
