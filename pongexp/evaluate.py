@@ -119,6 +119,21 @@ def env_for(meta: dict, num_envs: int):
     return PongVecEnv(cfg, num_envs)
 
 
+def check_fits(meta: dict, env, model_uri: str) -> None:
+    """Raise ModelLoadError unless the model takes the env's observations and acts in its
+    action set: a model for another shape or game would fail mid-game, play the wrong
+    actions silently, or play a game that never ends."""
+    from pongexp.model_io import ModelLoadError
+
+    want = [int(meta.get("obs_shape", [4])[0]), *env.frame_shape]
+    if list(meta.get("obs_shape", [])) != want or meta.get("n_actions") != env.n_actions:
+        raise ModelLoadError(
+            f"cannot play model {model_uri!r}: it takes observations {meta.get('obs_shape')} "
+            f"and {meta.get('n_actions')} actions, and {meta.get('game', '?')!r} here gives "
+            f"{want} and {env.n_actions}"
+        )
+
+
 def evaluate_model(
     model_uri: str,
     games: int = 100,
@@ -139,6 +154,7 @@ def evaluate_model(
     pol = load_policy(model_uri, tracking_uri)
     env = env_for(pol.meta, min(num_envs, games))
     try:
+        check_fits(pol.meta, env, model_uri)
         with torch_threads_set(torch_threads):
             frame_stack = int(pol.meta.get("obs_shape", [4])[0])
             rewards, movie = play(

@@ -105,6 +105,37 @@ def test_crafted_model_folder_runs_no_code_at_evaluate(make, cli_env, tmp_path):
     assert not marker.exists()  # the payload never ran
 
 
+@pytest.mark.parametrize(
+    "shape, actions, game",
+    [([4, 84, 84], 6, "pong"), ([4, 80, 64], 18, "pong"), ([4, 80, 64], 6, "breakout")],
+    ids=["other-frames", "other-actions", "other-game"],
+)
+def test_a_model_that_does_not_fit_the_env_is_one_line_before_any_game(
+    shape, actions, game, cli_env, tmp_path
+):
+    # once a traceback (mat1 and mat2 shapes), an 18-action model playing 6-action Pong, or a
+    # Pong model playing Breakout until a time-out
+    from pongexp.nets import QNetwork
+
+    folder = tmp_path / "model"
+    folder.mkdir()
+    torch.save(QNetwork(tuple(shape), actions, "none").state_dict(), folder / "weights.pt")
+    policy = {
+        "format": "pongexp-policy",
+        "format_version": 1,
+        "memory": "none",
+        "obs_shape": shape,
+        "n_actions": actions,
+        "weights": "weights.pt",
+        "weights_sha256": hashlib.sha256((folder / "weights.pt").read_bytes()).hexdigest(),
+        "meta": {"study": "other", "game": game},
+    }
+    (folder / "policy.json").write_text(json.dumps(policy))
+    (folder / "MLmodel").write_text("flavors:\n  pongexp:\n    format: pongexp-policy\n")
+    out = run(["evaluate", str(folder), "--games", "1"], cli_env, tmp_path, timeout=120)
+    one_line_error(out, "cannot play model")
+
+
 def _register_crafted(uri: str, folder: Path, study: str) -> None:
     """Register ``folder`` as a version of pong-dqn-none tagged with ``study``, as anyone
     with access to a shared tracking server could."""
