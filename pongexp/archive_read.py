@@ -7,7 +7,9 @@ nothing is unpickled (the model's weights are checked by ``model_io.load_policy`
 
 from __future__ import annotations
 
+import math
 import os
+import posixpath
 import re
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
@@ -96,11 +98,22 @@ def _no_symlinks(root: Path) -> None:
                 raise ArchiveError(f"archive {str(root)!r}: {str(rel)!r} is a symlink (refused)")
 
 
+def valid_key(key: str) -> bool:
+    """Whether MLflow takes ``key`` as a param, tag or metric name: the characters it allows,
+    and a relative path already in normal form (no ``a//b``, ``/abc``, ``./abc``, ``..``)."""
+    return (
+        bool(KEY.fullmatch(key))
+        and ".." not in key
+        and not key.startswith("/")
+        and posixpath.normpath(key) == key
+    )
+
+
 def _str_map(value: Any, label: str, max_chars: int) -> dict[str, str]:
     if not isinstance(value, dict):
         raise ArchiveError(f"{label} is not a JSON object")
     for k, v in value.items():
-        if not KEY.fullmatch(k) or ".." in k:
+        if not valid_key(k):
             raise ArchiveError(f"{label}: key {k[:60]!r} is not a valid name")
         if not isinstance(v, str) or len(v) > max_chars:
             raise ArchiveError(f"{label}: {k!r} is not a string of at most {max_chars} chars")
@@ -170,6 +183,9 @@ def _read_run(root: Path, name: str, study: str) -> ArchivedRun:
         )
     if tags.get(f"{TAG}study") != study:
         raise ArchiveError(f"{label}: tags do not name a run of study {study!r}")
+    if tags.get("mlflow.runName", run_name) != run_name:
+        raise ArchiveError(f"{label}: tag mlflow.runName is not its run_name {run_name!r}")
+    _cell_tags(tags, study, f"{label}: tags")
     parent = tags.get(PARENT_RUN)
     if parent is not None and (kind == "parent" or not RUN_ID.fullmatch(parent)):
         raise ArchiveError(f"{label}: {PARENT_RUN} {parent[:60]!r} is not a trial's parent")
@@ -182,13 +198,15 @@ def _read_run(root: Path, name: str, study: str) -> ArchivedRun:
     if not isinstance(metrics, dict):
         raise ArchiveError(f"{label}: metrics.json is not a JSON object")
     for key, rows in metrics.items():
-        if not KEY.fullmatch(key) or ".." in key or not isinstance(rows, list):
-            raise ArchiveError(f"{label}: metric {key[:60]!r} is not a name with a list")
+        if not isinstance(key, str) or not valid_key(key) or not isinstance(rows, list):
+            raise ArchiveError(f"{label}: metric {str(key)[:60]!r} is not a name with a list")
         for row in rows:
             if not (
                 isinstance(row, list)
                 and len(row) == 3
                 and all(isinstance(x, int) and not isinstance(x, bool) for x in row[:2])
+                and 0 <= row[0] < 2**63
+                and 0 <= row[1] < 2**63
                 and isinstance(row[2], (int, float))
                 and not isinstance(row[2], bool)
             ):
@@ -208,10 +226,11 @@ def _read_run(root: Path, name: str, study: str) -> ArchivedRun:
             raise ArchiveError(f"{label}: artifact {rel!r} is not eval/test_rewards-G*-S*.json")
         cached = read_json(path, f"{label}: {rel}", MAX_JSON_BYTES, ArchiveError)
         rewards = cached.get("rewards") if isinstance(cached, dict) else None
-        if not isinstance(rewards, list) or not all(
-            isinstance(x, (int, float)) and not isinstance(x, bool) for x in rewards
-        ):
-            raise ArchiveError(f"{label}: {rel} has no list of rewards")
+        games = int(re.search(r"-G([0-9]+)-", rel)[1])
+        if not isinstance(rewards, list) or len(rewards) != games:
+            raise ArchiveError(f"{label}: {rel} does not hold a list of {games} rewards")
+        if not all(_game_reward(x, params.get("game", "pong")) for x in rewards):
+            raise ArchiveError(f"{label}: {rel} holds a reward that no game can give")
     model = run.get("model")
     model_name, model_tags = None, {}
     if model is not None and kind != "cell":
@@ -225,6 +244,7 @@ def _read_run(root: Path, name: str, study: str) -> ArchivedRun:
         if model_name != f"pong-{tags.get(f'{TAG}algorithm')}-{tags.get(f'{TAG}memory')}":
             raise ArchiveError(f"{label}: model {model_name!r} is not the model of its method")
         model_tags = _str_map(model.get("tags", {}), f"{label}: model tags", MAX_TAG_CHARS)
+        _cell_tags(model_tags, study, f"{label}: model tags")
         _check_model(folder, label)
     return ArchivedRun(
         folder,
@@ -243,6 +263,23 @@ def _read_run(root: Path, name: str, study: str) -> ArchivedRun:
         model_tags,
         kind,
     )
+
+
+def _cell_tags(tags: dict[str, str], study: str, label: str) -> None:
+    """The cell tags the report and grid read back: the study is the archive's, the seed a
+    number (as ``tracking.cell_tags`` writes them)."""
+    if tags.get(f"{TAG}study", study) != study:
+        raise ArchiveError(f"{label}: {TAG}study {tags[f'{TAG}study'][:60]!r} is not {study!r}")
+    seed = tags.get(f"{TAG}seed", "0")
+    if not (seed.isascii() and seed.isdigit() and len(seed) <= 9):
+        raise ArchiveError(f"{label}: {TAG}seed {seed[:20]!r} is not a seed")
+
+
+def _game_reward(x: Any, game: str) -> bool:
+    """Whether ``x`` can be a test game's reward: a finite number, within -21..21 on Pong."""
+    if not isinstance(x, int | float) or isinstance(x, bool) or not math.isfinite(x):
+        return False
+    return game != "pong" or -21 <= x <= 21
 
 
 def _check_model(folder: Path, label: str) -> None:

@@ -313,6 +313,104 @@ def orphan_trial(archive: Path, tmp: Path) -> str:
     return "is not in the archive"
 
 
+def _edit_json(path: Path, edit) -> None:
+    data = json.loads(path.read_text())
+    edit(data)
+    path.write_text(json.dumps(data))
+
+
+def _metric_key(name: str):
+    def metric_key_mlflow_refuses(archive: Path, tmp: Path) -> str:
+        _edit_json(_run_dir(archive) / "metrics.json", lambda m: m.update({name: [[0, 1, 2.0]]}))
+        return f"metric {name!r} is not a name"
+
+    return metric_key_mlflow_refuses
+
+
+def _param_key(name: str):
+    def param_key_mlflow_refuses(archive: Path, tmp: Path) -> str:
+        _edit_json(_run_dir(archive) / "run.json", lambda r: r["params"].update({name: "1"}))
+        return f"key {name!r} is not a valid name"
+
+    return param_key_mlflow_refuses
+
+
+def step_past_int64(archive: Path, tmp: Path) -> str:
+    _edit_json(_run_dir(archive) / "metrics.json", lambda m: m.update({"loss": [[2**63, 1, 0.5]]}))
+    return "[step, timestamp, value]"
+
+
+def timestamp_past_int64(archive: Path, tmp: Path) -> str:
+    _edit_json(_run_dir(archive) / "metrics.json", lambda m: m.update({"loss": [[0, 2**64, 0.5]]}))
+    return "[step, timestamp, value]"
+
+
+def run_name_tag_differs(archive: Path, tmp: Path) -> str:
+    _edit_json(_run_dir(archive) / "run.json", lambda r: r["tags"].update({"mlflow.runName": "x"}))
+    return "tag mlflow.runName is not its run_name"
+
+
+def model_seed_not_a_number(archive: Path, tmp: Path) -> str:
+    _edit_json(
+        _run_dir(archive) / "run.json", lambda r: r["model"]["tags"].update({"pongexp.seed": "abc"})
+    )
+    return "model tags: pongexp.seed 'abc' is not a seed"
+
+
+def model_of_another_study(archive: Path, tmp: Path) -> str:
+    _edit_json(
+        _run_dir(archive) / "run.json",
+        lambda r: r["model"]["tags"].update({"pongexp.study": "other"}),
+    )
+    return "model tags: pongexp.study 'other' is not 'arc'"
+
+
+def _games(rewards):
+    def cached_games_that_no_game_gives(archive: Path, tmp: Path) -> str:
+        game = next((_run_dir(archive) / "eval").iterdir())
+        count = int(game.name.split("-G")[1].split("-")[0])
+        data = json.loads(game.read_text())
+        data["rewards"] = rewards(count)
+        game.write_text(json.dumps(data).replace("Infinity", "1e999"))
+        return "reward" if len(data["rewards"]) == count else f"list of {count} rewards"
+
+    return cached_games_that_no_game_gives
+
+
+@pytest.mark.parametrize(
+    "spoil",
+    [
+        _metric_key("a//b"),
+        _metric_key("/abc"),
+        _metric_key("./abc"),
+        _param_key("a//b"),
+        step_past_int64,
+        timestamp_past_int64,
+        run_name_tag_differs,
+        model_seed_not_a_number,
+        model_of_another_study,
+        _games(lambda n: []),
+        _games(lambda n: [0.0] * (n + 1)),
+        _games(lambda n: [float("nan")] * n),
+        _games(lambda n: [float("inf")] * n),
+        _games(lambda n: [22.0] * n),
+    ],
+)
+def test_archive_content_mlflow_or_the_report_would_refuse_is_refused_first(
+    source, tmp_path, spoil
+):
+    # each passed the archive's check and failed later: a traceback after the store was
+    # opened, a report traceback, a model counted in another study, 50 games read as 1
+    _, _, archive = source
+    bad = tmp_path / "bad"
+    shutil.copytree(archive, bad)
+    needle = spoil(bad, tmp_path)
+    with pytest.raises(ArchiveError) as refused:
+        import_archive(bad, new_store(tmp_path / "b"), progress=lambda s: None)
+    assert needle in str(refused.value) and "\n" not in str(refused.value), str(refused.value)
+    assert not (tmp_path / "b" / "mlflow.db").exists()  # checked before the store is opened
+
+
 @pytest.mark.parametrize(
     "spoil",
     [
