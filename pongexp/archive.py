@@ -23,7 +23,9 @@ checked before the target store is opened.
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
 import shutil
 import tempfile
 from collections.abc import Callable
@@ -176,28 +178,51 @@ def export_study(
         label = f"run {run.info.run_id} (named {run.info.run_name[:60]!r} in MLflow)"
         folder = f"{run.info.run_name}-{sources[run.info.run_id]}"
         names[run.info.run_id] = check_run_folder(folder, label)
-    (root / "runs").mkdir(parents=True, exist_ok=True)
-    folders = []
-    for i, run in enumerate(runs, 1):
-        folder = names[run.info.run_id]
-        staging = Path(tempfile.mkdtemp(prefix=f".{folder}.", dir=root / "runs"))
-        try:
-            _export_run(client, uri, run, staging, sources)
-            shutil.rmtree(root / "runs" / folder, ignore_errors=True)
-            staging.rename(root / "runs" / folder)
-        finally:
-            shutil.rmtree(staging, ignore_errors=True)
-        folders.append(folder)
-        progress(f"[{i}/{len(runs)}] {run.info.run_name}: run {run.info.run_id} -> runs/{folder}")
-    manifest = {
-        "format": FORMAT,
-        "format_version": FORMAT_VERSION,
-        "study": study,
-        "experiment_tags": {k: v for k, v in exp.tags.items() if not k.startswith("mlflow.")},
-        "runs": sorted(set(kept) | set(folders)),
-    }
-    (root / "manifest.json").write_text(_dump(manifest))
+    made = [p for p in (root, root / "runs") if not p.exists()]  # removed again if left empty
+    folders: list[str] = []
+    try:
+        (root / "runs").mkdir(parents=True, exist_ok=True)
+        for i, run in enumerate(runs, 1):
+            folder = names[run.info.run_id]
+            staging = Path(tempfile.mkdtemp(prefix=f".{folder}.", dir=root / "runs"))
+            try:
+                _export_run(client, uri, run, staging, sources)
+                shutil.rmtree(root / "runs" / folder, ignore_errors=True)
+                staging.rename(root / "runs" / folder)
+            finally:
+                shutil.rmtree(staging, ignore_errors=True)
+            folders.append(folder)
+            progress(
+                f"[{i}/{len(runs)}] {run.info.run_name}: run {run.info.run_id} -> runs/{folder}"
+            )
+        manifest = {
+            "format": FORMAT,
+            "format_version": FORMAT_VERSION,
+            "study": study,
+            "experiment_tags": {k: v for k, v in exp.tags.items() if not k.startswith("mlflow.")},
+            "runs": sorted(set(kept) | set(folders)),
+        }
+        _write_whole(root / "manifest.json", _dump(manifest))
+    except OSError as e:  # a full disk, a read-only folder: what was there stays as it was
+        for path in reversed(made):
+            with contextlib.suppress(OSError):
+                path.rmdir()  # only if empty
+        why = e.strerror or type(e).__name__
+        raise ArchiveError(
+            f"archive {str(root)!r} cannot be written: {why}; {len(folders)} of {len(runs)} "
+            "run(s) were written, the manifest is as it was"
+        ) from None
     return len(runs)
+
+
+def _write_whole(path: Path, text: str) -> None:
+    """Write ``path`` through a temporary file beside it: a full disk leaves the old one."""
+    tmp = path.with_name(f".{path.name}.new")
+    try:
+        tmp.write_text(text)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 # --- import ------------------------------------------------------------------------------------

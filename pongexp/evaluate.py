@@ -201,6 +201,8 @@ def check_writable(path: str) -> None:
     parent = p.parent if str(p.parent) else Path(".")
     if p.is_dir():
         raise ConfigError(f"--gif {path!r} is a folder, not a file name")
+    if p.suffix.lower() != ".gif":
+        raise ConfigError(f"--gif {path!r}: the file name must end in .gif")
     if not parent.is_dir():
         raise ConfigError(f"--gif {path!r}: folder {str(parent)!r} does not exist")
     if not os.access(parent, os.W_OK):

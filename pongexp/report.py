@@ -21,7 +21,7 @@ import pandas as pd
 from pongexp import stats
 from pongexp.config import FIELDS
 from pongexp.evaluate import ActionStats
-from pongexp.tracking import init_store, mlflow_client
+from pongexp.tracking import check_writable, init_store, mlflow_client
 
 
 def method_label(algorithm: str, memory: str) -> str:
@@ -337,6 +337,7 @@ def build(
 ) -> Report:
     """Gather models, play (or reuse) test games and compute every table and figure."""
     uri = init_store(tracking_uri)
+    check_writable(uri)  # the games' cache and the report's run go there: before any game
     client = mlflow_client(uri)
     models = find_models(client, study)
     if not models:

@@ -35,7 +35,8 @@ def quiet_mlflow() -> None:
     os.environ.setdefault("GIT_PYTHON_REFRESH", "quiet")
     for name in ("mlflow", "alembic", "urllib3"):
         logging.getLogger(name).setLevel(logging.WARNING)
-    logging.getLogger("mlflow.store.db.utils").setLevel(logging.ERROR)
+    # its errors are raised too, and each becomes one line (TrackingError): not also logged
+    logging.getLogger("mlflow.store.db.utils").setLevel(logging.CRITICAL)
     warnings.filterwarnings("ignore", module="mlflow")
 
 
@@ -85,6 +86,50 @@ def init_store(uri: str | None = None) -> str:
             ) from None
         raise TrackingError(f"tracking store {uri!r} is not reachable: {line}") from None
     return uri
+
+
+MIN_FREE_BYTES = 128 << 10  # less than this left on its disk: the store is full
+
+
+def check_writable(uri: str) -> None:
+    """Raise TrackingError unless a SQLite store can take writes: its file and folder are
+    writable, not on a read-only file system, and its disk has ``MIN_FREE_BYTES`` left.
+    Checked before work whose results would then be lost; other stores tell on the write."""
+    import shutil
+
+    path = sqlite_path(uri)
+    if path is None or not path.is_file():
+        return
+    if os.statvfs(path.parent).f_flag & os.ST_RDONLY:
+        raise TrackingError(f"tracking store {uri!r} cannot be written: a read-only file system")
+    for place in (path, path.parent):  # SQLite writes its journal beside the database
+        if not os.access(place, os.W_OK):
+            raise TrackingError(f"tracking store {uri!r} cannot be written: {str(place)!r}")
+    free = shutil.disk_usage(path.parent).free
+    if free < MIN_FREE_BYTES:
+        raise TrackingError(
+            f"tracking store {uri!r} cannot be written: its disk is full ({free >> 10} KiB left)"
+        )
+
+
+def store_write(method):
+    """A RunTracker write done whole (``uninterrupted``) whose failure is one TrackingError
+    line naming the store, not MLflow's and SQLAlchemy's stacked tracebacks."""
+    import functools
+
+    @functools.wraps(method)
+    def write(self, *args, **kwargs):
+        with uninterrupted():
+            try:
+                return method(self, *args, **kwargs)
+            except (TrackingError, cell_lock.CellBusy):
+                raise
+            except Exception as e:  # noqa: BLE001 - any failure of a write is the store's
+                raise TrackingError(
+                    f"tracking store {self.uri!r} cannot be written: {first_line(e)}"
+                ) from None
+
+    return write
 
 
 CREATING = ".creating-"  # ``.NAME.creating-PID``: a store being created beside NAME
@@ -300,8 +345,14 @@ class RunTracker:
     def __init__(self, cfg: RunConfig, uri: str | None = None, extra_tags: dict | None = None):
         self.cfg = cfg
         self.uri = init_store(uri)
+        check_writable(self.uri)
         self.client = mlflow_client(self.uri)
-        self.exp_id = experiment_id(self.client, cfg.study, self.uri)
+        try:
+            self.exp_id = experiment_id(self.client, cfg.study, self.uri)
+        except TrackingError:
+            raise
+        except Exception as e:  # noqa: BLE001 - the store refused to create the experiment
+            raise TrackingError(f"tracking store {self.uri!r}: {first_line(e)}") from None
         self.extra_tags = extra_tags or {}
         self.run_id: str = ""
         self.status = "new"
@@ -342,7 +393,7 @@ class RunTracker:
     def _holder_tags(self) -> dict[str, str]:
         return {cell_lock.HOLDER_TAG: cell_lock.holder(), cell_lock.HEARTBEAT_TAG: _now()}
 
-    @uninterrupted()
+    @store_write
     def start(self) -> None:
         """Mark the found run RUNNING again (clearing how it ended before), or create it with
         the cell's tags and every config field as a param."""
@@ -386,7 +437,7 @@ class RunTracker:
             self._last_step[key] = max((m.step for m in hist), default=-1)
         return self._last_step[key]
 
-    @uninterrupted()
+    @store_write
     def log_records(self, records: list[tuple[str, float, int, int]]) -> None:
         """Log (key, value, step, timestamp_ms) records in batches; a record whose step is not
         past what the run already holds for that key is skipped, so re-logging after a crash
@@ -401,12 +452,12 @@ class RunTracker:
         for k, _, s, _ in fresh:
             self._last_step[k] = max(self._last_step.get(k, -1), s)
 
-    @uninterrupted()
+    @store_write
     def set_tags(self, tags: dict[str, Any]) -> None:
         log_tags(self.client, self.run_id, tags)
 
     # --- end ---------------------------------------------------------------------------
-    @uninterrupted()
+    @store_write
     def finish(self, totals: dict[str, float]) -> None:
         """Final metrics (logged at step 0), status FINISHED."""
         now = int(time.time() * 1000)
@@ -414,7 +465,7 @@ class RunTracker:
         self.client.set_terminated(self.run_id, status="FINISHED")
         self.release()
 
-    @uninterrupted()
+    @store_write
     def fail(self, reason: str) -> None:
         """End the run FAILED, the reason as tag ``pongexp.failure``."""
         if self.run_id:
@@ -422,7 +473,7 @@ class RunTracker:
             self.client.set_terminated(self.run_id, status="FAILED")
         self.release()
 
-    @uninterrupted()
+    @store_write
     def stop(self, reason: str) -> None:
         """End the run KILLED (stopped on purpose), the reason as tag ``pongexp.stopped``."""
         if self.run_id:

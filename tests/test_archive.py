@@ -480,6 +480,27 @@ def test_a_run_renamed_to_no_plain_folder_name_is_refused_before_export_writes(
     assert victim.read_text() == "mine" and not (tmp_path / "archive" / "runs").exists()
 
 
+def test_export_onto_a_full_disk_is_one_line_and_leaves_nothing(source, tmp_path):
+    # once a traceback and an empty runs/ left behind
+    _, uri, _ = source
+    disk = tmp_path / "disk"
+    disk.mkdir()
+    mount = ["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(disk)]
+    if subprocess.run(mount, capture_output=True).returncode != 0:
+        pytest.skip("cannot mount a small tmpfs here (needs root)")
+    try:
+        (disk / "filler").write_bytes(b"\0" * (2 << 20))
+    except OSError:
+        pass  # full
+    try:
+        with pytest.raises(ArchiveError, match=r"cannot be written: No space left") as e:
+            export_study("arc", disk / "archive", uri, progress=lambda s: None)
+        assert "\n" not in str(e.value)
+        assert sorted(p.name for p in disk.iterdir()) == ["filler"]  # nothing left behind
+    finally:
+        subprocess.run(["umount", "--lazy", str(disk)], check=False)
+
+
 def test_refused_import_leaves_a_store_as_it_was(source, tmp_path, empty_store):
     _, _, archive = source
     uri = empty_store(tmp_path / "b")

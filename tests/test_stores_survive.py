@@ -3,9 +3,11 @@ a journal whose last record was cut by a crash, a store left half-migrated."""
 
 from __future__ import annotations
 
+import contextlib
 import signal
 import sqlite3
 import subprocess
+import sys
 import time
 
 import pytest
@@ -93,3 +95,90 @@ def test_queue_records_of_the_wrong_shape_do_not_break_grid_status(cli_env, tmp_
     out = subprocess.run(args, cwd=tmp_path, env=cli_env, capture_output=True, text=True)
     assert out.returncode == 0 and "Traceback" not in out.stderr, out.stderr[-2000:]
     assert "running  5" not in out.stdout and "running  a " in out.stdout, out.stdout
+
+
+class SmallDisk:
+    """A 16 MiB file system of the test's own at ``path``."""
+
+    def __init__(self, path):
+        self.path = path
+
+    def remount(self, ro: bool) -> None:
+        flag = "ro" if ro else "rw"
+        subprocess.run(["mount", "-o", f"remount,{flag}", str(self.path)], check=True)
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A ``SmallDisk``, or skip where no file system can be mounted."""
+    mnt = tmp_path / "disk"
+    mnt.mkdir()
+    mount = ["mount", "-t", "tmpfs", "-o", "size=16m", "tmpfs", str(mnt)]
+    if subprocess.run(mount, capture_output=True).returncode != 0:
+        pytest.skip("cannot mount a small tmpfs here (needs root)")
+    yield SmallDisk(mnt)
+    subprocess.run(["umount", "--lazy", str(mnt)], check=False)
+
+
+def _store_on(disk: SmallDisk) -> str:
+    """A new store on ``disk``, made by another process (one that holds it open here keeps
+    the disk from being remounted read-only)."""
+    uri = f"sqlite:///{disk.path / 'mlflow.db'}"
+    code = f"from pongexp.tracking import init_store; init_store({uri!r})"
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
+    return uri
+
+
+def test_a_read_only_store_is_one_line_before_train_or_report_work(small_disk, cli_env, tmp_path):
+    # train once printed five stacked tracebacks; report failed only after its games
+    uri = _store_on(small_disk)
+    small_disk.remount(ro=True)
+    try:
+        for args in (["train", "--study", DEMO], ["report", DEMO, "--games", "1"]):
+            out = subprocess.run(
+                [*pongexp_cmd(), *args, "--tracking-uri", uri],
+                cwd=tmp_path,
+                env=cli_env,
+                capture_output=True,
+                text=True,
+                timeout=120,
+            )
+            lines = out.stderr.strip().splitlines()
+            assert out.returncode == 2 and len(lines) == 1, out.stderr[-2000:]
+            assert "cannot be written: a read-only file system" in lines[0]
+    finally:
+        small_disk.remount(ro=False)
+
+
+def test_a_store_write_that_fails_mid_run_is_one_line(small_disk):
+    from envs import bookkeeping_config
+
+    from pongexp.tracking import RunTracker
+
+    uri = _store_on(small_disk)
+    tracker = RunTracker(bookkeeping_config("rw", 1), uri)
+    tracker.open()
+    filler = small_disk.path / "filler"
+    with open(filler, "wb") as f:  # the disk fills up while the run trains
+        with contextlib.suppress(OSError):
+            while True:
+                f.write(b"\0" * 65536)
+                f.flush()
+    with pytest.raises(TrackingError, match=r"cannot be written: .*full") as e:
+        tracker.set_tags({"pongexp.note": "x" * 8000})
+    assert "\n" not in str(e.value)
+    filler.unlink()
+    tracker.stop("test")
+
+
+def test_a_gif_name_without_gif_is_one_line_before_any_game(cli_env, tmp_path):
+    out = subprocess.run(
+        [*pongexp_cmd(), "evaluate", "models:/none/1", "--gif", str(tmp_path / "movie.txt")],
+        cwd=tmp_path,
+        env=cli_env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    lines = out.stderr.strip().splitlines()
+    assert out.returncode == 2 and len(lines) == 1 and "must end in .gif" in lines[0], out.stderr
