@@ -331,8 +331,6 @@ def evaluate(
     t0 = time.perf_counter()
     rewards, frames, meta = evaluate_model(model_uri, games, seed, tracking_uri, record=bool(gif))
     dt = time.perf_counter() - t0
-    if gif:
-        save_gif(frames, gif)
     where = ""
     if "checkpoint_steps" in meta:
         where = (
@@ -343,6 +341,8 @@ def evaluate(
         f"{model_uri}{where}: {games} games in {dt:.1f} s; mean {rewards.mean():+.2f}, "
         f"IQM {iqm(rewards):+.2f}, min {rewards.min():+.0f}, max {rewards.max():+.0f}"
     )
+    if gif:  # after the figures: a disk that fills up loses the movie, not the games
+        save_gif(frames, gif)
 
 
 @app.command()

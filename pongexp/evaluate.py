@@ -220,7 +220,16 @@ def save_gif(
         Image.fromarray(f).resize((f.shape[1] * scale, f.shape[0] * scale), Image.NEAREST)
         for f in pick
     ]
-    if imgs:
+    if not imgs:
+        return
+    from pathlib import Path
+
+    from pongexp.config import ConfigError
+
+    try:
         imgs[0].save(
             path, save_all=True, append_images=imgs[1:], duration=1000 // 30 * every, loop=0
         )
+    except OSError as e:  # a full disk: the games' figures are printed all the same
+        Path(path).unlink(missing_ok=True)
+        raise ConfigError(f"--gif {path!r} cannot be written: {e.strerror or e}") from None

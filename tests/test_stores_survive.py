@@ -182,3 +182,21 @@ def test_a_gif_name_without_gif_is_one_line_before_any_game(cli_env, tmp_path):
     )
     lines = out.stderr.strip().splitlines()
     assert out.returncode == 2 and len(lines) == 1 and "must end in .gif" in lines[0], out.stderr
+
+
+def test_a_gif_onto_a_full_disk_is_one_line_and_no_partial_file(small_disk):
+    import numpy as np
+
+    from pongexp.config import ConfigError
+    from pongexp.evaluate import save_gif
+
+    with open(small_disk.path / "filler", "wb") as f:
+        with contextlib.suppress(OSError):
+            while True:
+                f.write(b"\0" * 65536)
+                f.flush()
+    frames = [np.random.default_rng(i).integers(0, 255, (210, 160), np.uint8) for i in range(60)]
+    movie = small_disk.path / "movie.gif"
+    with pytest.raises(ConfigError, match=r"cannot be written: No space left") as e:
+        save_gif(frames, str(movie))
+    assert "\n" not in str(e.value) and not movie.exists()
