@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import signal
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -93,6 +94,12 @@ def headless_chromium(profile: Path) -> list[str]:
     flags = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run"]
     flags += ["--disable-background-networking", "--disable-component-update", "--disable-sync"]
     return [chromium, *flags, f"--user-data-dir={profile}"]
+
+
+def ctrl_c_as_from_a_terminal() -> None:
+    """``preexec_fn`` of a command a test sends SIGINT to: a suite started in the background
+    (CI) inherits SIGINT ignored, and so would the command; a terminal's Ctrl-C is not."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
 def pongexp_cmd() -> list[str]:

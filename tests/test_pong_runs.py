@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import REPO, pongexp_cmd
+from conftest import REPO, ctrl_c_as_from_a_terminal, pongexp_cmd
 from mlflow.tracking import MlflowClient
 
 from pongexp.config import load_study
@@ -218,8 +218,7 @@ def test_sigint_and_sigterm_end_the_run_killed(sig, store, cli_env, tmp_path):
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         text=True,
-        # a suite started in the background inherits SIGINT ignored; a terminal's Ctrl-C is not
-        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+        preexec_fn=ctrl_c_as_from_a_terminal,
     )
     _wait_for_checkpoint(tmp_path, proc)
     proc.send_signal(sig)

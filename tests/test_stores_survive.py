@@ -11,7 +11,7 @@ import sys
 import time
 
 import pytest
-from conftest import REPO, pongexp_cmd
+from conftest import REPO, ctrl_c_as_from_a_terminal, pongexp_cmd
 from mlflow.tracking import MlflowClient
 
 from pongexp.tracking import TrackingError, init_store
@@ -24,7 +24,14 @@ def test_a_signal_while_a_new_store_is_created_leaves_no_half_store(sig, cli_env
     db = tmp_path / "t.db"
     uri = f"sqlite:///{db}"
     args = [*pongexp_cmd(), "train", "--study", DEMO, "--tracking-uri", uri]
-    proc = subprocess.Popen(args, cwd=tmp_path, env=cli_env, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        args,
+        cwd=tmp_path,
+        env=cli_env,
+        stderr=subprocess.PIPE,
+        text=True,
+        preexec_fn=ctrl_c_as_from_a_terminal,
+    )
     t0 = time.time()
     while not list(tmp_path.glob(".t.db.creating-*")):  # the store is being migrated
         assert proc.poll() is None and time.time() - t0 < 120, proc.stderr.read()

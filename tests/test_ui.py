@@ -11,7 +11,7 @@ import urllib.request
 
 import pytest
 from backends import free_port
-from conftest import headless_chromium
+from conftest import ctrl_c_as_from_a_terminal, headless_chromium
 
 from pongexp.tracking import EXPERIMENT_KIND, experiment_id, mlflow_client
 
@@ -81,6 +81,7 @@ def test_ui_stopped_by_a_signal_leaves_no_server_on_its_port(sig, tmp_path, empt
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
         start_new_session=True,  # only the signal below reaches it, as from a terminal
+        preexec_fn=ctrl_c_as_from_a_terminal,
     )
     try:
         t0 = time.time()
