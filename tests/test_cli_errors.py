@@ -133,3 +133,15 @@ def test_help_names_the_toml_tables_it_means(cli_env, tmp_path):
     out = run(["tune", "--help"], cli_env, tmp_path)
     assert out.returncode == 0, out.stderr
     assert "study TOML file with a [tune] table" in out.stdout  # not eaten as markup
+
+
+def test_every_lazily_named_user_error_exists():
+    # the one-line errors of modules not yet imported are named as strings: a rename would
+    # silently turn that one line into a traceback
+    import importlib
+
+    from pongexp.cli import LAZY_USER_ERRORS
+
+    for module, name in LAZY_USER_ERRORS.items():
+        error = getattr(importlib.import_module(module), name)
+        assert isinstance(error, type) and issubclass(error, Exception), (module, name)
