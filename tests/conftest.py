@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import shutil
 import signal
+import subprocess
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -94,6 +95,42 @@ def headless_chromium(profile: Path) -> list[str]:
     flags = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run"]
     flags += ["--disable-background-networking", "--disable-component-update", "--disable-sync"]
     return [chromium, *flags, f"--user-data-dir={profile}"]
+
+
+class SmallDisk:
+    """A 16 MiB file system of a test's own at ``path``: to fill up or make read-only."""
+
+    def __init__(self, path: Path):
+        self.path = path
+
+    def remount(self, ro: bool) -> None:
+        flag = "ro" if ro else "rw"
+        subprocess.run(["mount", "-o", f"remount,{flag}", str(self.path)], check=True)
+
+    def fill(self, leave: int = 0) -> None:
+        """Fill the disk until it is full, then free ``leave`` bytes."""
+        filler = self.path / "filler"
+        with open(filler, "wb") as f:
+            try:
+                while True:
+                    f.write(b"\0" * 65536)
+                    f.flush()
+            except OSError:
+                pass
+        os.truncate(filler, max(0, filler.stat().st_size - leave))
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A ``SmallDisk``, or skip where no file system can be mounted (it needs root)."""
+    mnt = tmp_path / "disk"
+    mnt.mkdir()
+    mount = ["mount", "-t", "tmpfs", "-o", "size=16m", "tmpfs", str(mnt)]
+    if subprocess.run(mount, capture_output=True).returncode != 0:
+        pytest.skip("cannot mount a small tmpfs here (needs root)")
+    yield SmallDisk(mnt)
+    # lazily: the test process's database connection pool may still hold a file open there
+    subprocess.run(["umount", "--lazy", str(mnt)], check=False)
 
 
 def ctrl_c_as_from_a_terminal() -> None:

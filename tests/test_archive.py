@@ -380,6 +380,19 @@ def _games(rewards):
 @pytest.mark.parametrize(
     "spoil",
     [
+        dotdot_artifact,
+        absolute_artifact,
+        dotdot_run_folder,
+        symlinked_game,
+        oversized_run_json,
+        malformed_manifest,
+        bad_metric_record,
+        newer_format,
+        pickled_weights,
+        killed_run,
+        orphan_trial,
+        # what MLflow or the report would refuse later: once a traceback after the store
+        # was opened, a report traceback, a model counted in another study, 50 games as 1
         _metric_key("a//b"),
         _metric_key("/abc"),
         _metric_key("./abc"),
@@ -396,37 +409,6 @@ def _games(rewards):
         _games(lambda n: [22.0] * n),
     ],
 )
-def test_archive_content_mlflow_or_the_report_would_refuse_is_refused_first(
-    source, tmp_path, spoil
-):
-    # each passed the archive's check and failed later: a traceback after the store was
-    # opened, a report traceback, a model counted in another study, 50 games read as 1
-    _, _, archive = source
-    bad = tmp_path / "bad"
-    shutil.copytree(archive, bad)
-    needle = spoil(bad, tmp_path)
-    with pytest.raises(ArchiveError) as refused:
-        import_archive(bad, new_store(tmp_path / "b"), progress=lambda s: None)
-    assert needle in str(refused.value) and "\n" not in str(refused.value), str(refused.value)
-    assert not (tmp_path / "b" / "mlflow.db").exists()  # checked before the store is opened
-
-
-@pytest.mark.parametrize(
-    "spoil",
-    [
-        dotdot_artifact,
-        absolute_artifact,
-        dotdot_run_folder,
-        symlinked_game,
-        oversized_run_json,
-        malformed_manifest,
-        bad_metric_record,
-        newer_format,
-        pickled_weights,
-        killed_run,
-        orphan_trial,
-    ],
-)
 def test_hostile_archive_is_one_line_and_writes_nothing(source, tmp_path, spoil):
     _, _, archive = source
     bad = tmp_path / "bad"
@@ -434,7 +416,7 @@ def test_hostile_archive_is_one_line_and_writes_nothing(source, tmp_path, spoil)
     needle = spoil(bad, tmp_path)
     with pytest.raises(ArchiveError) as refused:
         import_archive(bad, new_store(tmp_path / "b"), progress=lambda s: None)
-    assert needle in str(refused.value) and "\n" not in str(refused.value)
+    assert needle in str(refused.value) and "\n" not in str(refused.value), str(refused.value)
     assert not (tmp_path / "b" / "mlflow.db").exists()  # checked before the store is opened
     assert not (tmp_path / "PWNED").exists()
 
@@ -480,25 +462,14 @@ def test_a_run_renamed_to_no_plain_folder_name_is_refused_before_export_writes(
     assert victim.read_text() == "mine" and not (tmp_path / "archive" / "runs").exists()
 
 
-def test_export_onto_a_full_disk_is_one_line_and_leaves_nothing(source, tmp_path):
+def test_export_onto_a_full_disk_is_one_line_and_leaves_nothing(source, small_disk):
     # once a traceback and an empty runs/ left behind
     _, uri, _ = source
-    disk = tmp_path / "disk"
-    disk.mkdir()
-    mount = ["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(disk)]
-    if subprocess.run(mount, capture_output=True).returncode != 0:
-        pytest.skip("cannot mount a small tmpfs here (needs root)")
-    try:
-        (disk / "filler").write_bytes(b"\0" * (2 << 20))
-    except OSError:
-        pass  # full
-    try:
-        with pytest.raises(ArchiveError, match=r"cannot be written: No space left") as e:
-            export_study("arc", disk / "archive", uri, progress=lambda s: None)
-        assert "\n" not in str(e.value)
-        assert sorted(p.name for p in disk.iterdir()) == ["filler"]  # nothing left behind
-    finally:
-        subprocess.run(["umount", "--lazy", str(disk)], check=False)
+    small_disk.fill()
+    with pytest.raises(ArchiveError, match=r"cannot be written: No space left") as e:
+        export_study("arc", small_disk.path / "archive", uri, progress=lambda s: None)
+    assert "\n" not in str(e.value)
+    assert sorted(p.name for p in small_disk.path.iterdir()) == ["filler"]  # nothing left
 
 
 def test_refused_import_leaves_a_store_as_it_was(source, tmp_path, empty_store):

@@ -588,40 +588,14 @@ def test_gif_into_a_missing_folder_fails_before_any_game(cli_env, tmp_path):
     one_line_error(out, "--gif 'missing/dir/x.gif': folder 'missing/dir' does not exist")
 
 
-@pytest.fixture
-def tiny_disk(tmp_path):
-    """A 16 MiB file system for a store that then fills up, or skip."""
-    mnt = tmp_path / "tiny"
-    mnt.mkdir()
-    mount = ["mount", "-t", "tmpfs", "-o", "size=16m", "tmpfs", str(mnt)]
-    if subprocess.run(mount, capture_output=True).returncode != 0:
-        pytest.skip("cannot mount a small tmpfs here (needs root)")
-    yield mnt
-    # lazily: the test process's database connection pool may still hold a file open there
-    subprocess.run(["umount", "--lazy", str(mnt)], check=False)
-
-
-def _fill(disk: Path, leave: int) -> None:
-    """Fill ``disk`` until it is full, then free ``leave`` bytes."""
-    filler = disk / "filler"
-    with open(filler, "wb") as f:
-        try:
-            while True:
-                f.write(b"\0" * 65536)
-                f.flush()
-        except OSError:
-            pass
-    os.truncate(filler, max(0, filler.stat().st_size - leave))
-
-
-def test_disk_full_during_a_checkpoint_is_one_line_and_keeps_the_last(tiny_disk):
+def test_disk_full_during_a_checkpoint_is_one_line_and_keeps_the_last(small_disk):
     from envs import CueEnv
     from mlflow.tracking import MlflowClient
 
     from pongexp.tracking import RunTracker, TrackingError
     from pongexp.train import Trainer
 
-    uri = f"sqlite:///{tiny_disk / 'mlflow.db'}"
+    uri = f"sqlite:///{small_disk.path / 'mlflow.db'}"
     cfg = _cue_cfg(episodes=8)
 
     def interrupt(i, rewards):
@@ -631,10 +605,10 @@ def test_disk_full_during_a_checkpoint_is_one_line_and_keeps_the_last(tiny_disk)
     tracker = RunTracker(cfg, uri)
     with pytest.raises(KeyboardInterrupt):
         Trainer(cfg, env=CueEnv(2), tracker=tracker, progress=False, on_episode=interrupt).run()
-    folder = next(tiny_disk.glob("mlartifacts/**/checkpoints"))
+    folder = next(small_disk.path.glob("mlartifacts/**/checkpoints"))
     kept = {f.name: f.read_bytes() for f in folder.iterdir()}
     assert json.loads(kept["latest.json"])["episodes"] == 3
-    _fill(tiny_disk, leave=256 * 1024)  # room for the database, not for a checkpoint
+    small_disk.fill(leave=256 * 1024)  # room for the database, not for a checkpoint
     with pytest.raises(TrackingError, match="cannot write checkpoint ckpt-000004.pt") as err:
         _train(cfg, uri)
     assert "\n" not in str(err.value)

@@ -3,7 +3,6 @@ a journal whose last record was cut by a crash, a store left half-migrated."""
 
 from __future__ import annotations
 
-import contextlib
 import signal
 import sqlite3
 import subprocess
@@ -104,30 +103,7 @@ def test_queue_records_of_the_wrong_shape_do_not_break_grid_status(cli_env, tmp_
     assert "running  5" not in out.stdout and "running  a " in out.stdout, out.stdout
 
 
-class SmallDisk:
-    """A 16 MiB file system of the test's own at ``path``."""
-
-    def __init__(self, path):
-        self.path = path
-
-    def remount(self, ro: bool) -> None:
-        flag = "ro" if ro else "rw"
-        subprocess.run(["mount", "-o", f"remount,{flag}", str(self.path)], check=True)
-
-
-@pytest.fixture
-def small_disk(tmp_path):
-    """A ``SmallDisk``, or skip where no file system can be mounted."""
-    mnt = tmp_path / "disk"
-    mnt.mkdir()
-    mount = ["mount", "-t", "tmpfs", "-o", "size=16m", "tmpfs", str(mnt)]
-    if subprocess.run(mount, capture_output=True).returncode != 0:
-        pytest.skip("cannot mount a small tmpfs here (needs root)")
-    yield SmallDisk(mnt)
-    subprocess.run(["umount", "--lazy", str(mnt)], check=False)
-
-
-def _store_on(disk: SmallDisk) -> str:
+def _store_on(disk) -> str:
     """A new store on ``disk``, made by another process (one that holds it open here keeps
     the disk from being remounted read-only)."""
     uri = f"sqlite:///{disk.path / 'mlflow.db'}"
@@ -165,16 +141,11 @@ def test_a_store_write_that_fails_mid_run_is_one_line(small_disk):
     uri = _store_on(small_disk)
     tracker = RunTracker(bookkeeping_config("rw", 1), uri)
     tracker.open()
-    filler = small_disk.path / "filler"
-    with open(filler, "wb") as f:  # the disk fills up while the run trains
-        with contextlib.suppress(OSError):
-            while True:
-                f.write(b"\0" * 65536)
-                f.flush()
+    small_disk.fill()  # the disk fills up while the run trains
     with pytest.raises(TrackingError, match=r"cannot be written: .*full") as e:
         tracker.set_tags({"pongexp.note": "x" * 8000})
     assert "\n" not in str(e.value)
-    filler.unlink()
+    (small_disk.path / "filler").unlink()
     tracker.stop("test")
 
 
@@ -197,11 +168,7 @@ def test_a_gif_onto_a_full_disk_is_one_line_and_no_partial_file(small_disk):
     from pongexp.config import ConfigError
     from pongexp.evaluate import save_gif
 
-    with open(small_disk.path / "filler", "wb") as f:
-        with contextlib.suppress(OSError):
-            while True:
-                f.write(b"\0" * 65536)
-                f.flush()
+    small_disk.fill()
     frames = [np.random.default_rng(i).integers(0, 255, (210, 160), np.uint8) for i in range(60)]
     movie = small_disk.path / "movie.gif"
     with pytest.raises(ConfigError, match=r"cannot be written: No space left") as e:

@@ -47,15 +47,7 @@ def test_ui_opens_on_the_study_runs_not_on_genai_pages(tmp_path, empty_store):
         line = proc.stdout.readline()
         page = re.search(r"http://\S+", line).group(0)
         assert page.startswith(f"http://127.0.0.1:{port}/#/experiments/{exp}/runs")
-        for _ in range(240):
-            try:
-                if urllib.request.urlopen(f"http://127.0.0.1:{port}/health", timeout=2):
-                    break
-            except OSError:
-                assert proc.poll() is None, "mlflow ui exited"
-                time.sleep(0.5)
-        else:
-            raise AssertionError("mlflow ui did not start")
+        _wait_until_it_answers(port, proc)
         for attempt in range(3):  # a busy machine may render before the runs arrive
             dom = _rendered_dom(page, tmp_path / f"chrome{attempt}")
             if "dqn-none-s7" in dom:
@@ -84,10 +76,7 @@ def test_ui_stopped_by_a_signal_leaves_no_server_on_its_port(sig, tmp_path, empt
         preexec_fn=ctrl_c_as_from_a_terminal,
     )
     try:
-        t0 = time.time()
-        while not _answers(port):
-            assert proc.poll() is None and time.time() - t0 < 240, "mlflow ui did not start"
-            time.sleep(0.5)
+        _wait_until_it_answers(port, proc)
         proc.send_signal(sig)  # to pongexp alone, not its group
         assert proc.wait(60) == 128 + sig
         t0 = time.time()
@@ -97,6 +86,14 @@ def test_ui_stopped_by_a_signal_leaves_no_server_on_its_port(sig, tmp_path, empt
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
+
+
+def _wait_until_it_answers(port: int, proc, timeout: float = 240) -> None:
+    t0 = time.time()
+    while not _answers(port):
+        assert proc.poll() is None, "mlflow ui exited"
+        assert time.time() - t0 < timeout, "mlflow ui did not start"
+        time.sleep(0.5)
 
 
 def _answers(port: int) -> bool:
