@@ -21,7 +21,7 @@ from pathlib import Path
 HOLDER_TAG = "pongexp.holder"
 HEARTBEAT_TAG = "pongexp.heartbeat"
 # a run writes its metrics at least every checkpoint_minutes (10 by default): a holder on
-# another host silent for three times that is gone
+# another host silent for three times that (and at least this long) is gone
 STALE_S = 1800.0
 _held: dict[Path, int] = {}  # lock files this process holds -> their descriptors
 
@@ -77,10 +77,12 @@ def release(path: Path) -> None:
         os.close(fd)  # closing the descriptor frees the flock
 
 
-def check_holder(tags: dict[str, str], what: str, now: float | None = None) -> None:
+def check_holder(
+    tags: dict[str, str], what: str, stale_s: float = STALE_S, now: float | None = None
+) -> None:
     """Raise CellBusy if the RUNNING run with ``tags`` is held by a live process elsewhere:
     on this host one whose pid and start time still match, on another host one whose last
-    write is less than ``STALE_S`` old."""
+    write is less than ``stale_s`` old."""
     parts = tags.get(HOLDER_TAG, "").split()
     if len(parts) != 3 or " ".join(parts) == holder():
         return
@@ -93,8 +95,8 @@ def check_holder(tags: dict[str, str], what: str, now: float | None = None) -> N
         silent = (now or time.time()) - float(tags.get(HEARTBEAT_TAG, "0"))
     except ValueError:
         return
-    if silent < STALE_S:
+    if silent < stale_s:
         raise CellBusy(
             f"{what} is being trained by process {pid} on host {host} (last write "
-            f"{silent / 60:.0f} min ago; taken over after {STALE_S / 60:.0f} min of silence)"
+            f"{silent / 60:.0f} min ago; taken over after {stale_s / 60:.0f} min of silence)"
         )

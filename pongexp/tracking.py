@@ -372,7 +372,8 @@ class RunTracker:
         try:
             run = find_run(self.client, self.exp_id, self.cfg.cell_key)
             if run is not None and run.info.status == "RUNNING":
-                cell_lock.check_holder(run.data.tags, f"{what} (run {run.info.run_id})")
+                stale_s = max(cell_lock.STALE_S, 3 * 60 * self.cfg.checkpoint_minutes)
+                cell_lock.check_holder(run.data.tags, f"{what} (run {run.info.run_id})", stale_s)
         except BaseException:
             self.release()
             raise
