@@ -78,7 +78,9 @@ def init_store(uri: str | None = None) -> str:
         mlflow_client(uri).search_experiments(max_results=1)
     except Exception as e:  # noqa: BLE001 - any failure here means "store unusable"
         line = first_line(e)
-        if existed and "out-of-date database schema" not in line:
+        # not a schema's state: MLflow's own advice for an older schema, a busy database
+        other = ("out-of-date database schema", "database is locked", "unable to open")
+        if existed and not any(words in line for words in other):
             raise TrackingError(
                 f"tracking store {uri!r} is half-migrated ({line}): a command cut short while "
                 "it created or migrated the store leaves it so; restore a copy, or move the "
