@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from pongexp.config import StudyConfig
-from pongexp.env import FrameStacker, PongVecEnv
+from pongexp.env import Acting, PongVecEnv
 from pongexp.learner import Learner, epsilon_greedy
 from pongexp.nets import HIDDEN, QNetwork
 from pongexp.replay import ReplayBuffer
@@ -66,20 +66,23 @@ def bench_env_raw(cfg, num_envs: int, seconds: float) -> float:
 def bench_acting(cfg, num_envs: int, seconds: float) -> float:
     env = PongVecEnv(cfg, num_envs)
     net = QNetwork((cfg.frame_stack, *env.frame_shape), env.n_actions, cfg.memory)
-    stacker = FrameStacker(num_envs, cfg.frame_stack, env.frame_shape)
+    acting = Acting(num_envs, cfg.frame_stack, env.frame_shape)
     frames = env.reset(seed=0)
-    first = np.ones(num_envs, dtype=bool)
     rng = np.random.default_rng(0)
     state = net.initial_state(num_envs) if net.recurrent else None
     learner = Learner(
         cfg, net, QNetwork(net.obs_shape, env.n_actions, cfg.memory), torch.device("cpu")
     )
 
-    def step():
-        nonlocal frames, first, state
-        greedy, state = learner.greedy(torch.from_numpy(stacker.push(frames, first)), state)
+    def step():  # as training acts: a recurrent state is reset where an episode starts
+        nonlocal frames, state
+        stack = torch.from_numpy(acting.observe(frames))
+        if state is not None:
+            keep = torch.from_numpy(~acting.first).float().view(1, num_envs, 1)
+            state = (state[0] * keep, state[1] * keep)
+        greedy, state = learner.greedy(stack, state)
         frames, _, term, trunc = env.step(epsilon_greedy(greedy.numpy(), 0.1, rng, env.n_actions))
-        first = term | trunc
+        acting.advance(term, trunc)
 
     rate = _timed(step, seconds) * num_envs
     env.close()

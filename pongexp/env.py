@@ -90,6 +90,31 @@ class FrameStacker:
         return self.stack
 
 
+class Acting:
+    """The bookkeeping of acting in a vector env with next-step autoreset, shared by
+    training, evaluation and the benchmark. After a game's last step, ale-py's next step
+    ignores the action and returns the new episode's first frame: on that step the game has
+    no action (``has_action`` False), and its frame is a first one (``first``: the frame
+    stack starts over, and a recurrent state is reset)."""
+
+    def __init__(self, num_envs: int, k: int, frame_shape: tuple[int, int]):
+        self.stacker = FrameStacker(num_envs, k, frame_shape)
+        self.first = np.ones(num_envs, dtype=bool)
+        self.has_action = np.ones(num_envs, dtype=bool)
+
+    def observe(self, frames: np.ndarray) -> np.ndarray:
+        """The stacked observation of this step's ``frames``."""
+        return self.stacker.push(frames, self.first)
+
+    def advance(self, term: np.ndarray, trunc: np.ndarray) -> np.ndarray:
+        """Take this step's ends; returns which games ended an episode (a step with an
+        action and a terminal or truncated result)."""
+        done = (term | trunc) & self.has_action
+        self.first = ~self.has_action  # a frame after an episode's last one starts a new one
+        self.has_action = ~done
+        return done
+
+
 def make_env(cfg: RunConfig):
     """The environment a RunConfig asks for."""
     return PongVecEnv(cfg)

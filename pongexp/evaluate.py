@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from pongexp.env import FrameStacker
+from pongexp.env import Acting
 from pongexp.nets import HIDDEN
 
 # One torch thread for the batch-16 forward pass: on 2 cores it is a little faster than two on
@@ -64,18 +64,17 @@ def play(
     previous = np.full(n, -1)  # compared only within a game (never at its first step)
     rng = np.random.default_rng(seed)
     frames = env.reset(seed=seed)
-    first = np.ones(n, dtype=bool)
-    has_action = np.ones(n, dtype=bool)
-    stacker = FrameStacker(n, frame_stack, env.frame_shape)
+    acting = Acting(n, frame_stack, env.frame_shape)
     h = torch.zeros(1, n, HIDDEN)
     c = torch.zeros(1, n, HIDDEN)
     ret = np.zeros(n)
     movie: list[np.ndarray] = []
     with torch.inference_mode():
         while any(len(r) < q for r, q in zip(results, quota, strict=True)):
-            stack = stacker.push(frames, first)
+            stack = acting.observe(frames)
             if record and not results[0]:
                 movie.append(frames[0].copy())
+            first, has_action = acting.first, acting.has_action
             keep = torch.from_numpy(~first).float().view(1, n, 1)
             q, h, c = policy(torch.from_numpy(stack), h * keep, c * keep)
             chosen = q.argmax(1).numpy()
@@ -91,15 +90,13 @@ def play(
             previous = chosen
             frames, rew, term, trunc = env.step(chosen)
             ret += rew * has_action
-            done = (term | trunc) & has_action
+            done = acting.advance(term, trunc)
             for e in np.flatnonzero(done):
                 if len(results[e]) < quota[e]:
                     results[e].append(float(ret[e]))
                     played[e].append((int(steps[e]), int(changes[e]), counts[e].copy()))
                 ret[e] = 0.0
                 steps[e], changes[e], counts[e] = 0, 0, 0
-            first = ~has_action
-            has_action = ~done
     ordered = [results[g % n][g // n] for g in range(games)]
     if actions is not None:
         games_played = [played[g % n][g // n] for g in range(games)]

@@ -14,7 +14,7 @@ import torch
 
 from pongexp import checkpoint
 from pongexp.config import RunConfig
-from pongexp.env import FrameStacker, make_env
+from pongexp.env import Acting, make_env
 from pongexp.learner import Learner, epsilon_at, epsilon_greedy
 from pongexp.nets import HIDDEN, QNetwork
 from pongexp.replay import ReplayBuffer
@@ -375,9 +375,7 @@ class Trainer:
         ts_ms = lambda: int(time.time() * 1000)  # noqa: E731
         # Each (re)start begins fresh games, seeded by how many episodes are already done.
         frames = env.reset(seed=cfg.seed * 100_003 + self.episodes * 101)
-        first = np.ones(n, dtype=bool)
-        has_action = np.ones(n, dtype=bool)
-        stacker = FrameStacker(n, cfg.frame_stack, env.frame_shape)
+        acting = Acting(n, cfg.frame_stack, env.frame_shape)
         state = self.net.initial_state(n, self.device) if self.net.recurrent else None
         ep_ret = np.zeros(n, dtype=np.float64)
         ep_len = np.zeros(n, dtype=np.int64)
@@ -389,20 +387,21 @@ class Trainer:
         try:
             while self._budget_left():
                 eps = epsilon_at(self.steps, cfg)
-                stack = stacker.push(frames, first)
+                stack = acting.observe(frames)
                 state_in = None
                 if state is not None:
-                    keep = torch.from_numpy(~first).to(self.device).float().view(1, n, 1)
+                    keep = torch.from_numpy(~acting.first).to(self.device).float().view(1, n, 1)
                     state = (state[0] * keep, state[1] * keep)
                     state_in = (state[0][0].cpu().numpy(), state[1][0].cpu().numpy())
                 actions, state = self._act(stack, state, eps)
                 next_frames, rew, term, trunc = env.step(actions)
-                buf.add(frames, first, actions, rew, term & has_action, has_action, state_in)
+                has_action = acting.has_action
+                buf.add(frames, acting.first, actions, rew, term & has_action, has_action, state_in)
                 n_new = int(has_action.sum())
                 self.steps += n_new
                 ep_ret += rew * has_action
                 ep_len += has_action
-                done = (term | trunc) & has_action
+                done = acting.advance(term, trunc)
                 self._learn(n_new, eps)
                 if cfg.target_update and self.steps >= self.next_sync:
                     self.learner.sync_target()
@@ -427,8 +426,6 @@ class Trainer:
                         self.episodes, smoothed(self.rewards), self.steps, sps, self.last_eval()
                     )
                 frames = next_frames
-                first = ~has_action  # a frame after an episode's last one starts a new one
-                has_action = ~done
             if cfg.eval_every and (not self.evals or self.evals[-1][0] != self.steps):
                 self.evaluate(ts_ms())  # the final net too, unless just evaluated
         finally:
