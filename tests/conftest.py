@@ -137,6 +137,16 @@ def ctrl_c_as_from_a_terminal() -> None:
     """``preexec_fn`` of a command a test sends SIGINT to: a suite started in the background
     (CI) inherits SIGINT ignored, and so would the command; a terminal's Ctrl-C is not."""
     signal.signal(signal.SIGINT, signal.SIG_DFL)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+
+
+def signal_state(pid: int) -> str:
+    """Process ``pid``'s blocked, ignored and caught signal masks, for a failure message."""
+    try:
+        lines = Path(f"/proc/{pid}/status").read_text().splitlines()
+    except OSError:
+        return "gone"
+    return " ".join(line for line in lines if line.startswith(("SigBlk", "SigIgn", "SigCgt")))
 
 
 def pongexp_cmd() -> list[str]:

@@ -10,7 +10,7 @@ import sys
 import time
 
 import pytest
-from conftest import REPO, ctrl_c_as_from_a_terminal, pongexp_cmd
+from conftest import REPO, ctrl_c_as_from_a_terminal, pongexp_cmd, signal_state
 from mlflow.tracking import MlflowClient
 
 from pongexp.tracking import TrackingError, init_store
@@ -36,9 +36,10 @@ def test_a_signal_while_a_new_store_is_created_leaves_no_half_store(sig, cli_env
         assert proc.poll() is None and time.time() - t0 < 120, proc.stderr.read()
         time.sleep(0.02)
     time.sleep(0.5)  # well inside the migration (several seconds)
+    state = signal_state(proc.pid)
     proc.send_signal(sig)
-    proc.communicate(timeout=120)
-    assert proc.returncode != 0
+    out = proc.communicate(timeout=120)[1]
+    assert proc.returncode != 0, f"{state}; {out[-1000:]}"
     assert not db.exists()  # all or nothing: no store, rather than half of one
     assert init_store(uri) == uri  # the next command creates it whole
     assert MlflowClient(uri, uri).search_experiments()
