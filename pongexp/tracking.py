@@ -19,7 +19,7 @@ from typing import Any
 
 from pongexp import cell_lock
 from pongexp.config import RunConfig
-from pongexp.runtime import uninterrupted
+from pongexp.runtime import stop_signals, uninterrupted
 
 DEFAULT_TRACKING_URI = "sqlite:///mlflow.db"
 TAG = "pongexp."
@@ -139,9 +139,9 @@ CREATING = ".creating-"  # ``.NAME.creating-PID``: a store being created beside 
 
 def _create_sqlite_store(path: Path) -> None:
     """Create and migrate a new SQLite store all at once: into a temporary file beside
-    ``path``, linked into place only when complete (a signal waits for it, and a process cut
-    short leaves no store behind, only its temporary file, removed by the next creation). If
-    another process put a store there first, that one is kept."""
+    ``path``, linked into place only when complete. Ctrl-C and SIGTERM wait for it; a process
+    killed meanwhile leaves no store behind, only its temporary file, removed by the next
+    creation. If another process put a store there first, that one is kept."""
     from pongexp.cell_lock import process_start
 
     for stale in path.parent.glob(f".{path.name}{CREATING}*"):
@@ -150,8 +150,9 @@ def _create_sqlite_store(path: Path) -> None:
             stale.unlink(missing_ok=True)
     tmp = path.with_name(f".{path.name}{CREATING}{os.getpid()}")
     tmp.unlink(missing_ok=True)
-    try:
-        with uninterrupted():
+    try:  # a signal waits for the block (raised in the middle of the migration, it could
+        # also land in a garbage collector's callback, where Python drops it)
+        with stop_signals(), uninterrupted():
             mlflow_client(f"sqlite:///{tmp}").search_experiments(max_results=1)
             if path.exists() and path.stat().st_size == 0:  # an empty file holds nothing
                 os.replace(tmp, path)

@@ -18,7 +18,9 @@ from pongexp.tracking import TrackingError, init_store
 DEMO = str(REPO / "studies" / "demo.toml")
 
 
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+@pytest.mark.parametrize(
+    "sig", [signal.SIGINT, signal.SIGTERM, signal.SIGKILL], ids=["SIGINT", "SIGTERM", "SIGKILL"]
+)
 def test_a_signal_while_a_new_store_is_created_leaves_no_half_store(sig, cli_env, tmp_path):
     db = tmp_path / "t.db"
     uri = f"sqlite:///{db}"
@@ -39,11 +41,13 @@ def test_a_signal_while_a_new_store_is_created_leaves_no_half_store(sig, cli_env
     state = signal_state(proc.pid)
     proc.send_signal(sig)
     out = proc.communicate(timeout=120)[1]
-    assert proc.returncode != 0, f"{state}; {out[-1000:]}"
-    assert not db.exists()  # all or nothing: no store, rather than half of one
-    assert init_store(uri) == uri  # the next command creates it whole
-    assert MlflowClient(uri, uri).search_experiments()
-    assert not list(tmp_path.glob(".t.db.creating-*"))  # the cut creation's file is gone
+    if sig == signal.SIGKILL:  # no store, only the cut creation's file
+        assert proc.returncode == -sig and not db.exists()
+    else:  # Ctrl-C and SIGTERM waited for the store: it is whole
+        assert proc.returncode == 128 + sig, f"{state}; {out[-1000:]}"
+    assert init_store(uri) == uri  # whole, or made whole now
+    assert [e.name for e in MlflowClient(uri, uri).search_experiments()] == ["Default"]
+    assert not list(tmp_path.glob(".t.db.creating-*"))  # a cut creation's file removed
 
 
 def test_a_half_migrated_store_is_named_so_with_what_to_do(tmp_path):

@@ -104,7 +104,9 @@ def _answers(port: int) -> bool:
 
 
 def _free(port: int) -> bool:
+    """Whether no socket listens on ``port`` (closed connections' TIME_WAIT do not count)."""
     with socket.socket() as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
             s.bind(("127.0.0.1", port))
         except OSError:
