@@ -126,6 +126,11 @@ def drop_cut_record(path: Path) -> int:
         return 0
     with f:
         size = f.seek(0, os.SEEK_END)
+        if size == 0:
+            return 0
+        f.seek(size - 1)
+        if f.read(1) == b"\n":
+            return 0  # the journal ends with a whole record: one byte read per append
         end = size
         while end > 0:  # back to the last newline, a block at a time
             start = max(0, end - 65536)
