@@ -155,6 +155,13 @@ def pongexp_cmd() -> list[str]:
     return [str(exe)] if exe.exists() else [sys.executable, "-m", "pongexp.cli"]
 
 
+def run_pongexp(args, env, cwd, timeout=300) -> subprocess.CompletedProcess:
+    """``pongexp ARGS`` in ``cwd`` with ``env``; its exit status and output."""
+    return subprocess.run(
+        [*pongexp_cmd(), *args], env=env, cwd=cwd, capture_output=True, text=True, timeout=timeout
+    )
+
+
 @pytest.fixture
 def cli_env(store):
     env = dict(os.environ)

@@ -15,15 +15,10 @@ from pathlib import Path
 
 import pytest
 import torch
-from conftest import REPO, pongexp_cmd
+from conftest import REPO
+from conftest import run_pongexp as run
 
 DEMO = str(REPO / "studies" / "demo.toml")
-
-
-def run(args, env, cwd, timeout=300):
-    return subprocess.run(
-        [*pongexp_cmd(), *args], env=env, cwd=cwd, capture_output=True, text=True, timeout=timeout
-    )
 
 
 def one_line_error(out, needle: str) -> str:

@@ -1,18 +1,11 @@
 """Bad input: one clear line on stderr, a non-zero exit, nothing recorded lost."""
 
-import subprocess
-
 import pytest
 import torch
-from conftest import REPO, pongexp_cmd
+from conftest import REPO
+from conftest import run_pongexp as run
 
 DEMO = str(REPO / "studies" / "demo.toml")
-
-
-def run(args, env, cwd):
-    return subprocess.run(
-        [*pongexp_cmd(), *args], env=env, cwd=cwd, capture_output=True, text=True, timeout=300
-    )
 
 
 @pytest.mark.parametrize(

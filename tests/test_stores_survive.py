@@ -10,7 +10,7 @@ import sys
 import time
 
 import pytest
-from conftest import REPO, ctrl_c_as_from_a_terminal, pongexp_cmd, signal_state
+from conftest import REPO, ctrl_c_as_from_a_terminal, pongexp_cmd, run_pongexp, signal_state
 from mlflow.tracking import MlflowClient
 
 from pongexp.tracking import TrackingError, init_store
@@ -102,8 +102,8 @@ def test_queue_records_of_the_wrong_shape_do_not_break_grid_status(cli_env, tmp_
     running.set_user_attr("pid", "abc")
     study = tmp_path / "shapes.toml"
     study.write_text('[study]\nname = "shapes"\n[run]\nepisodes = 1\n')
-    args = [*pongexp_cmd(), "grid", str(study), "--status", "--storage", f"journal:{journal}"]
-    out = subprocess.run(args, cwd=tmp_path, env=cli_env, capture_output=True, text=True)
+    args = ["grid", str(study), "--status", "--storage", f"journal:{journal}"]
+    out = run_pongexp(args, cli_env, tmp_path)
     assert out.returncode == 0 and "Traceback" not in out.stderr, out.stderr[-2000:]
     assert "running  5" not in out.stdout and "running  a " in out.stdout, out.stdout
 
@@ -123,14 +123,7 @@ def test_a_read_only_store_is_one_line_before_train_or_report_work(small_disk, c
     small_disk.remount(ro=True)
     try:
         for args in (["train", "--study", DEMO], ["report", DEMO, "--games", "1"]):
-            out = subprocess.run(
-                [*pongexp_cmd(), *args, "--tracking-uri", uri],
-                cwd=tmp_path,
-                env=cli_env,
-                capture_output=True,
-                text=True,
-                timeout=120,
-            )
+            out = run_pongexp([*args, "--tracking-uri", uri], cli_env, tmp_path, timeout=120)
             lines = out.stderr.strip().splitlines()
             assert out.returncode == 2 and len(lines) == 1, out.stderr[-2000:]
             assert "cannot be written: a read-only file system" in lines[0]
@@ -155,14 +148,8 @@ def test_a_store_write_that_fails_mid_run_is_one_line(small_disk):
 
 
 def test_a_gif_name_without_gif_is_one_line_before_any_game(cli_env, tmp_path):
-    out = subprocess.run(
-        [*pongexp_cmd(), "evaluate", "models:/none/1", "--gif", str(tmp_path / "movie.txt")],
-        cwd=tmp_path,
-        env=cli_env,
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
+    gif = str(tmp_path / "movie.txt")
+    out = run_pongexp(["evaluate", "models:/none/1", "--gif", gif], cli_env, tmp_path, 120)
     lines = out.stderr.strip().splitlines()
     assert out.returncode == 2 and len(lines) == 1 and "must end in .gif" in lines[0], out.stderr
 

@@ -34,14 +34,8 @@ def test_ui_opens_on_the_study_runs_not_on_genai_pages(tmp_path, empty_store):
     client.log_metric(run.info.run_id, "episode_reward", -20.0, step=0)
     client.set_terminated(run.info.run_id)
     port = free_port()
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "pongexp.cli", "ui", "--study", "uistudy"]
-        + ["--port", str(port), "--tracking-uri", uri],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.DEVNULL,
-        text=True,
-        env={**os.environ, "PYTHONUNBUFFERED": "1"},
-        start_new_session=True,  # mlflow ui starts job runners: stop the whole group
+    proc = _start_ui(  # in a session of its own: mlflow ui starts job runners, stop them all
+        uri, port, stdout=subprocess.PIPE, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"}
     )
     try:
         line = proc.stdout.readline()
@@ -67,14 +61,8 @@ def test_ui_stopped_by_a_signal_leaves_no_server_on_its_port(sig, tmp_path, empt
     # the server (and its workers) once outlived `pongexp ui`, holding the port
     uri = empty_store(tmp_path)
     port = free_port()
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "pongexp.cli", "ui", "--study", "uistudy"]
-        + ["--port", str(port), "--tracking-uri", uri],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-        start_new_session=True,  # only the signal below reaches it, as from a terminal
-        preexec_fn=ctrl_c_as_from_a_terminal,
-    )
+    # in a session of its own: only the signal below reaches it, as from a terminal
+    proc = _start_ui(uri, port, stdout=subprocess.DEVNULL, preexec_fn=ctrl_c_as_from_a_terminal)
     try:
         _wait_until_it_answers(port, proc)
         proc.send_signal(sig)  # to pongexp alone, not its group
@@ -86,6 +74,13 @@ def test_ui_stopped_by_a_signal_leaves_no_server_on_its_port(sig, tmp_path, empt
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
+
+
+def _start_ui(uri: str, port: int, **popen) -> subprocess.Popen:
+    """``pongexp ui`` on study ``uistudy`` of ``uri``, in a session of its own."""
+    cmd = [sys.executable, "-m", "pongexp.cli", "ui", "--study", "uistudy"]
+    cmd += ["--port", str(port), "--tracking-uri", uri]
+    return subprocess.Popen(cmd, stderr=subprocess.DEVNULL, start_new_session=True, **popen)
 
 
 def _wait_until_it_answers(port: int, proc, timeout: float = 240) -> None:
