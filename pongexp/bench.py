@@ -14,11 +14,11 @@ import time
 import numpy as np
 import torch
 
+from pongexp.agent.env import Acting, PongVecEnv
+from pongexp.agent.learner import Learner, epsilon_greedy
+from pongexp.agent.nets import HIDDEN, QNetwork
+from pongexp.agent.replay import ReplayBuffer
 from pongexp.config import StudyConfig
-from pongexp.env import Acting, PongVecEnv
-from pongexp.learner import Learner, epsilon_greedy
-from pongexp.nets import HIDDEN, QNetwork
-from pongexp.replay import ReplayBuffer
 from pongexp.runtime import native_bf16, resolve_precision
 
 
@@ -104,7 +104,7 @@ def bench_forward(cfg, num_envs: int, seconds: float) -> float:
 
 
 def bench_updates(cfg, memory: str, precision: str, seconds: float) -> float:
-    from pongexp.train import sample_batch
+    from pongexp.runner import sample_batch
 
     cfg = with_memory(cfg, memory).replace(precision=precision)
     shape = (cfg.frame_stack, 80, 64)
@@ -136,7 +136,7 @@ def bench_updates(cfg, memory: str, precision: str, seconds: float) -> float:
 def bench_train(cfg, steps: int, acting_rate: float) -> tuple[float, int]:
     """Training steps/s once learning runs: learning starts as soon as replay holds one batch,
     and those first steps (at about ``acting_rate``) are taken out of both counts."""
-    from pongexp.train import Trainer, replay_margins
+    from pongexp.runner import Trainer, replay_margins
 
     # vector steps before replay can give a batch (Trainer.can_learn)
     needed = ReplayBuffer.entries_needed(*replay_margins(cfg))

@@ -17,10 +17,10 @@ from typing import Annotated, Any
 
 import typer
 
-from pongexp.cell_lock import CellBusy
-from pongexp.checkpoint import CheckpointError
 from pongexp.config import ConfigError, RunConfig, check_study_name, load_study, parse_override
 from pongexp.runtime import Terminated, stop_signals
+from pongexp.tracking.cell_lock import CellBusy
+from pongexp.tracking.checkpoint import CheckpointError
 
 app = typer.Typer(
     add_completion=False,
@@ -37,14 +37,14 @@ USER_ERRORS: tuple[type[Exception], ...] = (ConfigError, CheckpointError, CellBu
 
 
 # the other errors a user can fix, by module: only a module that was imported can have raised
-# its error, so they are looked up, not imported (model_io alone would load torch, seconds
+# its error, so they are looked up, not imported (the registry alone would load torch, seconds
 # before a one-line error about a config value)
 LAZY_USER_ERRORS = {
-    "pongexp.archive_read": "ArchiveError",
-    "pongexp.model_io": "ModelLoadError",
-    "pongexp.report": "ReportError",
-    "pongexp.tracking": "TrackingError",
-    "pongexp.workqueue": "StorageError",
+    "pongexp.archive.read": "ArchiveError",
+    "pongexp.tracking.registry": "ModelLoadError",
+    "pongexp.report.build": "ReportError",
+    "pongexp.tracking.store": "TrackingError",
+    "pongexp.campaign.workqueue": "StorageError",
 }
 
 
@@ -116,7 +116,7 @@ def train(
 
     cfg = run_config(study, set_, algorithm=algorithm, memory=memory, seed=seed)
     check_cell(cfg)  # before any store is touched, and before torch and MLflow load (seconds)
-    from pongexp.train import train as run_train
+    from pongexp.runner import train as run_train
 
     res = run_train(cfg, tracking_uri, progress=not quiet)
     if res.status == "skipped":
@@ -163,7 +163,7 @@ def grid(
 ) -> None:
     """Run every cell of a study (crash-safe: run it again to finish what is left)."""
     spec = load_study(study)  # a bad study file is an error before the imports' seconds
-    from pongexp import grid as g
+    from pongexp.campaign import grid as g
 
     if status:  # reads the storage, never writes it
         text, _ = g.status_table(g.load_queue(storage, spec.name))
@@ -197,17 +197,17 @@ def worker(
     is left."""
     if threads < 0:
         raise ConfigError(f"--threads: {threads} is out of range (must be >= 0)")
-    from pongexp.campaign import deadline_after
-    from pongexp.tracking import init_store
+    from pongexp.campaign.workers import deadline_after
+    from pongexp.tracking.store import init_store
 
     deadline = deadline_after(stop_after)
     if tune:
-        from pongexp.tune import serve_tuning
+        from pongexp.tune.run import serve_tuning
 
         ran = serve_tuning(study, storage, tracking_uri, threads, worker_index, deadline)
         typer.echo(f"tune worker {os.getpid()}: ran {ran} trial(s)")
         return
-    from pongexp.grid import load_queue, run_worker
+    from pongexp.campaign.grid import load_queue, run_worker
 
     load_queue(storage, study)  # the grid must have been queued: a typo is an error
     init_store(tracking_uri)
@@ -244,7 +244,7 @@ def tune(
 
     spec = load_study(study)
     check_cell(spec.run_config())  # the trials run on this machine
-    from pongexp.tune import tune as run_tune
+    from pongexp.tune.run import tune as run_tune
 
     raise typer.Exit(run_tune(spec, trials, workers, storage, tracking_uri, export, stop_after))
 
@@ -259,8 +259,8 @@ def tune_report(
     """A tuning study's history, intermediate curves, slices and parameter importances."""
     from pathlib import Path
 
-    from pongexp.report_files import check_out
-    from pongexp.tune_report import write_tune_report
+    from pongexp.report.files import check_out
+    from pongexp.tune.report import write_tune_report
 
     spec = load_study(study)
     folder = Path(out or f"results/{spec.name}")
@@ -289,10 +289,10 @@ def tune_check(
     """Train the best trial's values and the defaults on fresh seeds and compare their tests."""
     from pathlib import Path
 
-    from pongexp import grid as g
-    from pongexp.report_files import check_out
-    from pongexp.tune_check import gather, parse_seeds, plan_check, write_check
-    from pongexp.tune_study import format_params
+    from pongexp.campaign import grid as g
+    from pongexp.report.files import check_out
+    from pongexp.tune.check import gather, parse_seeds, plan_check, write_check
+    from pongexp.tune.study import format_params
 
     spec = load_study(study)
     folder = Path(out or f"results/{spec.name}")
@@ -323,7 +323,7 @@ def evaluate(
 ) -> None:
     """Play greedy test games with one model and print the reward statistics."""
     _check_game_seed(seed)
-    from pongexp.evaluate import check_writable, evaluate_model, save_gif
+    from pongexp.report.games import check_writable, evaluate_model, save_gif
     from pongexp.stats import iqm
 
     if gif:
@@ -360,13 +360,13 @@ def report(
     """Registered models -> test games -> the paper's tables, figures and better statistics."""
     from pathlib import Path
 
-    from pongexp.report_files import check_out, print_tables, write
+    from pongexp.report.files import check_out, print_tables, write
 
     _check_game_seed(seed)
     name = _study_name(study)
     folder = Path(out or f"reports/{name}")
     check_out(folder)  # before the games, not after them
-    from pongexp.report import build, log_report_run
+    from pongexp.report.build import build, log_report_run
 
     built = build(name, games, tracking_uri, seed, ewma, replay, gif)
     write(built, folder)
@@ -388,7 +388,7 @@ def export(
     tracking_uri: UriOpt = None,
 ) -> None:
     """Write the study's finished runs and their registered models into an archive folder."""
-    from pongexp.archive import export_study
+    from pongexp.archive.write import export_study
 
     name = _study_name(study)
     count = export_study(name, archive, tracking_uri, progress=typer.echo)
@@ -402,7 +402,7 @@ def import_(
     tracking_uri: UriOpt = None,
 ) -> None:
     """Import an archive's runs and models into this store (runs already here are skipped)."""
-    from pongexp.archive import import_archive
+    from pongexp.archive.write import import_archive
 
     imported, skipped = import_archive(archive, tracking_uri, progress=typer.echo)
     typer.echo(f"imported {imported} run(s), skipped {skipped} already in this store")
@@ -417,7 +417,7 @@ def ui(
 ) -> None:
     """Serve the MLflow UI on the store, opening on the study's training runs (its URL is
     printed); with a tracking server, print that server's page of them."""
-    from pongexp.tracking import init_store, mlflow_client, runs_page
+    from pongexp.tracking.store import init_store, mlflow_client, runs_page
 
     if not 0 < port < 65536:
         raise ConfigError(f"--port {port}: not a TCP port (1-65535)")

@@ -3,7 +3,7 @@ against ale-py's next-step autoreset written out by hand."""
 
 import numpy as np
 
-from pongexp.env import Acting
+from pongexp.agent.env import Acting
 
 
 def test_an_episode_end_is_followed_by_a_step_without_action_then_a_first_frame():

@@ -18,11 +18,11 @@ from conftest import REPO
 from mlflow.tracking import MlflowClient
 from test_bad_input import hostile_pickle
 
-from pongexp import report as rep
-from pongexp.archive import IMPORTED_FROM, ArchiveError, export_study, import_archive
+from pongexp.archive.write import IMPORTED_FROM, ArchiveError, export_study, import_archive
 from pongexp.config import load_study
-from pongexp.model_io import load_policy
-from pongexp.train import train
+from pongexp.report import build as rep
+from pongexp.runner import train
+from pongexp.tracking.registry import load_policy
 
 # one worker builds the module fixture once (make test: --dist loadgroup)
 pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("archive")]
@@ -198,7 +198,7 @@ def test_grid_train_and_report_use_the_imported_runs(source, tmp_path, monkeypat
     def no_training(*args, **kwargs):
         raise AssertionError("a cell was trained")
 
-    monkeypatch.setattr("pongexp.train.Trainer._loop", no_training)
+    monkeypatch.setattr("pongexp.runner.Trainer._loop", no_training)
     out = run_cli(["train", "--study", study, "--algorithm", "sarsa", "-q"], uri)
     assert out.exit_code == 0 and "nothing to do" in out.stdout, out.output
     after = runs_of(uri)
@@ -211,7 +211,7 @@ def test_grid_train_and_report_use_the_imported_runs(source, tmp_path, monkeypat
     def no_games(*args, **kwargs):
         raise AssertionError("the report played a game")
 
-    monkeypatch.setattr("pongexp.evaluate.evaluate_model", no_games)
+    monkeypatch.setattr("pongexp.report.games.evaluate_model", no_games)
     r = rep.build("arc", games=GAMES, tracking_uri=uri, gifs=False, progress=lambda s: None)
     assert len(r.models) == 2 and all(m.eval_seconds is None for m in r.models)
     assert all(len(m.rewards) == GAMES for m in r.models)
@@ -219,7 +219,7 @@ def test_grid_train_and_report_use_the_imported_runs(source, tmp_path, monkeypat
 
 
 def test_grid_queues_only_the_cells_the_archive_lacks(source, tmp_path, empty_store):
-    from pongexp import grid
+    from pongexp.campaign import grid
 
     root, _, archive = source
     part = tmp_path / "part"

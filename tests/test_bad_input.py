@@ -110,7 +110,7 @@ def test_a_model_that_does_not_fit_the_env_is_one_line_before_any_game(
 ):
     # once a traceback (mat1 and mat2 shapes), an 18-action model playing 6-action Pong, or a
     # Pong model playing Breakout until a time-out
-    from pongexp.nets import QNetwork
+    from pongexp.agent.nets import QNetwork
 
     folder = tmp_path / "model"
     folder.mkdir()
@@ -170,10 +170,10 @@ def test_registered_model_loads_as_exported_policy_without_unpickling(store):
     file is readable with weights_only=True alone."""
     from mlflow.tracking import MlflowClient
 
+    from pongexp.agent.nets import ExportedPolicy, QNetwork
     from pongexp.config import make_config
-    from pongexp.model_io import WEIGHTS_FILE, load_policy, log_policy
-    from pongexp.nets import ExportedPolicy, QNetwork
-    from pongexp.tracking import RunTracker
+    from pongexp.tracking.registry import WEIGHTS_FILE, load_policy, log_policy
+    from pongexp.tracking.store import RunTracker
 
     cfg = make_config({"study": "fmt", "memory": "lstm", "episodes": 1})
     tracker = RunTracker(cfg, store)
@@ -221,7 +221,7 @@ def test_report_name_that_leaves_reports_writes_nothing(cli_env, tmp_path):
 
 
 def test_experiment_outside_the_artifact_root_is_refused(tmp_path):
-    from pongexp.tracking import TrackingError, _artifact_root
+    from pongexp.tracking.store import TrackingError, _artifact_root
 
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
     assert _artifact_root(uri, "demo") == (tmp_path / "mlartifacts" / "demo").as_uri()
@@ -248,8 +248,8 @@ def _cue_cfg(episodes: int = 4):
 def _train(cfg, uri):
     from envs import CueEnv
 
-    from pongexp.tracking import RunTracker
-    from pongexp.train import Trainer
+    from pongexp.runner import Trainer
+    from pongexp.tracking.store import RunTracker
 
     return Trainer(cfg, env=CueEnv(2), tracker=RunTracker(cfg, uri), progress=False).run()
 
@@ -289,7 +289,7 @@ POINTERS = {
 
 @pytest.mark.parametrize("case", list(POINTERS))
 def test_bad_checkpoint_pointer_is_one_line_and_the_run_is_kept(case, interrupted_run):
-    from pongexp.checkpoint import CheckpointError
+    from pongexp.tracking.checkpoint import CheckpointError
 
     cfg, c, run_id, folder = interrupted_run
     content, needle = POINTERS[case]
@@ -306,7 +306,7 @@ def test_bad_checkpoint_pointer_is_one_line_and_the_run_is_kept(case, interrupte
 def test_pointer_to_a_valid_checkpoint_outside_the_run_is_not_read(interrupted_run, tmp_path):
     """A pointer naming a real, matching checkpoint outside the run's checkpoints folder
     (``../``): the old loader would have resumed from it; it is refused unread."""
-    from pongexp.checkpoint import CheckpointError
+    from pongexp.tracking.checkpoint import CheckpointError
 
     cfg, c, run_id, folder = interrupted_run
     real = next(folder.glob("ckpt-*.pt"))
@@ -326,7 +326,7 @@ def test_pointer_to_a_valid_checkpoint_outside_the_run_is_not_read(interrupted_r
 def test_checkpoint_without_replay_is_one_line(part, needle, interrupted_run):
     """A checkpoint with a valid pointer and checksum that lacks part of the training state
     (written by another tool, or crafted) is refused before anything is restored."""
-    from pongexp.checkpoint import CheckpointError
+    from pongexp.tracking.checkpoint import CheckpointError
 
     cfg, c, run_id, folder = interrupted_run
     ckpt = next(folder.glob("ckpt-*.pt"))
@@ -349,7 +349,7 @@ def test_store_error_while_reading_the_pointer_fails_instead_of_restarting(inter
     """The artifact store cannot read latest.json (here a dangling link in the artifact
     folder; over HTTP, a server that stopped answering): the command fails, the run keeps
     its episodes and status, and nothing restarts at episode 0."""
-    from pongexp.tracking import TrackingError
+    from pongexp.tracking.store import TrackingError
 
     cfg, c, run_id, folder = interrupted_run
     (folder / "latest.json").unlink()
@@ -486,7 +486,7 @@ def test_empty_study_file_does_not_train_the_defaults(cli_env, tmp_path):
 
 def test_tune_enqueue_that_is_not_a_list_is_one_line(tmp_path):
     from pongexp.config import ConfigError, load_study
-    from pongexp.tune import parse_tune_table
+    from pongexp.tune.run import parse_tune_table
 
     p = tmp_path / "t.toml"
     p.write_text("[tune]\nenqueue = 5\n[tune.space]\nlr = { low = 1e-5, high = 1e-3 }\n")
@@ -508,8 +508,8 @@ def test_tune_with_a_quote_in_the_study_name_is_one_line(cli_env, tmp_path):
 def _queue_a_grid(journal: Path) -> None:
     import optuna
 
-    from pongexp.grid import queue_name
-    from pongexp.workqueue import open_storage
+    from pongexp.campaign.grid import queue_name
+    from pongexp.campaign.workqueue import open_storage
 
     optuna.create_study(study_name=queue_name("real"), storage=open_storage(f"journal:{journal}"))
 
@@ -587,8 +587,8 @@ def test_disk_full_during_a_checkpoint_is_one_line_and_keeps_the_last(small_disk
     from envs import CueEnv
     from mlflow.tracking import MlflowClient
 
-    from pongexp.tracking import RunTracker, TrackingError
-    from pongexp.train import Trainer
+    from pongexp.runner import Trainer
+    from pongexp.tracking.store import RunTracker, TrackingError
 
     uri = f"sqlite:///{small_disk.path / 'mlflow.db'}"
     cfg = _cue_cfg(episodes=8)
@@ -615,9 +615,9 @@ def test_disk_full_during_a_checkpoint_is_one_line_and_keeps_the_last(small_disk
 def test_a_cell_that_cannot_run_fails_the_worker_and_status_says_why(cli_env, tmp_path):
     """A queued cell whose config is refused (here a seed queued before today's bound): the
     worker exits non-zero and ``grid --status`` shows the reason."""
+    from pongexp.campaign.grid import open_queue
+    from pongexp.campaign.workqueue import enqueue_missing
     from pongexp.config import load_study
-    from pongexp.grid import open_queue
-    from pongexp.workqueue import enqueue_missing
 
     study = tmp_path / "real.toml"
     study.write_text('[study]\nname = "real"\n[grid]\nseed = [0]\n')

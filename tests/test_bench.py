@@ -7,7 +7,7 @@ from conftest import REPO, bf16_in_hardware
 
 from pongexp.bench import run_bench
 from pongexp.config import load_study
-from pongexp.train import Trainer
+from pongexp.runner import Trainer
 
 S = r"[\s│]+"  # between two cells
 E2E = S + r"[\d,]+" + S + r"[\d,]+ \(serial [\d,]+\)" + S + r"\d+%"  # steps/s, bound, of bound

@@ -14,15 +14,15 @@ from conftest import REPO, pongexp_cmd
 from envs import bookkeeping_config
 from mlflow.tracking import MlflowClient
 
-from pongexp import cell_lock
-from pongexp.cell_lock import CellBusy
-from pongexp.tracking import RunTracker, log_tags
+from pongexp.tracking import cell_lock
+from pongexp.tracking.cell_lock import CellBusy
+from pongexp.tracking.store import RunTracker, log_tags
 
 HOLD = """
 import sys, time
 sys.path.insert(0, {tests!r})
 from envs import bookkeeping_config
-from pongexp.tracking import RunTracker
+from pongexp.tracking.store import RunTracker
 tracker = RunTracker(bookkeeping_config("lock", 1), {uri!r})
 tracker.open()
 print(tracker.run_id, flush=True)

@@ -50,7 +50,7 @@ def test_a_value_without_bounds_is_refused_before_any_work(args, needle, cli_env
 
 
 def test_corrupted_checkpoint_is_a_clear_error(tmp_path):
-    from pongexp.checkpoint import CheckpointError, read_checkpoint
+    from pongexp.tracking.checkpoint import CheckpointError, read_checkpoint
 
     good = tmp_path / "ok.pt"
     torch.save({"counters": {"steps": 1}}, good)
@@ -98,8 +98,8 @@ def test_corrupted_checkpoint_in_a_run_stops_the_resume(cli_env, tmp_path):
 def test_worker_for_a_study_never_tuned_is_one_line_and_writes_nothing(cli_env, tmp_path):
     import optuna
 
-    from pongexp.grid import queue_name
-    from pongexp.workqueue import open_storage
+    from pongexp.campaign.grid import queue_name
+    from pongexp.campaign.workqueue import open_storage
 
     journal = tmp_path / "q.journal"
     args = ["worker", "--study", "real", "--tune", "--storage", f"journal:{journal}"]

@@ -4,7 +4,7 @@ import numpy as np
 import torch
 from envs import CueEnv
 
-from pongexp.evaluate import ActionStats, play
+from pongexp.agent.play import ActionStats, play
 
 
 class Scripted:

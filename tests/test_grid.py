@@ -14,7 +14,7 @@ from conftest import pongexp_cmd
 from mlflow.tracking import MlflowClient
 from optuna.trial import TrialState
 
-from pongexp.workqueue import CONNECTIONS_PER_PROCESS, StorageError, open_storage
+from pongexp.campaign.workqueue import CONNECTIONS_PER_PROCESS, StorageError, open_storage
 
 pytestmark = pytest.mark.slow
 

@@ -6,8 +6,7 @@ import torch
 from conftest import bf16_in_hardware
 from test_replay import TWO_STEP, episodes_with_known_ends
 
-from pongexp.config import make_config
-from pongexp.learner import (
+from pongexp.agent.learner import (
     Learner,
     epsilon_at,
     epsilon_greedy,
@@ -15,8 +14,9 @@ from pongexp.learner import (
     td_loss,
     td_targets,
 )
-from pongexp.nets import QNetwork
-from pongexp.replay import ReplayBuffer
+from pongexp.agent.nets import QNetwork
+from pongexp.agent.replay import ReplayBuffer
+from pongexp.config import make_config
 
 Q_NEXT = torch.tensor([[1.0, 3.0, 2.0], [0.5, -1.0, 4.0], [2.0, 2.5, -3.0]])
 R = torch.tensor([1.0, 0.0, -1.0])
@@ -164,7 +164,7 @@ def test_training_flushes_denormals_on_every_torch_thread():
     import sys
 
     code = (
-        "import pongexp.train, torch; torch.set_num_threads(2)\n"
+        "import pongexp.runner, torch; torch.set_num_threads(2)\n"
         "x = torch.full((1 << 22,), 1e-39)\n"
         "print(torch.set_flush_denormal(True), int((x * 1.0).count_nonzero()))"
     )
@@ -206,7 +206,7 @@ def test_bf16_asked_of_a_cpu_without_it_gets_one_warning_line(
 ):
     from envs import CueEnv
 
-    from pongexp.train import Trainer
+    from pongexp.runner import Trainer
 
     bf16_in_hardware(monkeypatch, False)
     cfg = make_config({"precision": precision, "episodes": 1})

@@ -5,13 +5,13 @@ import torch
 from envs import CueEnv, MemoryEnv
 from mlflow.tracking import MlflowClient
 
-from pongexp import checkpoint
+from pongexp.agent.nets import ExportedPolicy
+from pongexp.agent.play import play
 from pongexp.config import make_config
-from pongexp.evaluate import play
-from pongexp.model_io import load_policy
-from pongexp.nets import ExportedPolicy
-from pongexp.tracking import RunTracker
-from pongexp.train import Trainer
+from pongexp.runner import Trainer
+from pongexp.tracking import checkpoint
+from pongexp.tracking.registry import load_policy
+from pongexp.tracking.store import RunTracker
 
 METHODS = [("dqn", "none"), ("dqn", "lstm"), ("sarsa", "none"), ("sarsa", "lstm")]
 

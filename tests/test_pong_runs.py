@@ -12,8 +12,8 @@ from conftest import REPO, ctrl_c_as_from_a_terminal, pongexp_cmd
 from mlflow.tracking import MlflowClient
 
 from pongexp.config import load_study
+from pongexp.runner import train
 from pongexp.runtime import cpu_name
-from pongexp.train import train
 
 pytestmark = pytest.mark.slow
 
@@ -72,7 +72,7 @@ def test_short_pong_run_is_a_complete_mlflow_run(store, algorithm, memory):
     assert mv.tags["pongexp.study"] == "demo" and mv.tags["pongexp.seed"] == "0"
     assert mv.tags["pongexp.run_id"] == res.run_id
     # the registered model loads and plays without the training code's classes
-    from pongexp.model_io import load_policy
+    from pongexp.tracking.registry import load_policy
 
     pol = load_policy(f"models:/{cfg.registered_model_name}/{mv.version}", store)
     assert pol.meta["memory"] == memory

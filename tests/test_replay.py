@@ -5,10 +5,10 @@ import pytest
 import torch
 from envs import CueEnv
 
+from pongexp.agent.env import FrameStacker
+from pongexp.agent.replay import ReplayBuffer
 from pongexp.config import make_config
-from pongexp.env import FrameStacker
-from pongexp.replay import ReplayBuffer
-from pongexp.train import Trainer
+from pongexp.runner import Trainer
 
 K = 4
 

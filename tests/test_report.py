@@ -6,12 +6,12 @@ import numpy as np
 import pytest
 from conftest import REPO, headless_chromium, pongexp_cmd
 
-from pongexp import report as rep
 from pongexp.config import load_study
-from pongexp.evaluate import evaluate_model
-from pongexp.report_files import write
-from pongexp.tracking import mlflow_client
-from pongexp.train import train
+from pongexp.report import build as rep
+from pongexp.report.files import write
+from pongexp.report.games import evaluate_model
+from pongexp.runner import train
+from pongexp.tracking.store import mlflow_client
 
 # one worker builds the module fixture once (make test: --dist loadgroup)
 pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("report")]

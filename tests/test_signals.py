@@ -16,9 +16,9 @@ import sqlalchemy
 from envs import CueEnv, bookkeeping_config
 from mlflow.tracking import MlflowClient
 
+from pongexp.runner import Trainer
 from pongexp.runtime import Terminated, stop_signals, uninterrupted
-from pongexp.tracking import RunTracker
-from pongexp.train import Trainer
+from pongexp.tracking.store import RunTracker
 
 SIGNALS = [(signal.SIGINT, KeyboardInterrupt), (signal.SIGTERM, Terminated)]
 IDS = ["SIGINT", "SIGTERM"]

@@ -13,7 +13,7 @@ import pytest
 from conftest import REPO, ctrl_c_as_from_a_terminal, pongexp_cmd, run_pongexp, signal_state
 from mlflow.tracking import MlflowClient
 
-from pongexp.tracking import TrackingError, init_store
+from pongexp.tracking.store import TrackingError, init_store
 
 DEMO = str(REPO / "studies" / "demo.toml")
 
@@ -64,7 +64,7 @@ def test_a_half_migrated_store_is_named_so_with_what_to_do(tmp_path):
 def test_a_journal_whose_last_record_was_cut_keeps_every_record_after_it(tmp_path):
     import optuna
 
-    from pongexp.workqueue import open_storage
+    from pongexp.campaign.workqueue import open_storage
 
     journal = tmp_path / "optuna.journal"
     url = f"journal:{journal}"
@@ -88,7 +88,7 @@ def test_a_journal_whose_last_record_was_cut_keeps_every_record_after_it(tmp_pat
 
 def test_queue_records_of_the_wrong_shape_do_not_break_grid_status(cli_env, tmp_path):
     # any writer of the storage can put any JSON in a trial's attributes
-    from pongexp.grid import open_queue
+    from pongexp.campaign.grid import open_queue
 
     journal = tmp_path / "optuna.journal"
     queue = open_queue(f"journal:{journal}", "shapes")
@@ -112,7 +112,7 @@ def _store_on(disk) -> str:
     """A new store on ``disk``, made by another process (one that holds it open here keeps
     the disk from being remounted read-only)."""
     uri = f"sqlite:///{disk.path / 'mlflow.db'}"
-    code = f"from pongexp.tracking import init_store; init_store({uri!r})"
+    code = f"from pongexp.tracking.store import init_store; init_store({uri!r})"
     subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
     return uri
 
@@ -134,7 +134,7 @@ def test_a_read_only_store_is_one_line_before_train_or_report_work(small_disk, c
 def test_a_store_write_that_fails_mid_run_is_one_line(small_disk):
     from envs import bookkeeping_config
 
-    from pongexp.tracking import RunTracker
+    from pongexp.tracking.store import RunTracker
 
     uri = _store_on(small_disk)
     tracker = RunTracker(bookkeeping_config("rw", 1), uri)
@@ -158,7 +158,7 @@ def test_a_gif_onto_a_full_disk_is_one_line_and_no_partial_file(small_disk):
     import numpy as np
 
     from pongexp.config import ConfigError
-    from pongexp.evaluate import save_gif
+    from pongexp.report.games import save_gif
 
     small_disk.fill()
     frames = [np.random.default_rng(i).integers(0, 255, (210, 160), np.uint8) for i in range(60)]

@@ -13,13 +13,13 @@ from backends import stores
 from mlflow.tracking import MlflowClient
 from optuna.trial import TrialState
 
-from pongexp.campaign import ProgressAttr
+from pongexp.campaign.workers import ProgressAttr
+from pongexp.campaign.workqueue import open_storage
 from pongexp.config import ConfigError, load_study
 from pongexp.runtime import StopTraining
-from pongexp.tune import parse_tune_table, tune
-from pongexp.tune_study import optuna_study_name, pruner, running_line, trial_line
-from pongexp.tune_trial import Reporter, curve_value, eval_step
-from pongexp.workqueue import open_storage
+from pongexp.tune.run import parse_tune_table, tune
+from pongexp.tune.study import optuna_study_name, pruner, running_line, trial_line
+from pongexp.tune.trial import Reporter, curve_value, eval_step
 
 pytestmark = pytest.mark.slow
 
@@ -165,7 +165,7 @@ def test_a_tuning_study_moves_to_another_store_with_its_trials_under_one_parent(
 ):
     """Export the study's trials (complete and pruned) and their parent, import them into an
     empty store, and tuning there goes on under the imported parent (one study, one parent)."""
-    from pongexp.archive import export_study, import_archive
+    from pongexp.archive.write import export_study, import_archive
 
     study = write_study(tmp_path)
     storage = f"journal:{tmp_path / 'optuna.journal'}"
@@ -475,7 +475,7 @@ def test_ctrl_c_before_training_starts_requeues_the_trial_with_its_values(
 ):
     # Ctrl-C while a trial builds its trainer (env, replay: seconds of setup) once lost its
     # sampled values; now any interrupt after sampling queues them again
-    from pongexp import train
+    from pongexp import runner as train
 
     study = write_study(tmp_path, 'pruner = "none"')
     storage = f"journal:{tmp_path / 'optuna.journal'}"

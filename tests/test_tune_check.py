@@ -11,8 +11,8 @@ import pytest
 from conftest import pongexp_cmd
 from mlflow.tracking import MlflowClient
 
-from pongexp.tune_study import optuna_study_name
-from pongexp.workqueue import open_storage
+from pongexp.campaign.workqueue import open_storage
+from pongexp.tune.study import optuna_study_name
 
 pytestmark = pytest.mark.slow
 

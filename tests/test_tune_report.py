@@ -10,8 +10,8 @@ import pandas as pd
 import pytest
 from conftest import pongexp_cmd
 
-from pongexp.tune_study import optuna_study_name
-from pongexp.workqueue import open_storage
+from pongexp.campaign.workqueue import open_storage
+from pongexp.tune.study import optuna_study_name
 
 STUDY = """
 [study]

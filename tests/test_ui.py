@@ -13,7 +13,7 @@ import pytest
 from backends import free_port
 from conftest import ctrl_c_as_from_a_terminal, headless_chromium
 
-from pongexp.tracking import EXPERIMENT_KIND, experiment_id, mlflow_client
+from pongexp.tracking.store import EXPERIMENT_KIND, experiment_id, mlflow_client
 
 
 def _rendered_dom(url: str, profile) -> str:

@@ -4,13 +4,17 @@ import os
 import subprocess
 import sys
 
-from pongexp.workqueue import is_alive_here, worker_identity
+from pongexp.campaign.workqueue import is_alive_here, worker_identity
 
 
 def test_a_live_worker_is_alive_and_a_finished_one_is_dead():
     assert is_alive_here(worker_identity()) is True
     done = subprocess.run(
-        [sys.executable, "-c", "from pongexp.workqueue import worker_identity as w; print(w())"],
+        [
+            sys.executable,
+            "-c",
+            "from pongexp.campaign.workqueue import worker_identity as w; print(w())",
+        ],
         capture_output=True,
         text=True,
         check=True,
@@ -31,7 +35,7 @@ def test_no_trial_starts_after_the_deadline_and_the_running_one_finishes():
 
     import optuna
 
-    from pongexp.campaign import deadline_after, serve
+    from pongexp.campaign.workers import deadline_after, serve
 
     study = optuna.create_study()  # a real in-memory Optuna study
     deadline = deadline_after(0.5 / 60)  # half a second from now
@@ -52,7 +56,7 @@ def test_no_trial_starts_after_the_deadline_and_the_running_one_finishes():
 def test_a_negative_stop_after_is_a_config_error():
     import pytest
 
-    from pongexp.campaign import deadline_after
+    from pongexp.campaign.workers import deadline_after
     from pongexp.config import ConfigError
 
     for bad in (-1.0, float("nan")):
@@ -70,7 +74,7 @@ def test_a_read_only_look_writes_nothing_into_a_schema_being_created(tmp_path):
     import sqlalchemy as sa
     from optuna.storages._rdb import models
 
-    from pongexp.workqueue import StorageError, open_storage
+    from pongexp.campaign.workqueue import StorageError, open_storage
 
     url = f"sqlite:///{tmp_path / 'optuna.db'}"
     with pytest.raises(StorageError, match="does not exist"):

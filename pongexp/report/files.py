@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from pongexp.report import Report, ReportError
+from pongexp.report.build import Report, ReportError
 
 
 def markdown_table(df: pd.DataFrame) -> str:

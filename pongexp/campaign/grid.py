@@ -7,8 +7,8 @@ import json
 import math
 from collections import Counter
 
-from pongexp import workqueue
-from pongexp.campaign import (
+from pongexp.campaign import workqueue
+from pongexp.campaign.workers import (
     ProgressAttr,
     Served,
     claim,
@@ -23,7 +23,7 @@ from pongexp.campaign import (
 )
 from pongexp.config import StudyConfig, make_config
 from pongexp.stats import recent_mean
-from pongexp.tracking import resolve_uri
+from pongexp.tracking.store import resolve_uri
 
 PROGRESS_EVERY_S = 5.0
 VALUE_EPISODES = 20  # a finished cell's trial value: its mean reward over the last 20 episodes
@@ -75,7 +75,7 @@ def prepare(study: StudyConfig, storage: str | None, tracking_uri: str | None):
 def finished_in_store(stores, cells: list[tuple[str, str, dict]]) -> list[tuple]:
     """The cells whose MLflow run is FINISHED (trained alone, or imported from an archive),
     with the value their trial would have had."""
-    from pongexp.tracking import find_run
+    from pongexp.tracking.store import find_run
 
     done = []
     for key, name, config in cells:
@@ -102,8 +102,8 @@ def run_worker(
     in one line."""
     import optuna
 
-    from pongexp.tracking import RunTracker
-    from pongexp.train import Trainer
+    from pongexp.runner import Trainer
+    from pongexp.tracking.store import RunTracker
 
     cell_queue = open_queue(storage, study)
     uri = resolve_uri(tracking_uri)

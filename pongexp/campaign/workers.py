@@ -17,11 +17,11 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
-from pongexp import workqueue
+from pongexp.campaign import workqueue
 from pongexp.config import ConfigError
 from pongexp.runtime import StopTraining
 from pongexp.stats import smoothed
-from pongexp.tracking import experiment_id, init_store, mlflow_client
+from pongexp.tracking.store import experiment_id, init_store, mlflow_client
 
 WATCH_EVERY_S = 30.0  # a status line this often when stdout is not a terminal
 STOP_GRACE_S = 15.0  # what a worker gets to end its run and re-queue its trial

@@ -12,9 +12,9 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from pongexp.agent.nets import QNetwork
+from pongexp.agent.replay import Batch, SequenceBatch
 from pongexp.config import RunConfig
-from pongexp.nets import QNetwork
-from pongexp.replay import Batch, SequenceBatch
 from pongexp.runtime import resolve_precision
 
 

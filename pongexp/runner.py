@@ -12,12 +12,11 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from pongexp import checkpoint
+from pongexp.agent.env import Acting, make_env
+from pongexp.agent.learner import Learner, epsilon_at, epsilon_greedy
+from pongexp.agent.nets import HIDDEN, QNetwork
+from pongexp.agent.replay import ReplayBuffer
 from pongexp.config import RunConfig
-from pongexp.env import Acting, make_env
-from pongexp.learner import Learner, epsilon_at, epsilon_greedy
-from pongexp.nets import HIDDEN, QNetwork
-from pongexp.replay import ReplayBuffer
 from pongexp.runtime import (
     Progress,
     StopTraining,
@@ -30,6 +29,7 @@ from pongexp.runtime import (
     uninterrupted,
 )
 from pongexp.stats import recent_mean, smoothed
+from pongexp.tracking import checkpoint
 
 # Evaluation games during training are seeded apart from the training games and from the
 # report's test games (seeds from 0), so choosing the best snapshot never sees the test set.
@@ -209,7 +209,7 @@ class Trainer:
             "total_updates": self.learner.updates,
         }
         if self.cfg.register_model:
-            from pongexp.model_io import log_policy, policy_meta
+            from pongexp.tracking.registry import log_policy, policy_meta
 
             net, snapshot = self._net_to_register()
             meta = {**policy_meta(self.cfg, self.env.frame_shape, self.env.n_actions), **snapshot}
@@ -246,7 +246,7 @@ class Trainer:
         """Play ``eval_games`` greedy games with the online net on the run's own evaluation
         env; log ``eval_reward_mean`` / ``eval_reward_iqm`` at this agent step and keep the
         best snapshot (ties: the later one). Returns the mean."""
-        from pongexp.evaluate import play_net
+        from pongexp.agent.play import play_net
         from pongexp.stats import iqm
 
         cfg = self.cfg
@@ -475,7 +475,7 @@ class Trainer:
 
 def train(cfg: RunConfig, tracking_uri: str | None = None, progress: bool = True, **kw):
     """Train one cell with MLflow tracking; see ``Trainer``."""
-    from pongexp.tracking import RunTracker
+    from pongexp.tracking.store import RunTracker
 
     tracker = RunTracker(cfg, tracking_uri)
     return Trainer(cfg, tracker=tracker, progress=progress, **kw).run()

@@ -22,17 +22,17 @@ from pathlib import Path
 
 import pandas as pd
 
+from pongexp.campaign.workqueue import resolve_storage
 from pongexp.config import StudyConfig
-from pongexp.report_files import markdown_table
-from pongexp.tune_config import parse_tune_table
-from pongexp.tune_study import (
+from pongexp.report.files import markdown_table
+from pongexp.tune.config import parse_tune_table
+from pongexp.tune.study import (
     best_trial,
     count_trials,
     format_params,
     load_method_study,
     optuna_study_name,
 )
-from pongexp.workqueue import resolve_storage
 
 
 def trials_table(method_study) -> pd.DataFrame:

@@ -1,12 +1,12 @@
 """``pongexp tune``: Optuna studies over a study's run values (lr, ε schedule, ...) with pruning.
 
-A study file's ``[tune]`` table (``tune_config``) holds the search space, the objective, the
+A study file's ``[tune]`` table (``tune.config``) holds the search space, the objective, the
 sampler and the pruner. Each method (algorithm × memory) gets its own Optuna study
-``{study}:tune:{algorithm}-{memory}`` (``tune_study``) on the same storages as the grid, and
-its own MLflow parent run ``tune-{algorithm}-{memory}`` (``tune_parent``) whose nested runs are
-the trials (``tune_trial``). Workers are ``pongexp worker --study NAME --tune`` processes, here
+``{study}:tune:{algorithm}-{memory}`` (``tune.study``) on the same storages as the grid, and
+its own MLflow parent run ``tune-{algorithm}-{memory}`` (``tune.parent``) whose nested runs are
+the trials (``tune.trial``). Workers are ``pongexp worker --study NAME --tune`` processes, here
 or on other machines; ``--export`` writes the best parameters as a study file
-(``tune_export``).
+(``tune.export``).
 """
 
 from __future__ import annotations
@@ -14,11 +14,12 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from pongexp import campaign, workqueue
+from pongexp.campaign import workqueue
+from pongexp.campaign.workers import deadline_after, minutes_left, open_stores, spawn, watch
 from pongexp.config import ConfigError, StudyConfig
-from pongexp.tune_config import TuneSpec, parse_tune_table
-from pongexp.tune_export import export_best
-from pongexp.tune_study import (
+from pongexp.tune.config import TuneSpec, parse_tune_table
+from pongexp.tune.export import export_best
+from pongexp.tune.study import (
     best_trial,
     count_trials,
     format_params,
@@ -26,7 +27,7 @@ from pongexp.tune_study import (
     published_study,
     running_line,
 )
-from pongexp.tune_trial import prepare_method, run_tune_worker
+from pongexp.tune.trial import prepare_method, run_tune_worker
 
 
 def _check_export(study: StudyConfig, export: str | None) -> None:
@@ -60,9 +61,9 @@ def tune(
     if workers < 1:
         raise ConfigError(f"--workers: must be >= 1, got {workers}")
     _check_export(study, export)
-    deadline = campaign.deadline_after(stop_after)
+    deadline = deadline_after(stop_after)
     target = trials or spec.trials
-    stores = campaign.open_stores(storage, tracking_uri, study.name)
+    stores = open_stores(storage, tracking_uri, study.name)
     method_studies: dict[tuple[str, str], Any] = {}
     for method in spec.methods:
         method_study, _ = prepare_method(stores, study, spec, method, target)
@@ -84,9 +85,9 @@ def tune(
             run_tune_worker(study, stores, target, deadline=deadline)
         else:
             args = ["--study", study.name, "--tune", "--storage", stores.storage_url]
-            args += ["--tracking-uri", stores.tracking_uri, *campaign.minutes_left(deadline)]
-            procs = campaign.spawn(workers, args, lambda i: ["--worker-index", str(i)])
-            status = campaign.watch(procs, lambda: _progress(method_studies, target))
+            args += ["--tracking-uri", stores.tracking_uri, *minutes_left(deadline)]
+            procs = spawn(workers, args, lambda i: ["--worker-index", str(i)])
+            status = watch(procs, lambda: _progress(method_studies, target))
     except KeyboardInterrupt:
         print("tuning interrupted: run the same command again to continue", flush=True)
         return 130
@@ -106,7 +107,7 @@ def serve_tuning(
     returns how many this worker ran. ``worker_index`` seeds this worker's sampler apart from
     the others'."""
     config, target = published_study(storage, study)
-    stores = campaign.open_stores(storage, tracking_uri, config.name)
+    stores = open_stores(storage, tracking_uri, config.name)
     return run_tune_worker(config, stores, target, threads, worker_index, deadline)
 
 

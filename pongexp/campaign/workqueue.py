@@ -19,7 +19,7 @@ import socket
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from pongexp.cell_lock import process_start
+from pongexp.tracking.cell_lock import process_start
 
 DEFAULT_STORAGE = "journal:optuna.journal"
 HEARTBEAT_S = 20

@@ -17,7 +17,7 @@ nothing, and exporting an imported run writes the same folder again). An importe
 under its parent's import (or under the parent run of the same Optuna study that the store
 already has), so a tuning study that moves between stores keeps one parent.
 
-An archive is untrusted input (``archive_read`` reads and checks it): the whole archive is
+An archive is untrusted input (``archive.read`` reads and checks it): the whole archive is
 checked before the target store is opened.
 """
 
@@ -32,7 +32,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from pongexp.archive_read import (
+from pongexp.archive.read import (
     BEST_RUN,
     EVAL_FILE,
     FORMAT,
@@ -47,7 +47,7 @@ from pongexp.archive_read import (
     read_archive,
     read_manifest,
 )
-from pongexp.tracking import TAG, experiment_id, init_store, mlflow_client, quoted
+from pongexp.tracking.store import TAG, experiment_id, init_store, mlflow_client, quoted
 
 __all__ = ["ArchiveError", "IMPORTED_FROM", "export_study", "import_archive", "read_archive"]
 
@@ -70,7 +70,7 @@ def _dump_metrics(metrics: dict[str, list[list]]) -> str:
 
 
 def archived_runs(client, exp_id: str) -> list:
-    """The experiment's runs an archive holds (``archive_read.archive_kind``): FINISHED
+    """The experiment's runs an archive holds (``archive.read.archive_kind``): FINISHED
     training runs, pruned tuning trials and tuning parents."""
     runs, token = [], None
     while True:
@@ -269,10 +269,10 @@ def _already_here(client, exp_id: str, run: ArchivedRun) -> tuple[str, str] | No
 
 def _register(client, exp_id: str, run_id: str, run: ArchivedRun) -> str:
     """Register the archived model files as a new version of ``run.model_name``; the same
-    MLflow calls as ``model_io.log_policy``, with the files as they are."""
+    MLflow calls as ``registry.log_policy``, with the files as they are."""
     from mlflow.entities import LoggedModelOutput
 
-    from pongexp.model_io import FLAVOR_NAME, register_version
+    from pongexp.tracking.registry import FLAVOR_NAME, register_version
 
     logged = client.create_logged_model(
         exp_id, name="model", source_run_id=run_id, model_type=FLAVOR_NAME

@@ -2,7 +2,7 @@
 
 All calls go through an ``MlflowClient`` made for an explicit URI, with explicit run ids:
 several runs can be tracked from one process, and nothing sets or reads MLflow's global
-tracking URI or "active run". Checkpoints are ``checkpoint``'s, the registry ``model_io``'s;
+tracking URI or "active run". Checkpoints are ``checkpoint``'s, the registry ``registry``'s;
 both stand on this module, which imports neither.
 """
 
@@ -17,9 +17,9 @@ import warnings
 from pathlib import Path
 from typing import Any
 
-from pongexp import cell_lock
 from pongexp.config import RunConfig
 from pongexp.runtime import stop_signals, uninterrupted
+from pongexp.tracking import cell_lock
 
 DEFAULT_TRACKING_URI = "sqlite:///mlflow.db"
 TAG = "pongexp."
@@ -142,7 +142,7 @@ def _create_sqlite_store(path: Path) -> None:
     ``path``, linked into place only when complete. Ctrl-C and SIGTERM wait for it; a process
     killed meanwhile leaves no store behind, only its temporary file, removed by the next
     creation. If another process put a store there first, that one is kept."""
-    from pongexp.cell_lock import process_start
+    from pongexp.tracking.cell_lock import process_start
 
     for stale in path.parent.glob(f".{path.name}{CREATING}*"):
         pid = stale.name.rsplit("-", 1)[1]

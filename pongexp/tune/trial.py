@@ -19,15 +19,15 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-from pongexp import workqueue
-from pongexp.campaign import ProgressAttr, Stores, claim, failure_reason, run_cell, serve
+from pongexp.campaign import workqueue
+from pongexp.campaign.workers import ProgressAttr, Stores, claim, failure_reason, run_cell, serve
 from pongexp.config import ConfigError, RunConfig, StudyConfig
 from pongexp.runtime import StopTraining, TrainingDiverged
 from pongexp.stats import recent_mean
-from pongexp.tracking import TAG, RunTracker
-from pongexp.tune_config import TuneSpec, parse_tune_table
-from pongexp.tune_parent import log_parent, parent_run
-from pongexp.tune_study import (
+from pongexp.tracking.store import TAG, RunTracker
+from pongexp.tune.config import TuneSpec, parse_tune_table
+from pongexp.tune.parent import log_parent, parent_run
+from pongexp.tune.study import (
     count_trials,
     open_method_study,
     optuna_study_name,
@@ -159,8 +159,8 @@ def _is_surplus(trial, target: int) -> bool:
 
 def evaluate_net(net, cfg: RunConfig, games: int, seed: int) -> float:
     """Mean reward of ``games`` greedy Pong games played by ``net`` (a copy, on the CPU)."""
-    from pongexp.env import PongVecEnv
-    from pongexp.evaluate import play_net
+    from pongexp.agent.env import PongVecEnv
+    from pongexp.agent.play import play_net
 
     env = PongVecEnv(cfg, min(games, max(cfg.num_envs, 1)))
     try:
@@ -172,7 +172,7 @@ def evaluate_net(net, cfg: RunConfig, games: int, seed: int) -> float:
 def _value_of_finished_run(trainer, tracker: RunTracker, spec: TuneSpec) -> float:
     """The objective of a run that had finished before this trial (its worker died after
     training): the logged value, else recomputed from its metrics or its final checkpoint."""
-    from pongexp import checkpoint
+    from pongexp.tracking import checkpoint
 
     history = tracker.client.get_metric_history(tracker.run_id, "tune_objective")
     if history:
@@ -198,7 +198,7 @@ def _train_seed(
     (its objective value, its TrainResult); ``reporter`` None: no pruning in this seed."""
     import optuna
 
-    from pongexp.train import Trainer
+    from pongexp.runner import Trainer
 
     progress = ProgressAttr(trial, PROGRESS_EVERY_S)
 

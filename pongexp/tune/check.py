@@ -22,10 +22,10 @@ import numpy as np
 import pandas as pd
 
 from pongexp import stats
+from pongexp.campaign.workqueue import StorageError
 from pongexp.config import ConfigError, StudyConfig
-from pongexp.tune_config import TuneSpec, parse_tune_table
-from pongexp.tune_study import best_trial, format_params, load_method_study, optuna_study_name
-from pongexp.workqueue import StorageError
+from pongexp.tune.config import TuneSpec, parse_tune_table
+from pongexp.tune.study import best_trial, format_params, load_method_study, optuna_study_name
 
 ARMS = ("default", "tuned")
 
@@ -105,8 +105,8 @@ def plan_check(
 
 def gather(plan: CheckPlan, games: int, seed: int, tracking_uri: str | None, progress=print):
     """Every registered model of both grids with its test games (played once, then cached)."""
-    from pongexp.report import find_models, test_rewards
-    from pongexp.tracking import init_store, mlflow_client
+    from pongexp.report.build import find_models, test_rewards
+    from pongexp.tracking.store import init_store, mlflow_client
 
     uri = init_store(tracking_uri)
     client = mlflow_client(uri)
@@ -157,7 +157,7 @@ def _plot(models, path: Path) -> Path:
 
 def write_check(plan: CheckPlan, models, out: Path) -> list[Path]:
     """check.md, check.csv, check_arms.csv and check.png into ``out``."""
-    from pongexp.report import confidence_table
+    from pongexp.report.build import confidence_table
     from pongexp.stats import iqm
 
     out.mkdir(parents=True, exist_ok=True)

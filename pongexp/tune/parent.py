@@ -12,10 +12,10 @@ import dataclasses
 import json
 import time
 
-from pongexp.archive_read import BEST_RUN
-from pongexp.tracking import TAG, log_tags, quoted
-from pongexp.tune_config import TuneSpec, is_number
-from pongexp.tune_study import TrialCounts, best_trial, count_trials
+from pongexp.archive.read import BEST_RUN
+from pongexp.tracking.store import TAG, log_tags, quoted
+from pongexp.tune.config import TuneSpec, is_number
+from pongexp.tune.study import TrialCounts, best_trial, count_trials
 
 
 def parent_run(client, exp_id: str, name: str, method: tuple[str, str], spec: TuneSpec) -> str:

@@ -14,9 +14,9 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
+from pongexp.campaign.workqueue import StorageError, open_storage, resolve_storage
 from pongexp.config import StudyConfig
-from pongexp.tune_config import TuneSpec
-from pongexp.workqueue import StorageError, open_storage, resolve_storage
+from pongexp.tune.config import TuneSpec
 
 STUDY_ATTR = "study_config"  # the study file's tables, as JSON
 TARGET_ATTR = "target_trials"  # finished trials wanted per method

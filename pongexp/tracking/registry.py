@@ -29,8 +29,8 @@ from typing import Any
 
 import torch
 
-from pongexp.nets import ExportedPolicy, QNetwork
-from pongexp.tracking import (
+from pongexp.agent.nets import ExportedPolicy, QNetwork
+from pongexp.tracking.store import (
     TrackingError,
     first_line,
     init_store,
@@ -38,7 +38,7 @@ from pongexp.tracking import (
     quiet_mlflow,
     resolve_uri,
 )
-from pongexp.untrusted import read_format_json
+from pongexp.tracking.untrusted import read_format_json
 
 FORMAT = "pongexp-policy"
 FORMAT_VERSION = 1
@@ -122,7 +122,7 @@ def log_policy(tracker, net: QNetwork, meta: dict[str, Any]) -> str:
     from mlflow.entities import LoggedModelOutput
     from mlflow.models import Model
 
-    from pongexp.tracking import cell_tags
+    from pongexp.tracking.store import cell_tags
 
     client, run_id = tracker.client, tracker.run_id
     name = tracker.cfg.registered_model_name
@@ -336,9 +336,9 @@ RUN_ONLY = re.compile(r"runs:/([0-9a-f]{32})/?")
 def _checkpoint_policy(model_uri: str, run_id: str, uri: str) -> Policy:
     """The online net of run ``run_id``'s latest checkpoint (a stopped or unfinished run), its
     metadata from the run's params plus ``checkpoint_steps`` and ``checkpoint_episodes``."""
-    from pongexp import checkpoint
+    from pongexp.agent.env import PongVecEnv
     from pongexp.config import ConfigError, config_from_params
-    from pongexp.env import PongVecEnv
+    from pongexp.tracking import checkpoint
 
     bad = f"cannot load model {model_uri!r}"
     client = mlflow_client(uri)

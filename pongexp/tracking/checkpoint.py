@@ -19,8 +19,8 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from pongexp.tracking import TrackingError, first_line
-from pongexp.untrusted import read_json
+from pongexp.tracking.store import TrackingError, first_line
+from pongexp.tracking.untrusted import read_json
 
 VERSION = 1
 FOLDER = "checkpoints"

@@ -2,7 +2,7 @@
 
 Every JSON file is read bounded and checked field by field, no path in it may leave the
 archive or a run's folder (``..``, absolute paths), a symlink anywhere in it is refused, and
-nothing is unpickled (the model's weights are checked by ``model_io.load_policy``).
+nothing is unpickled (the model's weights are checked by ``registry.load_policy``).
 """
 
 from __future__ import annotations
@@ -16,8 +16,8 @@ from pathlib import Path, PurePosixPath
 from typing import Any
 
 from pongexp.config import ConfigError, check_study_name
-from pongexp.tracking import TAG
-from pongexp.untrusted import read_format_json, read_json
+from pongexp.tracking.store import TAG
+from pongexp.tracking.untrusted import read_format_json, read_json
 
 FORMAT = "pongexp-archive"
 FORMAT_VERSION = 1
@@ -33,7 +33,7 @@ MAX_PARAM_CHARS, MAX_TAG_CHARS = 6000, 8000  # MLflow's own limits
 
 
 PARENT_RUN = "mlflow.parentRunId"
-BEST_RUN = "best.run_id"  # a tuning parent's best trial (tune_parent.log_parent writes it)
+BEST_RUN = "best.run_id"  # a tuning parent's best trial (tune.parent.log_parent writes it)
 
 
 def archive_kind(status: Any, tags: dict[str, str]) -> str | None:
@@ -286,7 +286,7 @@ def _check_model(folder: Path, label: str) -> None:
     """The model folder holds a pongexp MLmodel and a policy that loads without unpickling."""
     import yaml
 
-    from pongexp.model_io import FLAVOR_NAME, ModelLoadError, load_policy
+    from pongexp.tracking.registry import FLAVOR_NAME, ModelLoadError, load_policy
 
     for name in MODEL_FILES:
         _file(folder, f"model/{name}", label)

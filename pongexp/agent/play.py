@@ -1,4 +1,4 @@
-"""Test games: a greedy policy plays N games over a vector env, seeded and reproducible."""
+"""Greedy play: a policy plays N games over a vector env, seeded and reproducible."""
 
 from __future__ import annotations
 
@@ -8,8 +8,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from pongexp.env import Acting
-from pongexp.nets import HIDDEN
+from pongexp.agent.env import Acting
+from pongexp.agent.nets import HIDDEN
 
 # One torch thread for the batch-16 forward pass: on 2 cores it is a little faster than two on
 # a quiet machine and several times faster beside a training run, where OpenMP threads
@@ -50,7 +50,7 @@ def play(
     """Play ``games`` games; returns (rewards in game order, frames of game 0 if ``record``).
 
     ``policy(obs[B,K,H,W] uint8, h, c) -> (q, h, c)`` is an ``ExportedPolicy`` (a registered
-    model loads as one, ``model_io.load_policy``). Game ``g`` is played by env ``g % num_envs``, so
+    model loads as one, ``registry.load_policy``). Game ``g`` is played by env ``g % num_envs``, so
     which games are kept does not depend on how long they last (no bias to short games).
     An ``ActionStats`` passed as ``actions`` is filled with the games' action statistics.
     """
@@ -108,58 +108,12 @@ def play(
 
 def env_for(meta: dict, num_envs: int):
     """A Pong vector env with the settings a registered model was trained with."""
+    from pongexp.agent.env import PongVecEnv
     from pongexp.config import make_config
-    from pongexp.env import PongVecEnv
 
     keys = ("game", "frame_skip", "repeat_action_probability", "max_episode_frames")
     cfg = make_config({k: meta[k] for k in keys if k in meta})
     return PongVecEnv(cfg, num_envs)
-
-
-def check_fits(meta: dict, env, model_uri: str) -> None:
-    """Raise ModelLoadError unless the model takes the env's observations and acts in its
-    action set: a model for another shape or game would fail mid-game, play the wrong
-    actions silently, or play a game that never ends."""
-    from pongexp.model_io import ModelLoadError
-
-    want = [int(meta.get("obs_shape", [4])[0]), *env.frame_shape]
-    if list(meta.get("obs_shape", [])) != want or meta.get("n_actions") != env.n_actions:
-        raise ModelLoadError(
-            f"cannot play model {model_uri!r}: it takes observations {meta.get('obs_shape')} "
-            f"and {meta.get('n_actions')} actions, and {meta.get('game', '?')!r} here gives "
-            f"{want} and {env.n_actions}"
-        )
-
-
-def evaluate_model(
-    model_uri: str,
-    games: int = 100,
-    seed: int = 0,
-    tracking_uri: str | None = None,
-    num_envs: int = 16,
-    record: bool = False,
-    torch_threads: int = EVAL_THREADS,
-    actions: ActionStats | None = None,
-) -> tuple[np.ndarray, list[np.ndarray], dict]:
-    """Play ``games`` greedy test games with a registered model; (rewards, frames, metadata).
-
-    The forward pass runs on ``torch_threads`` threads (0: torch's default) while ale-py steps
-    the games on its own threads; the previous setting is restored afterwards. ``actions``
-    (optional) is filled with the games' action statistics."""
-    from pongexp.model_io import load_policy
-
-    pol = load_policy(model_uri, tracking_uri)
-    env = env_for(pol.meta, min(num_envs, games))
-    try:
-        check_fits(pol.meta, env, model_uri)
-        with torch_threads_set(torch_threads):
-            frame_stack = int(pol.meta.get("obs_shape", [4])[0])
-            rewards, movie = play(
-                pol.module, env, games, seed, frame_stack, record=record, actions=actions
-            )
-    finally:
-        env.close()
-    return rewards, movie, pol.meta
 
 
 @contextlib.contextmanager
@@ -178,55 +132,9 @@ def play_net(net, env, games: int, seed: int, torch_threads: int = EVAL_THREADS)
     """Rewards of ``games`` greedy games of a training ``QNetwork`` (a CPU fp32 copy plays)."""
     import copy
 
-    from pongexp.nets import ExportedPolicy
+    from pongexp.agent.nets import ExportedPolicy
 
     policy = ExportedPolicy(copy.deepcopy(net).cpu().float()).eval()
     with torch_threads_set(torch_threads):
         rewards, _ = play(policy, env, games, seed, frame_stack=net.obs_shape[0])
     return rewards
-
-
-def check_writable(path: str) -> None:
-    """Raise a one-line ConfigError unless a file can be written at ``path`` (its folder
-    exists and is writable, and it is not itself a folder)."""
-    import os
-    from pathlib import Path
-
-    from pongexp.config import ConfigError
-
-    p = Path(path)
-    parent = p.parent if str(p.parent) else Path(".")
-    if p.is_dir():
-        raise ConfigError(f"--gif {path!r} is a folder, not a file name")
-    if p.suffix.lower() != ".gif":
-        raise ConfigError(f"--gif {path!r}: the file name must end in .gif")
-    if not parent.is_dir():
-        raise ConfigError(f"--gif {path!r}: folder {str(parent)!r} does not exist")
-    if not os.access(parent, os.W_OK):
-        raise ConfigError(f"--gif {path!r}: folder {str(parent)!r} is not writable")
-
-
-def save_gif(
-    frames: list[np.ndarray], path: str, scale: int = 3, every: int = 2, max_frames: int = 900
-) -> None:
-    """An animated GIF of grayscale frames (every ``every``-th, at most ``max_frames``)."""
-    from PIL import Image
-
-    pick = frames[::every][:max_frames]
-    imgs = [
-        Image.fromarray(f).resize((f.shape[1] * scale, f.shape[0] * scale), Image.NEAREST)
-        for f in pick
-    ]
-    if not imgs:
-        return
-    from pathlib import Path
-
-    from pongexp.config import ConfigError
-
-    try:
-        imgs[0].save(
-            path, save_all=True, append_images=imgs[1:], duration=1000 // 30 * every, loop=0
-        )
-    except OSError as e:  # a full disk: the games' figures are printed all the same
-        Path(path).unlink(missing_ok=True)
-        raise ConfigError(f"--gif {path!r} cannot be written: {e.strerror or e}") from None

@@ -47,7 +47,7 @@ def export_study(study: StudyConfig, best: dict[str, Any], path: str, comments: 
 def export_best(study: StudyConfig, objective: str, bests: list[tuple], path: str) -> str:
     """Export the overall best of ``bests`` — (value, method, best trial) per tuned method —
     with a comment naming where each came from; returns the path written."""
-    from pongexp.tune_study import format_params, optuna_study_name
+    from pongexp.tune.study import format_params, optuna_study_name
 
     value, method, best = max(bests, key=lambda b: b[0])
     comments = [

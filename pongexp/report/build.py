@@ -19,9 +19,9 @@ import numpy as np
 import pandas as pd
 
 from pongexp import stats
+from pongexp.agent.play import ActionStats
 from pongexp.config import FIELDS
-from pongexp.evaluate import ActionStats
-from pongexp.tracking import check_writable, init_store, mlflow_client
+from pongexp.tracking.store import check_writable, init_store, mlflow_client
 
 
 def method_label(algorithm: str, memory: str) -> str:
@@ -57,9 +57,9 @@ class ModelEntry:
 
 
 def find_models(client, study: str) -> list[ModelEntry]:
-    """Every registered version of the study's models (``model_io.find_study_models``), in
+    """Every registered version of the study's models (``registry.find_study_models``), in
     the order of METHODS, then by seed and version."""
-    from pongexp.model_io import find_study_models
+    from pongexp.tracking.registry import find_study_models
 
     out = [
         ModelEntry(
@@ -79,8 +79,8 @@ def find_models(client, study: str) -> list[ModelEntry]:
 def _read_cached(path: Path) -> tuple[np.ndarray, ActionStats]:
     """Rewards and action statistics of a cached test-games file, an untrusted file from the
     store read with the archive's bound (ReportError if unreadable, KeyError if incomplete)."""
-    from pongexp.archive_read import MAX_JSON_BYTES
-    from pongexp.untrusted import read_json
+    from pongexp.archive.read import MAX_JSON_BYTES
+    from pongexp.tracking.untrusted import read_json
 
     cached = read_json(path, f"cached test games {path.name}", MAX_JSON_BYTES, ReportError)
     actions = ActionStats(
@@ -94,7 +94,7 @@ def _read_cached(path: Path) -> tuple[np.ndarray, ActionStats]:
 def test_rewards(client, m: ModelEntry, games: int, seed: int, uri: str, replay: bool) -> None:
     """Fill ``m.rewards`` and ``m.actions``: from the run's cached artifact, else (or when the
     cache predates action statistics) by playing ``games`` games."""
-    from pongexp.evaluate import evaluate_model
+    from pongexp.report.games import evaluate_model
 
     art = f"eval/test_rewards-G{games}-S{seed}.json"
     if not replay:
@@ -375,7 +375,7 @@ def build(
     }
     movies = {}
     if gifs:
-        from pongexp.evaluate import evaluate_model, save_gif
+        from pongexp.report.games import evaluate_model, save_gif
 
         for meth in samples:
             m = next(x for x in models if x.method == meth)
@@ -406,7 +406,7 @@ def build(
 def log_report_run(report: Report, out: Path, tracking_uri: str | None) -> str:
     """A run named ``report`` in the study's report experiment (``report_experiment``),
     holding every file as an artifact."""
-    from pongexp.tracking import experiment_id, report_experiment
+    from pongexp.tracking.store import experiment_id, report_experiment
 
     uri = init_store(tracking_uri)
     client = mlflow_client(uri)

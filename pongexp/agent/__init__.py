@@ -1,0 +1,1 @@
+"""Acting, replay, learning and greedy play: no MLflow, no Optuna."""

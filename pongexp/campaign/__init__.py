@@ -1,0 +1,1 @@
+"""Grids on a crash-safe queue: the queue, the workers, the grid."""

@@ -1,0 +1,1 @@
+"""The report: test games, statistics tables, figures, files."""

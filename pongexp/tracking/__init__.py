@@ -1,0 +1,1 @@
+"""The MLflow boundary: stores, a cell's run, checkpoints, the registry, untrusted files."""

@@ -1,0 +1,1 @@
+"""Tuning: Optuna studies of the learning rate and the epsilon schedule."""
