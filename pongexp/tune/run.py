@@ -19,6 +19,7 @@ from pongexp.campaign.workers import deadline_after, minutes_left, open_stores, 
 from pongexp.config import ConfigError, StudyConfig
 from pongexp.tune.config import TuneSpec, parse_tune_table
 from pongexp.tune.export import export_best
+from pongexp.tune.parent import log_parent
 from pongexp.tune.study import (
     best_trial,
     count_trials,
@@ -65,8 +66,9 @@ def tune(
     target = trials or spec.trials
     stores = open_stores(storage, tracking_uri, study.name)
     method_studies: dict[tuple[str, str], Any] = {}
+    parents: dict[tuple[str, str], str] = {}
     for method in spec.methods:
-        method_study, _ = prepare_method(stores, study, spec, method, target)
+        method_study, parents[method] = prepare_method(stores, study, spec, method, target)
         publish(method_study, study, target)  # what a worker on any machine needs
         method_studies[method] = method_study
         label = "-".join(method)
@@ -91,6 +93,10 @@ def tune(
     except KeyboardInterrupt:
         print("tuning interrupted: run the same command again to continue", flush=True)
         return 130
+    # Each worker logs its method's parent after each trial, from counts that another worker's
+    # last trial can make stale; with every local worker gone the counts are final.
+    for method, parent_id in parents.items():
+        log_parent(stores.client, parent_id, method_studies[method], target)
     return max(status, _finish(study, spec, method_studies, target, export))
 
 
