@@ -76,6 +76,7 @@ bench: setup
 lint: setup
 	$(BIN)/ruff check pongexp tests
 	$(BIN)/ruff format --check pongexp tests
+	$(BIN)/lint-imports
 
 # the suite runs in two processes (pytest-xdist; a module whose fixture is costly stays on one
 # of them: loadgroup); PYTEST_ARGS="" runs it in one
