@@ -77,10 +77,7 @@ def bench_acting(cfg, num_envs: int, seconds: float) -> float:
     def step():  # as training acts: a recurrent state is reset where an episode starts
         nonlocal frames, state
         stack = torch.from_numpy(acting.observe(frames))
-        if state is not None:
-            keep = torch.from_numpy(~acting.first).float().view(1, num_envs, 1)
-            state = (state[0] * keep, state[1] * keep)
-        greedy, state = learner.greedy(stack, state)
+        greedy, state = learner.greedy(stack, acting.carry(state))
         frames, _, term, trunc = env.step(epsilon_greedy(greedy.numpy(), 0.1, rng, env.n_actions))
         acting.advance(term, trunc)
 
@@ -104,7 +101,7 @@ def bench_forward(cfg, num_envs: int, seconds: float) -> float:
 
 
 def bench_updates(cfg, memory: str, precision: str, seconds: float) -> float:
-    from pongexp.runner import sample_batch
+    from pongexp.agent.trainer import sample_batch
 
     cfg = with_memory(cfg, memory).replace(precision=precision)
     shape = (cfg.frame_stack, 80, 64)
@@ -136,7 +133,7 @@ def bench_updates(cfg, memory: str, precision: str, seconds: float) -> float:
 def bench_train(cfg, steps: int, acting_rate: float) -> tuple[float, int]:
     """Training steps/s once learning runs: learning starts as soon as replay holds one batch,
     and those first steps (at about ``acting_rate``) are taken out of both counts."""
-    from pongexp.runner import Trainer, replay_margins
+    from pongexp.agent.trainer import Trainer, replay_margins
 
     # vector steps before replay can give a batch (Trainer.can_learn)
     needed = ReplayBuffer.entries_needed(*replay_margins(cfg))

@@ -198,7 +198,7 @@ def test_grid_train_and_report_use_the_imported_runs(source, tmp_path, monkeypat
     def no_training(*args, **kwargs):
         raise AssertionError("a cell was trained")
 
-    monkeypatch.setattr("pongexp.runner.Trainer._loop", no_training)
+    monkeypatch.setattr("pongexp.agent.trainer.Trainer.run", no_training)
     out = run_cli(["train", "--study", study, "--algorithm", "sarsa", "-q"], uri)
     assert out.exit_code == 0 and "nothing to do" in out.stdout, out.output
     after = runs_of(uri)

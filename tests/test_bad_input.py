@@ -248,10 +248,10 @@ def _cue_cfg(episodes: int = 4):
 def _train(cfg, uri):
     from envs import CueEnv
 
-    from pongexp.runner import Trainer
+    from pongexp.runner import Runner
     from pongexp.tracking.store import RunTracker
 
-    return Trainer(cfg, env=CueEnv(2), tracker=RunTracker(cfg, uri), progress=False).run()
+    return Runner(cfg, RunTracker(cfg, uri), env=CueEnv(2), progress=False).run()
 
 
 @pytest.fixture
@@ -587,7 +587,7 @@ def test_disk_full_during_a_checkpoint_is_one_line_and_keeps_the_last(small_disk
     from envs import CueEnv
     from mlflow.tracking import MlflowClient
 
-    from pongexp.runner import Trainer
+    from pongexp.runner import Runner
     from pongexp.tracking.store import RunTracker, TrackingError
 
     uri = f"sqlite:///{small_disk.path / 'mlflow.db'}"
@@ -599,7 +599,7 @@ def test_disk_full_during_a_checkpoint_is_one_line_and_keeps_the_last(small_disk
 
     tracker = RunTracker(cfg, uri)
     with pytest.raises(KeyboardInterrupt):
-        Trainer(cfg, env=CueEnv(2), tracker=tracker, progress=False, on_episode=interrupt).run()
+        Runner(cfg, tracker, env=CueEnv(2), progress=False, on_episode=interrupt).run()
     folder = next(small_disk.path.glob("mlartifacts/**/checkpoints"))
     kept = {f.name: f.read_bytes() for f in folder.iterdir()}
     assert json.loads(kept["latest.json"])["episodes"] == 3

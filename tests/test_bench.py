@@ -5,9 +5,9 @@ import re
 import pytest
 from conftest import REPO, bf16_in_hardware
 
+from pongexp.agent.trainer import Trainer
 from pongexp.bench import run_bench
 from pongexp.config import load_study
-from pongexp.runner import Trainer
 
 S = r"[\s│]+"  # between two cells
 E2E = S + r"[\d,]+" + S + r"[\d,]+ \(serial [\d,]+\)" + S + r"\d+%"  # steps/s, bound, of bound

@@ -98,7 +98,8 @@ def test_sequence_targets_bootstrap_n_steps_ahead_from_the_target_net():
     buf = ReplayBuffer(1, 100, (36, 36), 1, hidden_size=256, seed=0)
     episodes_with_known_ends(buf, (36, 36))
     batch = buf.sample_sequences(200, burn_in=0, seq_len=3, n_step=2, gamma=0.5)
-    _, y, mask = learner.q_and_targets(batch, epsilon=0.0)
+    _, q_next, mask = learner.q_values(batch)
+    y = learner.td_target(q_next, batch, epsilon=0.0)
     entry = batch.obs[:3, :, 0, 0, 0].long()
     for i, s in zip(*torch.nonzero(mask, as_tuple=True), strict=True):
         ret, disc, term, boot = TWO_STEP[int(entry[i, s])]
@@ -164,7 +165,7 @@ def test_training_flushes_denormals_on_every_torch_thread():
     import sys
 
     code = (
-        "import pongexp.runner, torch; torch.set_num_threads(2)\n"
+        "import pongexp.agent.trainer, torch; torch.set_num_threads(2)\n"
         "x = torch.full((1 << 22,), 1e-39)\n"
         "print(torch.set_flush_denormal(True), int((x * 1.0).count_nonzero()))"
     )
@@ -206,7 +207,7 @@ def test_bf16_asked_of_a_cpu_without_it_gets_one_warning_line(
 ):
     from envs import CueEnv
 
-    from pongexp.runner import Trainer
+    from pongexp.agent.trainer import Trainer
 
     bf16_in_hardware(monkeypatch, False)
     cfg = make_config({"precision": precision, "episodes": 1})

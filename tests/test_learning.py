@@ -7,8 +7,9 @@ from mlflow.tracking import MlflowClient
 
 from pongexp.agent.nets import ExportedPolicy
 from pongexp.agent.play import play
+from pongexp.agent.trainer import Trainer
 from pongexp.config import make_config
-from pongexp.runner import Trainer
+from pongexp.runner import Runner
 from pongexp.tracking import checkpoint
 from pongexp.tracking.registry import load_policy
 from pongexp.tracking.store import RunTracker
@@ -109,9 +110,8 @@ def test_evaluations_are_logged_by_step_and_best_registers_the_best_snapshot(sto
     cfg = small_task_config(
         env, "dqn", "none", total, train_every=2, eval_every=500, eval_games=40, register=register
     )
-    trainer = Trainer(
-        cfg, env=env, tracker=RunTracker(cfg, store), progress=False, eval_env=CueEnv(8)
-    )
+    runner = Runner(cfg, RunTracker(cfg, store), env=env, progress=False, eval_env=CueEnv(8))
+    trainer = runner.trainer
 
     def break_at_the_end(index, rewards):
         if trainer.steps >= total - 4:
@@ -122,7 +122,7 @@ def test_evaluations_are_logged_by_step_and_best_registers_the_best_snapshot(sto
     trainer.on_episode = break_at_the_end
     seen = []
     trainer.on_eval = lambda evals: seen.append(list(evals))
-    res = trainer.run()
+    res = runner.run()
     client = MlflowClient(store, store)
     evals = sorted(client.get_metric_history(res.run_id, "eval_reward_mean"), key=lambda m: m.step)
     assert [m.step for m in evals] == [500, 1000, 1500, 2000, 2500]  # by step, the final too
@@ -150,16 +150,16 @@ def test_checkpoint_minutes_shows_the_metrics_in_mlflow_before_the_run_ends(stor
     cfg = small_task_config(
         env, "dqn", "none", 80, checkpoint_every=10**6, checkpoint_minutes=minutes
     )
-    trainer = Trainer(cfg, env=env, tracker=RunTracker(cfg, store), progress=False)
+    runner = Runner(cfg, RunTracker(cfg, store), env=env, progress=False)
     client = MlflowClient(store, store)
     seen = []
 
     def look(index, rewards):
         if index == 12:
-            seen.extend(client.get_metric_history(trainer.tracker.run_id, "episode_reward"))
+            seen.extend(client.get_metric_history(runner.tracker.run_id, "episode_reward"))
 
-    trainer.on_episode = look
-    res = trainer.run()
+    runner.trainer.on_episode = look
+    res = runner.run()
     assert res.status == "finished"
     if minutes:  # every episode end so far was past its deadline: episodes 0-11 are shown
         assert sorted(m.step for m in seen) == list(range(12))

@@ -7,8 +7,8 @@ from envs import CueEnv
 
 from pongexp.agent.env import FrameStacker
 from pongexp.agent.replay import ReplayBuffer
+from pongexp.agent.trainer import Trainer
 from pongexp.config import make_config
-from pongexp.runner import Trainer
 
 K = 4
 

@@ -16,7 +16,7 @@ import sqlalchemy
 from envs import CueEnv, bookkeeping_config
 from mlflow.tracking import MlflowClient
 
-from pongexp.runner import Trainer
+from pongexp.runner import Runner
 from pongexp.runtime import Terminated, stop_signals, uninterrupted
 from pongexp.tracking.store import RunTracker
 
@@ -93,7 +93,7 @@ def test_signal_inside_a_metrics_write_ends_the_run_killed(sig, exc, store):
     cfg = _cfg(episodes=50)
     tracker = RunTracker(cfg, store)
     with signal_inside("INSERT INTO METRICS", sig), pytest.raises(exc):
-        Trainer(cfg, env=CueEnv(2), tracker=tracker, progress=False).run()
+        Runner(cfg, tracker, env=CueEnv(2), progress=False).run()
     _ended_killed(store, tracker.run_id, sig)
     history = MlflowClient(store, store).get_metric_history(tracker.run_id, "episode_reward")
     steps = sorted(m.step for m in history)
@@ -105,13 +105,13 @@ def test_signal_while_a_run_is_created_or_resumed_ends_it_killed(store):
     cfg = _cfg(episodes=4)
     first = RunTracker(cfg, store)
     with signal_inside("INSERT INTO RUNS", signal.SIGTERM), pytest.raises(Terminated):
-        Trainer(cfg, env=CueEnv(2), tracker=first, progress=False).run()
+        Runner(cfg, first, env=CueEnv(2), progress=False).run()
     _ended_killed(store, first.run_id, signal.SIGTERM)
     again = RunTracker(cfg, store)
     with signal_inside("UPDATE RUNS", signal.SIGINT), pytest.raises(KeyboardInterrupt):
-        Trainer(cfg, env=CueEnv(2), tracker=again, progress=False).run()
+        Runner(cfg, again, env=CueEnv(2), progress=False).run()
     assert again.run_id == first.run_id
     _ended_killed(store, first.run_id, signal.SIGINT)
-    res = Trainer(cfg, env=CueEnv(2), tracker=RunTracker(cfg, store), progress=False).run()
+    res = Runner(cfg, RunTracker(cfg, store), env=CueEnv(2), progress=False).run()
     assert res.run_id == first.run_id and res.episodes == 4
     assert MlflowClient(store, store).get_run(res.run_id).info.status == "FINISHED"

@@ -475,21 +475,21 @@ def test_ctrl_c_before_training_starts_requeues_the_trial_with_its_values(
 ):
     # Ctrl-C while a trial builds its trainer (env, replay: seconds of setup) once lost its
     # sampled values; now any interrupt after sampling queues them again
-    from pongexp import runner as train
+    from pongexp.agent.trainer import Trainer
 
     study = write_study(tmp_path, 'pruner = "none"')
     storage = f"journal:{tmp_path / 'optuna.journal'}"
-    real_init = train.Trainer.__init__
+    real_init = Trainer.__init__
 
     def interrupted(self, *args, **kwargs):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(train.Trainer, "__init__", interrupted)
+    monkeypatch.setattr(Trainer, "__init__", interrupted)
     assert tune(study, 1, 1, storage, store, None) == 130  # "run the same command again"
     first, again = trials_of(storage)
     assert first.state == TrialState.FAIL and "error" not in first.user_attrs  # not counted
     assert again.state == TrialState.WAITING and again.user_attrs["requeued_from"] == 0
-    monkeypatch.setattr(train.Trainer, "__init__", real_init)
+    monkeypatch.setattr(Trainer, "__init__", real_init)
     assert tune(study, 1, 1, storage, store, None) == 0
     done = trials_of(storage)[1]
     assert done.state == TrialState.COMPLETE and done.params == first.params

@@ -106,6 +106,16 @@ class Acting:
         """The stacked observation of this step's ``frames``."""
         return self.stacker.push(frames, self.first)
 
+    def carry(self, state):
+        """An LSTM state ``(h, c)`` [1, B, H] carried into this step: zero for the games whose
+        frame is a first one, so each episode starts from the zero state (None stays None)."""
+        if state is None:
+            return None
+        import torch
+
+        keep = torch.from_numpy(~self.first).to(state[0].device).float().view(1, -1, 1)
+        return state[0] * keep, state[1] * keep
+
     def advance(self, term: np.ndarray, trunc: np.ndarray) -> np.ndarray:
         """Take this step's ends; returns which games ended an episode (a step with an
         action and a terminal or truncated result)."""

@@ -153,10 +153,9 @@ class Learner:
             return self._q_sequences(batch)
         return self._q_transitions(batch)
 
-    def q_and_targets(self, b: Batch | SequenceBatch, epsilon: float):
-        """(Q(s, a) of the online net, TD targets y, loss mask or None) for a replay batch:
-        y = r + γ^m (1 - terminal) Q_target(s', a'), a' by the algorithm's rule."""
-        q_sa, q_next, mask = self.q_values(b)
+    def td_target(self, q_next: torch.Tensor, b: Batch | SequenceBatch, epsilon: float):
+        """y = r + γ^m (1 - terminal) Q_target(s', a') for a replay batch, a' by the
+        algorithm's rule (``next_actions``)."""
         a_next = next_actions(
             q_next,
             self.cfg.algorithm,
@@ -166,12 +165,14 @@ class Learner:
             b.next_valid,
             self.cfg.sarsa_next_action,
         )
-        return q_sa, td_targets(q_next, a_next, b.rewards, b.terminated, b.discount), mask
+        return td_targets(q_next, a_next, b.rewards, b.terminated, b.discount)
 
     def update(self, batch: Batch | SequenceBatch, epsilon: float) -> dict[str, float]:
         """One gradient step; returns what it measured by name: ``loss`` and ``q_mean`` (the
         mean Q of the taken actions)."""
-        q_sa, y, mask = self.q_and_targets(_to_device(batch, self.device), epsilon)
+        b = _to_device(batch, self.device)
+        q_sa, q_next, mask = self.q_values(b)
+        y = self.td_target(q_next, b, epsilon)
         loss = td_loss(q_sa, y, mask, self.cfg.loss)
         self.opt.zero_grad(set_to_none=True)
         loss.backward()

@@ -75,8 +75,8 @@ def play(
             if record and not results[0]:
                 movie.append(frames[0].copy())
             first, has_action = acting.first, acting.has_action
-            keep = torch.from_numpy(~first).float().view(1, n, 1)
-            q, h, c = policy(torch.from_numpy(stack), h * keep, c * keep)
+            h, c = acting.carry((h, c))
+            q, h, c = policy(torch.from_numpy(stack), h, c)
             chosen = q.argmax(1).numpy()
             if epsilon > 0:
                 explore = rng.random(n) < epsilon

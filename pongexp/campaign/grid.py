@@ -102,7 +102,7 @@ def run_worker(
     in one line."""
     import optuna
 
-    from pongexp.runner import Trainer
+    from pongexp.runner import Runner
     from pongexp.tracking.store import RunTracker
 
     cell_queue = open_queue(storage, study)
@@ -122,11 +122,11 @@ def run_worker(
             if threads:
                 cfg = cfg.replace(torch_threads=threads)
             tracker = RunTracker(cfg, uri, extra_tags={"pongexp.trial": trial.number})
-            trainer = Trainer(cfg, tracker=tracker, progress=False, on_episode=on_episode)
+            runner = Runner(cfg, tracker, progress=False, on_episode=on_episode)
         except Exception as e:
             trial.set_user_attr("error", failure_reason(e))
             raise
-        result = run_cell(trial, trainer)
+        result = run_cell(trial, runner)
         trial.set_user_attr("run_id", result.run_id)
         on_episode.write(result.episodes or cfg.episodes, result.rewards)
         value = recent_mean(result.rewards, VALUE_EPISODES)

@@ -134,13 +134,13 @@ def failure_reason(error: BaseException) -> str:
     return f"{type(error).__name__}: {error}"[:500]
 
 
-def run_cell(trial, trainer):
-    """Run ``trainer`` (one cell) as ``trial``'s work; returns its TrainResult.
+def run_cell(trial, runner):
+    """Run ``runner`` (one cell's ``Runner``) as ``trial``'s work; returns its RunResult.
 
     A failure is recorded as the trial's ``error``; a stop on purpose (``StopTraining``, a
     pruned trial) is not a failure."""
     try:
-        result = trainer.run()
+        result = runner.run()
     except StopTraining:
         raise
     except Exception as e:

@@ -27,7 +27,8 @@ FOLDER = "checkpoints"
 POINTER = "latest.json"
 CKPT_FILE = re.compile(r"ckpt-[0-9]{1,12}\.pt")
 MAX_POINTER_BYTES = 64 * 1024
-# the training state a checkpoint holds (what Trainer restores), each part's type
+# the training state a checkpoint holds (the agent's state_dict and the run's pending
+# metrics), each part's type
 TRAINING_STATE = {
     "version": int,
     "config_hash": str,

@@ -198,7 +198,7 @@ def _train_seed(
     (its objective value, its TrainResult); ``reporter`` None: no pruning in this seed."""
     import optuna
 
-    from pongexp.runner import Trainer
+    from pongexp.runner import Runner
 
     progress = ProgressAttr(trial, PROGRESS_EVERY_S)
 
@@ -208,10 +208,11 @@ def _train_seed(
             reporter.on_episode(index, rewards)
 
     on_eval = reporter.on_eval if reporter else None
-    trainer = Trainer(cfg, tracker=tracker, progress=False, on_episode=on_episode, on_eval=on_eval)
+    runner = Runner(cfg, tracker, progress=False, on_episode=on_episode, on_eval=on_eval)
+    trainer = runner.trainer
     trained = False
     try:
-        result = run_cell(trial, trainer)
+        result = run_cell(trial, runner)
         trained = True
         if result.status == "skipped":
             value = _value_of_finished_run(trainer, tracker, spec)
@@ -221,14 +222,14 @@ def _train_seed(
             value = curve_value(result.evals)
         else:
             value = training_value(result.rewards, spec.last_k)
-    except StopTraining as e:  # pruned: the trainer logged its curve and ended it KILLED
+    except StopTraining as e:  # pruned: the runner logged its curve and ended it KILLED
         tag, at = reporter.pruned_at
         tracker.set_tags({f"{TAG}pruned": "true", tag: at})
         raise optuna.TrialPruned(str(e)) from None
     except Exception as e:
         trial.set_user_attr("error", failure_reason(e))
-        trainer.flush_metrics()
-        if trained:  # the trainer ended the run FINISHED, but the trial has no value
+        runner.flush_metrics()
+        if trained:  # the runner ended the run FINISHED, but the trial has no value
             tracker.fail(failure_reason(e))
         raise
     tracker.log_records([("tune_objective", value, 0, int(time.time() * 1000))])
