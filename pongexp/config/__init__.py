@@ -1,0 +1,39 @@
+"""Run and study configuration: frozen dataclasses, TOML loading, validation.
+
+A study file (TOML) has three tables:
+
+    [study]  name = "paper"            # the MLflow experiment name
+    [run]    lr = 1e-4 ...             # base RunConfig values (paper defaults otherwise)
+    [grid]   algorithm = ["dqn", ...]  # axes: any RunConfig field given as a list
+
+Every error is a ``ConfigError`` whose message is one line naming the key.
+
+``run`` holds ``RunConfig`` and its fields, ``values`` the checks of their values, ``study`` the
+study files; import from ``pongexp.config``.
+"""
+
+from pongexp.config.run import FIELDS, MAX_REPLAY, MAX_SEED, ConfigError, RunConfig
+from pongexp.config.study import MAX_CELLS, StudyConfig, load_study
+from pongexp.config.values import (
+    STUDY_NAME,
+    check_study_name,
+    config_from_params,
+    make_config,
+    parse_override,
+)
+
+__all__ = [
+    "FIELDS",
+    "MAX_CELLS",
+    "MAX_REPLAY",
+    "MAX_SEED",
+    "STUDY_NAME",
+    "ConfigError",
+    "RunConfig",
+    "StudyConfig",
+    "check_study_name",
+    "config_from_params",
+    "load_study",
+    "make_config",
+    "parse_override",
+]
