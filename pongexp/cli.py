@@ -42,7 +42,7 @@ USER_ERRORS: tuple[type[Exception], ...] = (ConfigError, CheckpointError, CellBu
 LAZY_USER_ERRORS = {
     "pongexp.archive.read": "ArchiveError",
     "pongexp.tracking.registry": "ModelLoadError",
-    "pongexp.report.build": "ReportError",
+    "pongexp.report.models": "ReportError",
     "pongexp.tracking.store": "TrackingError",
     "pongexp.campaign.workqueue": "StorageError",
 }
@@ -368,10 +368,18 @@ def report(
     check_out(folder)  # before the games, not after them
     from pongexp.report.build import build, log_report_run
 
-    built = build(name, games, tracking_uri, seed, ewma, replay, gif)
+    built = build(
+        name,
+        games=games,
+        tracking_uri=tracking_uri,
+        seed=seed,
+        ewma_alpha=ewma,
+        replay=replay,
+        gifs=gif,
+    )
     write(built, folder)
     print_tables(built)
-    run_id = log_report_run(built, folder, tracking_uri)
+    run_id = log_report_run(built, folder, tracking_uri=tracking_uri)
     typer.echo(f"report written to {folder}/report.html (and .md, CSVs, PNGs); run {run_id}")
 
 

@@ -8,8 +8,11 @@ from conftest import REPO, headless_chromium, pongexp_cmd
 
 from pongexp.config import load_study
 from pongexp.report import build as rep
+from pongexp.report.figures import plot_actions
 from pongexp.report.files import write
 from pongexp.report.games import evaluate_model
+from pongexp.report.models import LABELS
+from pongexp.report.tables import PONG_ACTIONS
 from pongexp.runner import train
 from pongexp.tracking.store import mlflow_client
 
@@ -45,7 +48,7 @@ def models(tmp_path_factory, empty_store):
 def test_report_files_tables_and_html(models, tmp_path):
     root, uri = models
     r = rep.build("rep", games=4, tracking_uri=uri, progress=lambda s: None)
-    assert len(r.table4) == 6 and set(r.table4["better"]) <= set(rep.LABELS.values())
+    assert len(r.table4) == 6 and set(r.table4["better"]) <= set(LABELS.values())
     assert list(r.table1_mean["method"]) == ["DQN", "DQN+LSTM", "SARSA", "SARSA+LSTM"]
     assert len(r.table1) == 4 and (r.table1["steps"] > 0).all()
     assert all(len(m.rewards) == 4 for m in r.models)
@@ -71,7 +74,7 @@ def test_report_files_tables_and_html(models, tmp_path):
     assert "Table 4" in md and "Table 1" in md
     # the report run keeps out of the training runs' table and charts: its own experiment
     client = mlflow_client(uri)
-    run_id = rep.log_report_run(r, out, uri)
+    run_id = rep.log_report_run(r, out, tracking_uri=uri)
     study_exp = client.get_experiment_by_name("rep").experiment_id
     assert client.get_run(run_id).info.experiment_id != study_exp
     assert "report" not in {x.info.run_name for x in client.search_runs([study_exp])}
@@ -86,7 +89,7 @@ def test_report_files_tables_and_html(models, tmp_path):
     acts = again.actions.set_index("method")
     assert list(acts.index) == ["DQN", "DQN+LSTM", "SARSA", "SARSA+LSTM"]
     assert ((acts["changes_per_step"] >= 0) & (acts["changes_per_step"] <= 1)).all()
-    np.testing.assert_allclose(acts[list(rep.PONG_ACTIONS)].sum(axis=1), 1.0)
+    np.testing.assert_allclose(acts[list(PONG_ACTIONS)].sum(axis=1), 1.0)
     for a, b in zip(r.models, again.models, strict=True):
         assert a.actions.steps.sum() == b.actions.steps.sum() == a.actions.counts.sum() > 0
         assert np.array_equal(a.actions.changes, b.actions.changes)
@@ -147,4 +150,4 @@ def test_action_plot_takes_seeds_that_played_alike():
     row = {"method": "DQN", "changes_per_step": 0.3, "seed_min": rate, "seed_max": rate}
     table = pd.DataFrame([row | {"NOOP": 1.0}])
     assert table["changes_per_step"][0] < table["seed_min"][0]
-    assert rep.plot_actions(table)[:8] == b"\x89PNG\r\n\x1a\n"
+    assert plot_actions(table)[:8] == b"\x89PNG\r\n\x1a\n"

@@ -9,7 +9,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from pongexp.report.build import Report, ReportError
+from pongexp.report.build import Report
+from pongexp.report.models import ReportError
 
 
 def markdown_table(df: pd.DataFrame) -> str:

@@ -105,7 +105,7 @@ def plan_check(
 
 def gather(plan: CheckPlan, games: int, seed: int, tracking_uri: str | None, progress=print):
     """Every registered model of both grids with its test games (played once, then cached)."""
-    from pongexp.report.build import find_models, test_rewards
+    from pongexp.report.models import find_models, test_rewards
     from pongexp.tracking.store import init_store, mlflow_client
 
     uri = init_store(tracking_uri)
@@ -114,7 +114,7 @@ def gather(plan: CheckPlan, games: int, seed: int, tracking_uri: str | None, pro
     for arm, s in plan.studies.items():
         found = find_models(client, s.name)
         for m in found:
-            test_rewards(client, m, games, seed, uri, replay=False)
+            test_rewards(client, m, games=games, seed=seed, uri=uri, replay=False)
             how = "cached" if m.eval_seconds is None else f"played in {m.eval_seconds:.1f} s"
             mean = m.rewards.mean()
             progress(f"{arm} seed {m.seed}: {len(m.rewards)} games {how}, mean {mean:+.2f}")
@@ -157,7 +157,7 @@ def _plot(models, path: Path) -> Path:
 
 def write_check(plan: CheckPlan, models, out: Path) -> list[Path]:
     """check.md, check.csv, check_arms.csv and check.png into ``out``."""
-    from pongexp.report.build import confidence_table
+    from pongexp.report.tables import confidence_table
     from pongexp.stats import iqm
 
     out.mkdir(parents=True, exist_ok=True)

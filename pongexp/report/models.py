@@ -1,0 +1,125 @@
+"""The study's registered models and their test games, cached on each model's run.
+
+Models are found through the MLflow Model Registry alone: every version of
+``pong-{algorithm}-{memory}`` tagged ``pongexp.study = STUDY``. Test rewards of a version are
+kept as ``eval/test_rewards-G{games}-S{seed}.json`` on the version's run, so a second report
+does not replay them unless ``replay=True``.
+"""
+
+from __future__ import annotations
+
+import json
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from pongexp.agent.play import ActionStats
+from pongexp.config import FIELDS
+
+
+def method_label(algorithm: str, memory: str) -> str:
+    """A method's name in tables and figures: ``DQN``, ``SARSA+LSTM``, ..."""
+    return algorithm.upper() + ("" if memory == "none" else f"+{memory.upper()}")
+
+
+# every method the config allows (algorithm × memory), in the order of its choices
+METHODS = [
+    (algorithm, memory)
+    for algorithm in FIELDS["algorithm"].metadata["choices"]
+    for memory in FIELDS["memory"].metadata["choices"]
+]
+LABELS = {method: method_label(*method) for method in METHODS}
+
+
+class ReportError(RuntimeError):
+    """The report cannot be made (e.g. no registered models); one line."""
+
+
+@dataclass(kw_only=True)
+class ModelEntry:
+    """One registered model version of the study, with what the report learns about it."""
+
+    method: str
+    name: str
+    version: str
+    run_id: str
+    seed: int
+    rewards: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    actions: ActionStats = field(default_factory=lambda: ActionStats())
+    eval_seconds: float | None = None  # None: read from the cache
+
+
+def find_models(client, study: str) -> list[ModelEntry]:
+    """Every registered version of the study's models (``registry.find_study_models``), in
+    the order of METHODS, then by seed and version."""
+    from pongexp.tracking.registry import find_study_models
+
+    out = [
+        ModelEntry(
+            method=LABELS[method],
+            name=version.name,
+            version=version.version,
+            run_id=version.run_id,
+            seed=int(version.tags.get("pongexp.seed", 0)),
+        )
+        for method, version in find_study_models(client, study, METHODS)
+    ]
+    order = list(LABELS.values())
+    out.sort(key=lambda m: (order.index(m.method), m.seed, int(m.version)))
+    return out
+
+
+def _read_cached(path: Path) -> tuple[np.ndarray, ActionStats]:
+    """Rewards and action statistics of a cached test-games file, an untrusted file from the
+    store read with the archive's bound (ReportError if unreadable, KeyError if incomplete)."""
+    from pongexp.archive.read import MAX_JSON_BYTES
+    from pongexp.tracking.untrusted import read_json
+
+    cached = read_json(path, f"cached test games {path.name}", MAX_JSON_BYTES, ReportError)
+    actions = ActionStats(
+        np.array(cached["action_steps"], dtype=np.int64),
+        np.array(cached["action_changes"], dtype=np.int64),
+        np.array(cached["action_counts"], dtype=np.int64),
+    )
+    return np.array(cached["rewards"]), actions
+
+
+def test_rewards(client, m: ModelEntry, *, games: int, seed: int, uri: str, replay: bool) -> None:
+    """Fill ``m.rewards`` and ``m.actions``: from the run's cached artifact, else (or when the
+    cache predates action statistics) by playing ``games`` games."""
+    from pongexp.report.games import evaluate_model
+
+    art = f"eval/test_rewards-G{games}-S{seed}.json"
+    if not replay:
+        with tempfile.TemporaryDirectory() as tmp:
+            try:
+                path = client.download_artifacts(m.run_id, art, tmp)
+                m.rewards, m.actions = _read_cached(Path(path))
+                return
+            except Exception:  # noqa: BLE001 - not cached yet
+                pass
+    t0 = time.perf_counter()
+    rewards, _, _ = evaluate_model(
+        f"models:/{m.name}/{m.version}", games, seed, uri, actions=m.actions
+    )
+    m.eval_seconds = time.perf_counter() - t0
+    m.rewards = rewards
+    with tempfile.TemporaryDirectory() as tmp:
+        p = Path(tmp) / Path(art).name
+        p.write_text(
+            json.dumps(
+                {
+                    "games": games,
+                    "seed": seed,
+                    "model": f"{m.name}/{m.version}",
+                    "rewards": rewards.tolist(),
+                    "action_steps": m.actions.steps.tolist(),
+                    "action_changes": m.actions.changes.tolist(),
+                    "action_counts": m.actions.counts.tolist(),
+                }
+            )
+        )
+        client.log_artifact(m.run_id, str(p), "eval")

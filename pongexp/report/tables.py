@@ -1,0 +1,97 @@
+"""The report's tables from its models: Table 1 (training), the training curves behind
+Table 2, bootstrap CIs, how smoothly each method plays, the probability of improvement."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+
+from pongexp import stats
+from pongexp.report.models import ModelEntry
+
+
+def training_table(client, models: list[ModelEntry]) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """Table 1: steps, episodes and wall time per run, and their mean per method."""
+    rows = []
+    for m in models:
+        met = client.get_run(m.run_id).data.metrics
+        rows.append(
+            {
+                "method": m.method,
+                "seed": m.seed,
+                "version": m.version,
+                "steps": int(met.get("total_steps", 0)),
+                "episodes": int(met.get("total_episodes", 0)),
+                "wall_hours": met.get("wall_seconds", 0.0) / 3600,
+            }
+        )
+    per_run = pd.DataFrame(rows)
+    mean = per_run.groupby("method", sort=False)[["steps", "episodes", "wall_hours"]].mean()
+    mean.insert(0, "seeds", per_run.groupby("method", sort=False).size())
+    return per_run, mean.reset_index()
+
+
+def training_curves(client, models: list[ModelEntry]) -> dict[str, list[np.ndarray]]:
+    """Per method, the episode rewards of each seed's run in episode order."""
+    out: dict[str, list[np.ndarray]] = {}
+    for m in models:
+        hist = sorted(client.get_metric_history(m.run_id, "episode_reward"), key=lambda x: x.step)
+        out.setdefault(m.method, []).append(np.array([h.value for h in hist]))
+    return out
+
+
+def confidence_table(models: list[ModelEntry], *, n_resamples: int = 2000) -> pd.DataFrame:
+    """Mean and IQM of test rewards per method with stratified (by seed) bootstrap 95% CIs."""
+    rows = []
+    for method in dict.fromkeys(m.method for m in models):
+        groups = [m.rewards for m in models if m.method == method]
+        row = {"method": method, "seeds": len(groups), "games": int(sum(map(len, groups)))}
+        for st in ("mean", "iqm"):
+            point, lo, hi = stats.stratified_bootstrap_ci(groups, st, n_resamples=n_resamples)
+            row |= {st: point, f"{st}_ci_low": lo, f"{st}_ci_high": hi}
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+# ALE's minimal action set for Pong, in the order of the network's outputs
+PONG_ACTIONS = ("NOOP", "FIRE", "RIGHT", "LEFT", "RIGHTFIRE", "LEFTFIRE")
+
+
+def _action_names(n: int) -> list[str]:
+    return list(PONG_ACTIONS) if n == len(PONG_ACTIONS) else [f"action {i}" for i in range(n)]
+
+
+def action_table(models: list[ModelEntry]) -> pd.DataFrame:
+    """How smoothly each method plays its test games: action changes per step (mean over
+    games, and the range of the per-seed means) and the share of each action."""
+    rows = []
+    for method in dict.fromkeys(m.method for m in models):
+        runs = [m.actions for m in models if m.method == method and len(m.actions.steps)]
+        if not runs:
+            continue
+        rate = np.concatenate([a.change_rate for a in runs])
+        per_seed = [a.change_rate.mean() for a in runs]
+        counts = sum(a.counts.sum(0) for a in runs)
+        row = {
+            "method": method,
+            "changes_per_step": rate.mean(),
+            "seed_min": min(per_seed),
+            "seed_max": max(per_seed),
+            "steps_per_game": np.concatenate([a.steps for a in runs]).mean(),
+        }
+        row |= dict(zip(_action_names(len(counts)), counts / max(counts.sum(), 1), strict=True))
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def improvement_matrix(samples: dict[str, np.ndarray]) -> pd.DataFrame:
+    """P(row method's test reward > column method's) + half the ties."""
+    names = list(samples)
+    mat = [
+        [
+            stats.probability_of_improvement(samples[a], samples[b]) if a != b else np.nan
+            for b in names
+        ]
+        for a in names
+    ]
+    return pd.DataFrame(mat, index=names, columns=names)
