@@ -15,7 +15,7 @@ from pongexp.config import RunConfig
 from pongexp.runtime import StopTraining, Terminated, cpu_name, stop_signals, uninterrupted
 from pongexp.stats import smoothed
 from pongexp.tracking import checkpoint
-from pongexp.tracking.store import RunTracker
+from pongexp.tracking.run import RunTracker
 
 
 @dataclass

@@ -173,7 +173,7 @@ def test_registered_model_loads_as_exported_policy_without_unpickling(store):
     from pongexp.agent.nets import ExportedPolicy, QNetwork
     from pongexp.config import make_config
     from pongexp.tracking.registry import WEIGHTS_FILE, load_policy, log_policy
-    from pongexp.tracking.store import RunTracker
+    from pongexp.tracking.run import RunTracker
 
     cfg = make_config({"study": "fmt", "memory": "lstm", "episodes": 1})
     tracker = RunTracker(cfg, store)
@@ -249,7 +249,7 @@ def _train(cfg, uri):
     from envs import CueEnv
 
     from pongexp.runner import Runner
-    from pongexp.tracking.store import RunTracker
+    from pongexp.tracking.run import RunTracker
 
     return Runner(cfg, RunTracker(cfg, uri), env=CueEnv(2), progress=False).run()
 
@@ -588,7 +588,8 @@ def test_disk_full_during_a_checkpoint_is_one_line_and_keeps_the_last(small_disk
     from mlflow.tracking import MlflowClient
 
     from pongexp.runner import Runner
-    from pongexp.tracking.store import RunTracker, TrackingError
+    from pongexp.tracking.run import RunTracker
+    from pongexp.tracking.store import TrackingError
 
     uri = f"sqlite:///{small_disk.path / 'mlflow.db'}"
     cfg = _cue_cfg(episodes=8)

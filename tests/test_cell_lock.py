@@ -16,13 +16,14 @@ from mlflow.tracking import MlflowClient
 
 from pongexp.tracking import cell_lock
 from pongexp.tracking.cell_lock import CellBusy
-from pongexp.tracking.store import RunTracker, log_tags
+from pongexp.tracking.run import RunTracker
+from pongexp.tracking.store import log_tags
 
 HOLD = """
 import sys, time
 sys.path.insert(0, {tests!r})
 from envs import bookkeeping_config
-from pongexp.tracking.store import RunTracker
+from pongexp.tracking.run import RunTracker
 tracker = RunTracker(bookkeeping_config("lock", 1), {uri!r})
 tracker.open()
 print(tracker.run_id, flush=True)

@@ -12,7 +12,7 @@ from pongexp.config import make_config
 from pongexp.runner import Runner
 from pongexp.tracking import checkpoint
 from pongexp.tracking.registry import load_policy
-from pongexp.tracking.store import RunTracker
+from pongexp.tracking.run import RunTracker
 
 METHODS = [("dqn", "none"), ("dqn", "lstm"), ("sarsa", "none"), ("sarsa", "lstm")]
 

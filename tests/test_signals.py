@@ -18,7 +18,7 @@ from mlflow.tracking import MlflowClient
 
 from pongexp.runner import Runner
 from pongexp.runtime import Terminated, stop_signals, uninterrupted
-from pongexp.tracking.store import RunTracker
+from pongexp.tracking.run import RunTracker
 
 SIGNALS = [(signal.SIGINT, KeyboardInterrupt), (signal.SIGTERM, Terminated)]
 IDS = ["SIGINT", "SIGTERM"]

@@ -134,7 +134,7 @@ def test_a_read_only_store_is_one_line_before_train_or_report_work(small_disk, c
 def test_a_store_write_that_fails_mid_run_is_one_line(small_disk):
     from envs import bookkeeping_config
 
-    from pongexp.tracking.store import RunTracker
+    from pongexp.tracking.run import RunTracker
 
     uri = _store_on(small_disk)
     tracker = RunTracker(bookkeeping_config("rw", 1), uri)

@@ -75,7 +75,7 @@ def prepare(study: StudyConfig, storage: str | None, tracking_uri: str | None):
 def finished_in_store(stores, cells: list[tuple[str, str, dict]]) -> list[tuple]:
     """The cells whose MLflow run is FINISHED (trained alone, or imported from an archive),
     with the value their trial would have had."""
-    from pongexp.tracking.store import find_run
+    from pongexp.tracking.run import find_run
 
     done = []
     for key, name, config in cells:
@@ -103,7 +103,7 @@ def run_worker(
     import optuna
 
     from pongexp.runner import Runner
-    from pongexp.tracking.store import RunTracker
+    from pongexp.tracking.run import RunTracker
 
     cell_queue = open_queue(storage, study)
     uri = resolve_uri(tracking_uri)

@@ -122,7 +122,7 @@ def log_policy(tracker, net: QNetwork, meta: dict[str, Any]) -> str:
     from mlflow.entities import LoggedModelOutput
     from mlflow.models import Model
 
-    from pongexp.tracking.store import cell_tags
+    from pongexp.tracking.run import cell_tags
 
     client, run_id = tracker.client, tracker.run_id
     name = tracker.cfg.registered_model_name

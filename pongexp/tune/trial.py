@@ -24,7 +24,8 @@ from pongexp.campaign.workers import ProgressAttr, Stores, claim, failure_reason
 from pongexp.config import ConfigError, RunConfig, StudyConfig
 from pongexp.runtime import StopTraining, TrainingDiverged
 from pongexp.stats import recent_mean
-from pongexp.tracking.store import TAG, RunTracker
+from pongexp.tracking.run import RunTracker
+from pongexp.tracking.store import TAG
 from pongexp.tune.config import TuneSpec, parse_tune_table
 from pongexp.tune.parent import log_parent, parent_run
 from pongexp.tune.study import (
