@@ -133,7 +133,7 @@ def test_every_lazily_named_user_error_exists():
     # silently turn that one line into a traceback
     import importlib
 
-    from pongexp.cli import LAZY_USER_ERRORS
+    from pongexp.cli.errors import LAZY_USER_ERRORS
 
     for module, name in LAZY_USER_ERRORS.items():
         error = getattr(importlib.import_module(module), name)

@@ -6,21 +6,28 @@ print one line ``error: ...`` and exit with status 2.
 
 from __future__ import annotations
 
-import contextlib
 import os
-import signal
 import sys
 import time
-from collections.abc import Callable
-from functools import wraps
-from typing import Annotated, Any
+from typing import Annotated
 
 import typer
 
-from pongexp.config import ConfigError, RunConfig, check_study_name, load_study, parse_override
-from pongexp.runtime import Terminated, stop_signals
-from pongexp.tracking.cell_lock import CellBusy
-from pongexp.tracking.checkpoint import CheckpointError
+from pongexp.cli.errors import one_line_errors
+from pongexp.cli.options import (
+    MAX_GAMES,
+    SetOpt,
+    StopAfterOpt,
+    StorageOpt,
+    StudyOpt,
+    UriOpt,
+    check_game_seed,
+    overrides,
+    run_config,
+    study_name,
+)
+from pongexp.cli.serve import serve_until_stopped
+from pongexp.config import ConfigError, load_study
 
 app = typer.Typer(
     add_completion=False,
@@ -29,75 +36,6 @@ app = typer.Typer(
     rich_markup_mode=None,  # help texts name TOML tables, e.g. [tune], which markup would eat
     help="DQN / Deep SARSA (± LSTM) on Atari Pong, tracked in MLflow, tuned with Optuna.",
 )
-
-MAX_GAME_SEED = 2**31 - 2**20  # ALE seeds are int32; game i of a batch gets seed + i
-MAX_GAMES = 100_000  # test games per model: about a week of play on one core
-
-USER_ERRORS: tuple[type[Exception], ...] = (ConfigError, CheckpointError, CellBusy)
-
-
-# the other errors a user can fix, by module: only a module that was imported can have raised
-# its error, so they are looked up, not imported (the registry alone would load torch, seconds
-# before a one-line error about a config value)
-LAZY_USER_ERRORS = {
-    "pongexp.archive.read": "ArchiveError",
-    "pongexp.tracking.registry": "ModelLoadError",
-    "pongexp.report.models": "ReportError",
-    "pongexp.tracking.store": "TrackingError",
-    "pongexp.campaign.workqueue": "StorageError",
-}
-
-
-def _user_errors() -> tuple[type[Exception], ...]:
-    loaded = [getattr(sys.modules[m], e) for m, e in LAZY_USER_ERRORS.items() if m in sys.modules]
-    return (*USER_ERRORS, *loaded)
-
-
-def one_line_errors(fn: Callable) -> Callable:
-    """Turn the user-fixable errors into one line on stderr and exit status 2."""
-
-    @wraps(fn)
-    def wrapper(*args: Any, **kwargs: Any):
-        try:
-            return fn(*args, **kwargs)
-        except _user_errors() as e:
-            typer.echo(f"error: {e}", err=True)
-            raise typer.Exit(2) from None
-        except KeyboardInterrupt as e:  # Ctrl-C, or SIGTERM in a training run (Terminated)
-            typer.echo("interrupted: progress up to the last checkpoint is kept", err=True)
-            code = signal.SIGTERM if isinstance(e, Terminated) else signal.SIGINT
-            raise typer.Exit(128 + code) from None
-
-    return wrapper
-
-
-StudyOpt = Annotated[str, typer.Option("--study", "-s", help="study TOML file")]
-SetOpt = Annotated[
-    list[str] | None, typer.Option("--set", help="override a config field: key=value (repeat)")
-]
-UriOpt = Annotated[
-    str | None,
-    typer.Option(
-        "--tracking-uri",
-        help="MLflow tracking URI (default $MLFLOW_TRACKING_URI or sqlite:///mlflow.db)",
-    ),
-]
-
-
-def _check_game_seed(seed: int) -> None:
-    if not 0 <= seed <= MAX_GAME_SEED:
-        raise ConfigError(f"--seed: {seed} is out of range (0 to {MAX_GAME_SEED})")
-
-
-def _overrides(sets: list[str] | None, **named: Any) -> dict[str, Any]:
-    out = dict(parse_override(s) for s in sets or [])
-    out.update({k: v for k, v in named.items() if v is not None})
-    return out
-
-
-def run_config(study: str, sets: list[str] | None, **named: Any) -> RunConfig:
-    """The RunConfig of one cell: study base values, axis defaults, then command-line values."""
-    return load_study(study).run_config(_overrides(sets, **named))
 
 
 @app.command()
@@ -130,25 +68,6 @@ def train(
         f"{res.wall_seconds:.0f} s, mean reward (last {len(tail)}) {mean:+.2f}{resumed}; "
         f"run {res.run_id}, model version {res.model_version}"
     )
-
-
-StorageOpt = Annotated[
-    str | None,
-    typer.Option(
-        "--storage",
-        help="Optuna storage: journal:PATH (default journal:optuna.journal) or postgresql://...",
-    ),
-]
-
-
-StopAfterOpt = Annotated[
-    float | None,
-    typer.Option(
-        "--stop-after",
-        help="minutes after which no new cell or trial starts (running ones finish); "
-        "run the command again to go on",
-    ),
-]
 
 
 @app.command()
@@ -303,7 +222,8 @@ def tune_check(
         status = g.launch(grid_study, workers, storage, tracking_uri)
         if status:
             raise typer.Exit(status)
-    files = write_check(plan, gather(plan, games, 0, tracking_uri, typer.echo), folder)
+    tests = gather(plan, games=games, seed=0, tracking_uri=tracking_uri, progress=typer.echo)
+    files = write_check(plan, tests, folder)
     typer.echo(f"check written to {files[0]}")
 
 
@@ -322,14 +242,16 @@ def evaluate(
     tracking_uri: UriOpt = None,
 ) -> None:
     """Play greedy test games with one model and print the reward statistics."""
-    _check_game_seed(seed)
+    check_game_seed(seed)
     from pongexp.report.games import check_writable, evaluate_model, save_gif
     from pongexp.stats import iqm
 
     if gif:
         check_writable(gif)  # before the games, not after them
     t0 = time.perf_counter()
-    rewards, frames, meta = evaluate_model(model_uri, games, seed, tracking_uri, record=bool(gif))
+    rewards, frames, meta = evaluate_model(
+        model_uri, games=games, seed=seed, tracking_uri=tracking_uri, record=bool(gif)
+    )
     dt = time.perf_counter() - t0
     where = ""
     if "checkpoint_steps" in meta:
@@ -362,8 +284,8 @@ def report(
 
     from pongexp.report.files import check_out, print_tables, write
 
-    _check_game_seed(seed)
-    name = _study_name(study)
+    check_game_seed(seed)
+    name = study_name(study)
     folder = Path(out or f"reports/{name}")
     check_out(folder)  # before the games, not after them
     from pongexp.report.build import build, log_report_run
@@ -383,11 +305,6 @@ def report(
     typer.echo(f"report written to {folder}/report.html (and .md, CSVs, PNGs); run {run_id}")
 
 
-def _study_name(study: str) -> str:
-    """The study name of a study file (``*.toml``) or of a plain name."""
-    return load_study(study).name if study.endswith(".toml") else check_study_name(study)
-
-
 @app.command()
 @one_line_errors
 def export(
@@ -398,7 +315,7 @@ def export(
     """Write the study's finished runs and their registered models into an archive folder."""
     from pongexp.archive.write import export_study
 
-    name = _study_name(study)
+    name = study_name(study)
     count = export_study(name, archive, tracking_uri, progress=typer.echo)
     typer.echo(f"exported {count} finished run(s) of study {name!r} to {archive}")
 
@@ -429,7 +346,7 @@ def ui(
 
     if not 0 < port < 65536:
         raise ConfigError(f"--port {port}: not a TCP port (1-65535)")
-    name = _study_name(study)
+    name = study_name(study)
     uri = init_store(tracking_uri)
     server = uri.startswith(("http://", "https://"))
     page = runs_page(mlflow_client(uri), name, uri, uri if server else f"http://127.0.0.1:{port}")
@@ -438,44 +355,6 @@ def ui(
         return
     cmd = [sys.executable, "-m", "mlflow", "ui", "--backend-store-uri", uri]
     serve_until_stopped([*cmd, "--host", "127.0.0.1", "--port", str(port)])
-
-
-def serve_until_stopped(cmd: list[str], grace_s: float = 15.0) -> None:
-    """Run the server ``cmd`` in a process group of its own until it exits or this process
-    gets Ctrl-C or SIGTERM; then the whole group (the server's workers and job runners too)
-    is stopped, so nothing keeps holding its port."""
-    import subprocess
-
-    sys.stdout.flush()
-    proc = subprocess.Popen(cmd, start_new_session=True)
-    code = 0
-    try:
-        with stop_signals():
-            code = proc.wait()
-    except KeyboardInterrupt as e:
-        code = 128 + (signal.SIGTERM if isinstance(e, Terminated) else signal.SIGINT)
-    finally:
-        _stop_group(proc, grace_s)
-    if code:
-        raise typer.Exit(code if code > 0 else 128 - code)
-
-
-def _stop_group(proc, grace_s: float) -> None:
-    """SIGTERM to ``proc``'s process group, SIGKILL to what is left of it after ``grace_s``."""
-    group = proc.pid
-    with contextlib.suppress(ProcessLookupError):
-        os.killpg(group, signal.SIGTERM)
-    deadline = time.monotonic() + grace_s
-    while time.monotonic() < deadline:
-        proc.poll()  # reap the server itself
-        try:
-            os.killpg(group, 0)
-        except ProcessLookupError:
-            return
-        time.sleep(0.1)
-    with contextlib.suppress(ProcessLookupError):
-        os.killpg(group, signal.SIGKILL)
-    proc.wait()
 
 
 @app.command()
@@ -499,7 +378,7 @@ def bench(
     from pongexp.bench import run_bench
 
     base = load_study(baseline) if baseline else None
-    run_bench(load_study(study), _overrides(set_), num_envs, seconds, base)
+    run_bench(load_study(study), overrides(set_), num_envs, seconds, base)
 
 
 @app.command("config")
@@ -512,11 +391,3 @@ def config_fields(
     from pongexp.config_docs import render_markdown, render_text
 
     typer.echo(render_markdown() if markdown else render_text(), nl=False)
-
-
-def main() -> None:  # pragma: no cover - console entry point
-    app()
-
-
-if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())

@@ -1,0 +1,50 @@
+"""A server run in a process group of its own, stopped whole."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import typer
+
+from pongexp.runtime import Terminated, stop_signals
+
+
+def serve_until_stopped(cmd: list[str], grace_s: float = 15.0) -> None:
+    """Run the server ``cmd`` in a process group of its own until it exits or this process
+    gets Ctrl-C or SIGTERM; then the whole group (the server's workers and job runners too)
+    is stopped, so nothing keeps holding its port."""
+    sys.stdout.flush()
+    proc = subprocess.Popen(cmd, start_new_session=True)
+    code = 0
+    try:
+        with stop_signals():
+            code = proc.wait()
+    except KeyboardInterrupt as e:
+        code = 128 + (signal.SIGTERM if isinstance(e, Terminated) else signal.SIGINT)
+    finally:
+        _stop_group(proc, grace_s)
+    if code:
+        raise typer.Exit(code if code > 0 else 128 - code)
+
+
+def _stop_group(proc, grace_s: float) -> None:
+    """SIGTERM to ``proc``'s process group, SIGKILL to what is left of it after ``grace_s``."""
+    group = proc.pid
+    with contextlib.suppress(ProcessLookupError):
+        os.killpg(group, signal.SIGTERM)
+    deadline = time.monotonic() + grace_s
+    while time.monotonic() < deadline:
+        proc.poll()  # reap the server itself
+        try:
+            os.killpg(group, 0)
+        except ProcessLookupError:
+            return
+        time.sleep(0.1)
+    with contextlib.suppress(ProcessLookupError):
+        os.killpg(group, signal.SIGKILL)
+    proc.wait()
