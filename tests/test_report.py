@@ -117,8 +117,8 @@ def _screenshot_is_not_blank(html, png):
 
 def test_evaluation_is_reproducible(models):
     _, uri = models
-    a, _, meta = evaluate_model("models:/pong-dqn-none/1", 3, seed=7, tracking_uri=uri)
-    b, _, _ = evaluate_model("models:/pong-dqn-none/1", 3, seed=7, tracking_uri=uri)
+    a, _, meta = evaluate_model("models:/pong-dqn-none/1", games=3, seed=7, tracking_uri=uri)
+    b, _, _ = evaluate_model("models:/pong-dqn-none/1", games=3, seed=7, tracking_uri=uri)
     assert meta["memory"] == "none" and len(a) == 3 and np.array_equal(a, b)
 
 

@@ -98,7 +98,7 @@ def build(
         for meth in samples:
             m = next(x for x in models if x.method == meth)
             _, frames, _ = evaluate_model(
-                f"models:/{m.name}/{m.version}", 1, seed, uri, record=True
+                f"models:/{m.name}/{m.version}", games=1, seed=seed, tracking_uri=uri, record=True
             )
             with tempfile.TemporaryDirectory() as tmp:
                 p = Path(tmp) / "g.gif"

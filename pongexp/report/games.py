@@ -25,6 +25,7 @@ def check_fits(meta: dict, env, model_uri: str) -> None:
 
 def evaluate_model(
     model_uri: str,
+    *,
     games: int = 100,
     seed: int = 0,
     tracking_uri: str | None = None,
@@ -75,7 +76,7 @@ def check_writable(path: str) -> None:
 
 
 def save_gif(
-    frames: list[np.ndarray], path: str, scale: int = 3, every: int = 2, max_frames: int = 900
+    frames: list[np.ndarray], path: str, *, scale: int = 3, every: int = 2, max_frames: int = 900
 ) -> None:
     """An animated GIF of grayscale frames (every ``every``-th, at most ``max_frames``)."""
     from PIL import Image

@@ -103,7 +103,7 @@ def test_rewards(client, m: ModelEntry, *, games: int, seed: int, uri: str, repl
                 pass
     t0 = time.perf_counter()
     rewards, _, _ = evaluate_model(
-        f"models:/{m.name}/{m.version}", games, seed, uri, actions=m.actions
+        f"models:/{m.name}/{m.version}", games=games, seed=seed, tracking_uri=uri, actions=m.actions
     )
     m.eval_seconds = time.perf_counter() - t0
     m.rewards = rewards
