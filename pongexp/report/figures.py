@@ -14,7 +14,7 @@ from pongexp import stats
 from pongexp.report.tables import PONG_ACTIONS
 
 
-def _png(draw: Callable[[Any, Any], None], **subplots: Any) -> bytes:
+def png(draw: Callable[[Any, Any], None], **subplots: Any) -> bytes:
     """A new figure ``plt.subplots(**subplots)`` filled by ``draw(fig, axes)``, as PNG bytes;
     on the Agg backend (no display needed), closed afterwards so figures do not pile up."""
     import matplotlib
@@ -50,7 +50,7 @@ def plot_training(curves: dict[str, list[np.ndarray]], alpha: float) -> bytes:
         ax.grid(alpha=0.3)
         ax.legend()
 
-    return _png(draw, figsize=(8, 4.5))
+    return png(draw, figsize=(8, 4.5))
 
 
 def plot_histograms(samples: dict[str, np.ndarray]) -> bytes:
@@ -70,7 +70,7 @@ def plot_histograms(samples: dict[str, np.ndarray]) -> bytes:
             ax.axis("off")
         fig.tight_layout()
 
-    return _png(draw, nrows=rows, ncols=cols, figsize=(5 * cols, 3.2 * rows), squeeze=False)
+    return png(draw, nrows=rows, ncols=cols, figsize=(5 * cols, 3.2 * rows), squeeze=False)
 
 
 def plot_actions(table: pd.DataFrame) -> bytes:
@@ -97,4 +97,4 @@ def plot_actions(table: pd.DataFrame) -> bytes:
         right.legend(fontsize=8, bbox_to_anchor=(1.02, 1), loc="upper left")
         fig.tight_layout()
 
-    return _png(draw, nrows=1, ncols=2, figsize=(11, 4))
+    return png(draw, nrows=1, ncols=2, figsize=(11, 4))

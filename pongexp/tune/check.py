@@ -103,7 +103,7 @@ def plan_check(
     return CheckPlan((algorithm, memory), tuned, default, best.number, best.value, studies)
 
 
-def gather(plan: CheckPlan, games: int, seed: int, tracking_uri: str | None, progress=print):
+def gather(plan: CheckPlan, *, games: int, seed: int, tracking_uri: str | None, progress=print):
     """Every registered model of both grids with its test games (played once, then cached)."""
     from pongexp.report.models import find_models, test_rewards
     from pongexp.tracking.store import init_store, mlflow_client
@@ -132,26 +132,24 @@ def gather(plan: CheckPlan, games: int, seed: int, tracking_uri: str | None, pro
 
 
 def _plot(models, path: Path) -> Path:
-    import matplotlib
+    """Each model's test rewards as a box with its games beside, tuned against default."""
+    from pongexp.report.figures import png
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(1.2 * len(models) + 2.5, 4.0))
-    labels = [f"{m.method}\nseed {m.seed}" for m in models]
     colors = {"default": "tab:gray", "tuned": "tab:blue"}
-    ax.boxplot([m.rewards for m in models], widths=0.5, showfliers=False)
-    rng = np.random.default_rng(0)
-    for i, m in enumerate(models, 1):
-        jitter = rng.uniform(-0.15, 0.15, len(m.rewards))
-        ax.scatter(i + jitter, m.rewards, s=8, alpha=0.5, color=colors[m.method])
-    ax.set_xticks(range(1, len(models) + 1), labels)
-    ax.set_ylabel("test game reward")
-    ax.set_title("tuned against default values, fresh seeds")
-    ax.grid(axis="y", alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+
+    def draw(fig, ax) -> None:
+        ax.boxplot([m.rewards for m in models], widths=0.5, showfliers=False)
+        rng = np.random.default_rng(0)
+        for i, m in enumerate(models, 1):
+            jitter = rng.uniform(-0.15, 0.15, len(m.rewards))
+            ax.scatter(i + jitter, m.rewards, s=8, alpha=0.5, color=colors[m.method])
+        labels = [f"{m.method}\nseed {m.seed}" for m in models]
+        ax.set_xticks(range(1, len(models) + 1), labels)
+        ax.set_ylabel("test game reward")
+        ax.set_title("tuned against default values, fresh seeds")
+        ax.grid(axis="y", alpha=0.3)
+
+    path.write_bytes(png(draw, figsize=(1.2 * len(models) + 2.5, 4.0)))
     return path
 
 
