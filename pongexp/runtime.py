@@ -29,6 +29,7 @@ class _Shield:
 
     depth = 0  # how deep in ``uninterrupted`` blocks the main thread is
     pending: KeyboardInterrupt | None = None  # the interrupt that came while inside one
+    raised: KeyboardInterrupt | None = None  # the interrupt raised under ``stop_signals``
 
 
 _shield = _Shield()
@@ -38,7 +39,16 @@ def _interrupt(exc: KeyboardInterrupt) -> None:
     if _shield.depth:
         _shield.pending = _shield.pending or exc
         return
+    _shield.raised = exc
     raise exc
+
+
+def check_interrupted() -> None:
+    """Raise again the interrupt that a signal raised under ``stop_signals``, if it did not
+    end the block: Python drops an exception raised inside a garbage-collector callback or a
+    ``__del__`` (e.g. SQLAlchemy's), and the loop would go on. Called once per loop step."""
+    if _shield.raised is not None:
+        raise _shield.raised
 
 
 @contextlib.contextmanager
@@ -62,9 +72,11 @@ def stop_signals():
     previous_int = signal.getsignal(signal.SIGINT)
     if previous_int is signal.default_int_handler:
         signal.signal(signal.SIGINT, on_sigint)
+    _shield.raised = None
     try:
         yield
     finally:
+        _shield.raised = None
         signal.signal(signal.SIGTERM, previous)
         signal.signal(signal.SIGINT, previous_int)
 
@@ -85,6 +97,7 @@ def uninterrupted():
         _shield.depth -= 1
         if not _shield.depth and _shield.pending is not None:
             exc, _shield.pending = _shield.pending, None
+            _shield.raised = exc
             raise exc
 
 

@@ -57,6 +57,40 @@ def test_sigterm_is_restored_and_nothing_is_left_pending():
         pass
 
 
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
+@pytest.mark.parametrize(("sig", "exc"), SIGNALS, ids=IDS)
+def test_a_signal_that_python_drops_in_a_gc_callback_still_stops_the_loop(sig, exc):
+    # an interrupt raised inside a garbage-collector callback (SQLAlchemy's, in a store
+    # write) is printed as "Exception ignored" and dropped; the run must stop all the same
+    import gc
+
+    from pongexp.agent.trainer import Trainer
+
+    def signal_inside_gc(phase, info):
+        if phase == "start":
+            gc.callbacks.remove(signal_inside_gc)
+            os.kill(os.getpid(), sig)
+            for _ in range(1000):  # the handler runs here, and its exception is dropped
+                pass
+
+    episodes = []
+
+    def collect_at_the_third(index, rewards):
+        episodes.append(index)
+        if index == 2:
+            gc.callbacks.append(signal_inside_gc)
+            gc.collect()
+
+    trainer = Trainer(_cfg(40), env=CueEnv(2), progress=False, on_episode=collect_at_the_third)
+    try:
+        with pytest.raises(exc), stop_signals():
+            trainer.run()
+    finally:
+        if signal_inside_gc in gc.callbacks:
+            gc.callbacks.remove(signal_inside_gc)
+    assert episodes[-1] <= 3  # stopped at the next step, not after 40 episodes
+
+
 def _cfg(episodes: int):
     return bookkeeping_config("signals", episodes, checkpoint_every=2)
 

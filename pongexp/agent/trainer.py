@@ -24,7 +24,13 @@ from pongexp.agent.nets import HIDDEN, QNetwork
 from pongexp.agent.play import play_net
 from pongexp.agent.replay import ReplayBuffer
 from pongexp.config import RunConfig
-from pongexp.runtime import Progress, TrainingDiverged, native_bf16, resolve_device
+from pongexp.runtime import (
+    Progress,
+    TrainingDiverged,
+    check_interrupted,
+    native_bf16,
+    resolve_device,
+)
 from pongexp.stats import iqm, recent_mean, smoothed
 
 # Evaluation games during training are seeded apart from the training games and from the
@@ -257,6 +263,7 @@ class Trainer:
         sps_t, sps_steps = time.monotonic(), self.steps
         try:
             while self.budget_left():
+                check_interrupted()  # a Ctrl-C or SIGTERM that Python dropped ends the loop
                 eps = epsilon_at(self.steps, cfg)
                 stack = acting.observe(frames)
                 state = acting.carry(state)
