@@ -89,3 +89,38 @@ def test_a_read_only_look_writes_nothing_into_a_schema_being_created(tmp_path):
         assert conn.execute(sa.text("SELECT count(*) FROM version_info")).scalar() == 0
     optuna.create_study(study_name="q", storage=open_storage(url))  # the grid, done
     assert optuna.load_study(study_name="q", storage=open_storage(url, read_only=True))
+
+
+def test_a_dead_workers_cell_is_taken_before_the_cells_that_never_ran(tmp_path):
+    # a stretch of work ends with two cells running: on the next one their runs resume from
+    # their checkpoints before any new cell starts (else every stretch starts new runs)
+    import optuna
+    from optuna.trial import TrialState
+
+    from pongexp.campaign.workqueue import (
+        cell_states,
+        enqueue_missing,
+        open_storage,
+        recover_dead_local,
+        requeued_first,
+    )
+
+    storage = open_storage(f"journal:{tmp_path / 'optuna.journal'}")
+    study = optuna.create_study(study_name="g:grid", storage=storage)
+    enqueue_missing(study, [(f"c{i}", f"cell-{i}", {}) for i in range(5)])
+    gone = {"host": worker_identity()["host"], "pid": "999999999", "pid_start": "1"}
+    for _ in range(2):  # two workers took c0 and c1, then died with the machine's stretch
+        trial = study.ask()
+        for key, value in gone.items():
+            trial.set_user_attr(key, value)
+    assert sorted(recover_dead_local(study)) == ["c0", "c1"]
+    order = lambda: [  # noqa: E731
+        t.user_attrs["cell"] for t in study.get_trials(deepcopy=False, states=(TrialState.WAITING,))
+    ]
+    assert order() == ["c2", "c3", "c4", "c0", "c1"]  # Optuna's order: by trial number
+    assert requeued_first(study) == 3
+    assert order() == ["c0", "c1", "c2", "c3", "c4"]
+    assert requeued_first(study) == 0  # nothing left to move
+    taken = [study.ask().user_attrs["cell"] for _ in range(5)]
+    assert taken == ["c0", "c1", "c2", "c3", "c4"]
+    assert {c.key: c.state for c in cell_states(study)} == {f"c{i}": "running" for i in range(5)}

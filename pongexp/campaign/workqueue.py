@@ -295,6 +295,33 @@ def recover_dead_local(study) -> list[str]:
     return recovered
 
 
+def requeued_first(study) -> int:
+    """Put a grid's re-queued cells (an interrupted or dead worker's, which resume from their
+    checkpoints) ahead of the cells that never ran, so that started runs finish first.
+
+    Optuna hands out waiting trials in number order, so each never-run waiting cell numbered
+    before the last re-queued one is taken as a worker takes a trial (``ask``: atomic, so a
+    worker elsewhere never gets the same one), ended FAIL and enqueued again behind them.
+    Grids only: with no trial waiting, ``ask`` samples a new one. Returns how many moved."""
+    from optuna.trial import TrialState
+
+    waiting = study.get_trials(deepcopy=False, states=(TrialState.WAITING,))
+    last = max((t.number for t in waiting if "requeued_from" in t.user_attrs), default=-1)
+    ahead = [t for t in waiting if t.number < last and "requeued_from" not in t.user_attrs]
+    moved = 0
+    for _ in ahead:
+        trial = study.ask()
+        attrs = dict(trial.user_attrs)
+        study.tell(trial, state=TrialState.FAIL)
+        if "cell" not in attrs:  # nothing was waiting any more (workers elsewhere took them)
+            break
+        study.enqueue_trial({}, user_attrs={**_queue_attrs(attrs), "moved_from": trial.number})
+        moved += 1
+        if "requeued_from" in attrs:  # a worker elsewhere took the cells ahead: done
+            break
+    return moved
+
+
 def _queue_attrs(attrs: dict) -> dict:
     keep = ("cell", "name", "config")
     return {k: attrs[k] for k in keep if k in attrs}
