@@ -5,8 +5,8 @@ trained model, and end the run FINISHED, KILLED or FAILED."""
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
 from dataclasses import dataclass, replace
+from typing import Any
 
 import torch
 
@@ -28,21 +28,13 @@ class RunResult(TrainResult):
 
 
 class Runner:
-    """The run of one cell: ``tracker`` (a RunTracker) owns the MLflow run, a ``Trainer``
-    built from ``cfg`` and the other arguments trains (``runner.trainer``)."""
+    """The run of one cell: ``tracker`` (a RunTracker) owns the MLflow run, and
+    ``Trainer(cfg, **trainer_args)`` trains (``runner.trainer``; ``env``, ``progress``,
+    ``on_episode``, ``eval_env``, ``on_eval``)."""
 
-    def __init__(
-        self,
-        cfg: RunConfig,
-        tracker: RunTracker,
-        env=None,
-        progress: bool = True,
-        on_episode: Callable[[int, list[float]], None] | None = None,
-        eval_env=None,
-        on_eval: Callable[[list[tuple[int, float]]], None] | None = None,
-    ):
+    def __init__(self, cfg: RunConfig, tracker: RunTracker, **trainer_args: Any):
         self.cfg, self.tracker = cfg, tracker
-        self.trainer = Trainer(cfg, env, progress, on_episode, eval_env, on_eval)
+        self.trainer = Trainer(cfg, **trainer_args)
         self.pending: list[list] = []  # metric records not yet confirmed in MLflow
         self._checkpointed_at = time.monotonic()
 
