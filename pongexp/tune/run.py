@@ -90,13 +90,13 @@ def tune(
             args += ["--tracking-uri", stores.tracking_uri, *minutes_left(deadline)]
             procs = spawn(workers, args, lambda i: ["--worker-index", str(i)])
             status = watch(procs, lambda: _progress(method_studies, target))
+            # Each worker logs its method's parent after each trial, from counts that another
+            # worker's last trial can make stale; with every local worker gone they are final.
+            for method, parent_id in parents.items():
+                log_parent(stores.client, parent_id, method_studies[method], target)
     except KeyboardInterrupt:
         print("tuning interrupted: run the same command again to continue", flush=True)
         return 130
-    # Each worker logs its method's parent after each trial, from counts that another worker's
-    # last trial can make stale; with every local worker gone the counts are final.
-    for method, parent_id in parents.items():
-        log_parent(stores.client, parent_id, method_studies[method], target)
     return max(status, _finish(study, spec, method_studies, target, export))
 
 
