@@ -91,9 +91,10 @@ def test_a_read_only_look_writes_nothing_into_a_schema_being_created(tmp_path):
     assert optuna.load_study(study_name="q", storage=open_storage(url, read_only=True))
 
 
-def test_a_dead_workers_cell_is_taken_before_the_cells_that_never_ran(tmp_path):
-    # a stretch of work ends with two cells running: on the next one their runs resume from
-    # their checkpoints before any new cell starts (else every stretch starts new runs)
+def test_started_cells_are_taken_before_the_cells_that_never_ran(tmp_path):
+    # each stretch of work ends with two cells running: on the next one their runs resume
+    # from their checkpoints before any new cell starts (else every stretch starts new runs),
+    # whether their workers died with the stretch or were stopped by Ctrl-C
     import optuna
     from optuna.trial import TrialState
 
@@ -107,20 +108,44 @@ def test_a_dead_workers_cell_is_taken_before_the_cells_that_never_ran(tmp_path):
 
     storage = open_storage(f"journal:{tmp_path / 'optuna.journal'}")
     study = optuna.create_study(study_name="g:grid", storage=storage)
-    enqueue_missing(study, [(f"c{i}", f"cell-{i}", {}) for i in range(5)])
+    cells = [(f"c{i}", f"cell-{i}", {}) for i in range(6)]
+    enqueue_missing(study, cells)
     gone = {"host": worker_identity()["host"], "pid": "999999999", "pid_start": "1"}
-    for _ in range(2):  # two workers took c0 and c1, then died with the machine's stretch
-        trial = study.ask()
-        for key, value in gone.items():
-            trial.set_user_attr(key, value)
-    assert sorted(recover_dead_local(study)) == ["c0", "c1"]
     order = lambda: [  # noqa: E731
         t.user_attrs["cell"] for t in study.get_trials(deepcopy=False, states=(TrialState.WAITING,))
     ]
-    assert order() == ["c2", "c3", "c4", "c0", "c1"]  # Optuna's order: by trial number
-    assert requeued_first(study) == 3
-    assert order() == ["c0", "c1", "c2", "c3", "c4"]
+
+    def take(n: int) -> list[str]:  # workers take n cells, then die with the stretch
+        trials = [study.ask() for _ in range(n)]
+        for trial in trials:
+            for key, value in gone.items():
+                trial.set_user_attr(key, value)
+        return [t.user_attrs["cell"] for t in trials]
+
+    assert take(2) == ["c0", "c1"]
+    assert sorted(recover_dead_local(study)) == ["c0", "c1"]
+    assert order() == ["c2", "c3", "c4", "c5", "c0", "c1"]  # Optuna's order: by trial number
+    assert requeued_first(study) == 6
+    assert order() == ["c0", "c1", "c2", "c3", "c4", "c5"]
     assert requeued_first(study) == 0  # nothing left to move
-    taken = [study.ask().user_attrs["cell"] for _ in range(5)]
-    assert taken == ["c0", "c1", "c2", "c3", "c4"]
-    assert {c.key: c.state for c in cell_states(study)} == {f"c{i}": "running" for i in range(5)}
+
+    # the next stretch has one worker: it takes c0, which dies with it; c1 waits ahead of
+    # the never-run cells and c0 behind them
+    assert take(1) == ["c0"]
+    recover_dead_local(study)
+    assert order() == ["c1", "c2", "c3", "c4", "c5", "c0"]
+    assert requeued_first(study) == 6
+    assert order() == ["c1", "c0", "c2", "c3", "c4", "c5"]
+
+    # Ctrl-C: the worker's trial ends FAIL, and the next grid queues its cell at the back
+    stopped = study.ask()  # c1
+    for key, value in worker_identity().items():
+        stopped.set_user_attr(key, value)
+    study.tell(stopped, state=TrialState.FAIL)
+    assert enqueue_missing(study, cells) == 1
+    assert order() == ["c0", "c2", "c3", "c4", "c5", "c1"]
+    assert requeued_first(study) == 6
+    assert order() == ["c0", "c1", "c2", "c3", "c4", "c5"]
+    taken = [study.ask().user_attrs["cell"] for _ in range(6)]
+    assert taken == ["c0", "c1", "c2", "c3", "c4", "c5"]
+    assert {c.key: c.state for c in cell_states(study)} == {f"c{i}": "running" for i in range(6)}

@@ -67,10 +67,11 @@ def prepare(study: StudyConfig, storage: str | None, tracking_uri: str | None):
     stores = open_stores(storage, tracking_uri, study.name)
     cell_queue = open_queue(storage, study.name)
     recovered = workqueue.recover_dead_local(cell_queue)
-    workqueue.requeued_first(cell_queue)  # started runs finish before new ones start
     cells = [(cell.cell_key, cell.run_name, dataclasses.asdict(cell)) for cell in study.cells()]
     workqueue.record_done(cell_queue, finished_in_store(stores, cells))
-    return cell_queue, workqueue.enqueue_missing(cell_queue, cells), recovered
+    queued = workqueue.enqueue_missing(cell_queue, cells)  # an interrupted cell, at the back
+    workqueue.requeued_first(cell_queue)  # started runs finish before new ones start
+    return cell_queue, queued, recovered
 
 
 def finished_in_store(stores, cells: list[tuple[str, str, dict]]) -> list[tuple]:

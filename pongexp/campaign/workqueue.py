@@ -296,30 +296,37 @@ def recover_dead_local(study) -> list[str]:
 
 
 def requeued_first(study) -> int:
-    """Put a grid's re-queued cells (an interrupted or dead worker's, which resume from their
-    checkpoints) ahead of the cells that never ran, so that started runs finish first.
+    """Put a grid's started cells (a worker took them before: dead, interrupted or failed,
+    so they resume from their checkpoints) ahead of the cells that never ran, so that
+    started runs finish first.
 
-    Optuna hands out waiting trials in number order, so each never-run waiting cell numbered
-    before the last re-queued one is taken as a worker takes a trial (``ask``: atomic, so a
-    worker elsewhere never gets the same one), ended FAIL and enqueued again behind them.
-    Grids only: with no trial waiting, ``ask`` samples a new one. Returns how many moved."""
+    Optuna hands out waiting trials in number order. When a never-run cell waits ahead of a
+    started one, every waiting trial is taken as a worker takes one (``ask``: atomic, so a
+    worker elsewhere never gets the same one), ended FAIL and enqueued again: the started
+    cells first, then the others, each group in its old order. A worker elsewhere that takes
+    cells meanwhile only shortens the list. Grids only: with no trial waiting, ``ask``
+    samples a new one. Returns how many cells were queued again (0: the order was right)."""
     from optuna.trial import TrialState
 
-    waiting = study.get_trials(deepcopy=False, states=(TrialState.WAITING,))
-    last = max((t.number for t in waiting if "requeued_from" in t.user_attrs), default=-1)
-    ahead = [t for t in waiting if t.number < last and "requeued_from" not in t.user_attrs]
-    moved = 0
-    for _ in ahead:
+    trials = study.get_trials(deepcopy=False)
+    started = {t.user_attrs.get("cell") for t in trials if "pid" in t.user_attrs}  # claimed
+    waiting = [t for t in trials if t.state == TrialState.WAITING]
+    is_started = [t.user_attrs.get("cell") in started for t in waiting]  # in number order
+    if is_started == sorted(is_started, reverse=True):  # no never-run cell before a started one
+        return 0
+    taken = []
+    for _ in waiting:
         trial = study.ask()
         attrs = dict(trial.user_attrs)
         study.tell(trial, state=TrialState.FAIL)
         if "cell" not in attrs:  # nothing was waiting any more (workers elsewhere took them)
             break
-        study.enqueue_trial({}, user_attrs={**_queue_attrs(attrs), "moved_from": trial.number})
-        moved += 1
-        if "requeued_from" in attrs:  # a worker elsewhere took the cells ahead: done
-            break
-    return moved
+        taken.append((trial.number, attrs))
+    taken.sort(key=lambda item: item[1]["cell"] not in started)  # stable: started first
+    for number, attrs in taken:
+        kept = {k: attrs[k] for k in ("requeued_from",) if k in attrs}
+        study.enqueue_trial({}, user_attrs={**_queue_attrs(attrs), **kept, "moved_from": number})
+    return len(taken)
 
 
 def _queue_attrs(attrs: dict) -> dict:
