@@ -12,7 +12,7 @@ from pongexp.report.figures import plot_actions
 from pongexp.report.files import write
 from pongexp.report.games import evaluate_model
 from pongexp.report.models import LABELS
-from pongexp.report.tables import PONG_ACTIONS
+from pongexp.report.tables import PONG_ACTIONS, run_curves
 from pongexp.runner import train
 from pongexp.tracking.store import mlflow_client
 
@@ -29,6 +29,8 @@ TINY = {
     "seq_len": 4,
     "burn_in": 2,
     "checkpoint_every": 2,
+    "eval_every": 1000,
+    "eval_games": 1,
     "precision": "fp32",
     "study": "rep",
 }
@@ -63,6 +65,7 @@ def test_report_files_tables_and_html(models, tmp_path):
         "table4.csv",
         "ci.csv",
         "fig_training.png",
+        "fig_runs.png",
         "fig_test_hist.png",
         "fig_actions.png",
         "actions.csv",
@@ -71,7 +74,18 @@ def test_report_files_tables_and_html(models, tmp_path):
         assert (out / name).stat().st_size > 0, name
     assert len(list(out.glob("game_*.gif"))) == 4
     md = (out / "report.md").read_text()
-    assert "Table 4" in md and "Table 1" in md
+    assert "Table 4" in md and "Table 1" in md and "Every run, by agent step" in md
+    # the per-run figure's curves: each episode at the agent steps it ended at, and the
+    # evaluations during training at theirs, the last one at the run's end
+    curves = run_curves(mlflow_client(uri), r.models)
+    steps = {(row.method, row.seed): row.steps for row in r.table1.itertuples()}
+    for method, runs in curves.items():
+        for c in runs:
+            assert len(c.rewards) == len(c.steps) == 2
+            assert 0 < c.steps[0] < c.steps[1] == steps[(method, c.seed)]
+            assert len(c.eval_steps) >= 2 and c.eval_steps[0] == 1000
+            assert c.eval_steps[-1] == steps[(method, c.seed)]
+            assert ((c.eval_means >= -21) & (c.eval_means <= 21)).all()
     # the report run keeps out of the training runs' table and charts: its own experiment
     client = mlflow_client(uri)
     run_id = rep.log_report_run(r, out, tracking_uri=uri)

@@ -11,13 +11,13 @@ import numpy as np
 import pandas as pd
 
 from pongexp import stats
-from pongexp.report.figures import plot_actions, plot_histograms, plot_training
+from pongexp.report.figures import plot_actions, plot_histograms, plot_runs, plot_training
 from pongexp.report.models import ModelEntry, ReportError, find_models, test_rewards
 from pongexp.report.tables import (
     action_table,
     confidence_table,
     improvement_matrix,
-    training_curves,
+    run_curves,
     training_table,
 )
 from pongexp.tracking.store import check_writable, init_store, mlflow_client
@@ -86,8 +86,10 @@ def build(
         )
     t1, t1m = training_table(client, models)
     actions = action_table(models)
+    curves = run_curves(client, models)
     figures = {
-        "fig_training.png": plot_training(training_curves(client, models), ewma_alpha),
+        "fig_training.png": plot_training(curves, ewma_alpha),
+        "fig_runs.png": plot_runs(curves, ewma_alpha),
         "fig_test_hist.png": plot_histograms(samples),
         "fig_actions.png": plot_actions(actions),
     }

@@ -1,5 +1,6 @@
-"""The report's figures as PNG bytes: training curves (Table 2), test-reward histograms
-(Table 3), how smoothly each method plays."""
+"""The report's figures as PNG bytes: training curves (Table 2), every run's evaluations
+and training reward by agent step, test-reward histograms (Table 3), how smoothly each
+method plays."""
 
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ import numpy as np
 import pandas as pd
 
 from pongexp import stats
-from pongexp.report.tables import PONG_ACTIONS
+from pongexp.report.tables import PONG_ACTIONS, RunCurve
 
 
 def png(draw: Callable[[Any, Any], None], **subplots: Any) -> bytes:
@@ -30,19 +31,19 @@ def png(draw: Callable[[Any, Any], None], **subplots: Any) -> bytes:
     return buf.getvalue()
 
 
-def plot_training(curves: dict[str, list[np.ndarray]], alpha: float) -> bytes:
+def plot_training(curves: dict[str, list[RunCurve]], alpha: float) -> bytes:
     """Table 2: EWMA of training reward against episode, mean over seeds with a min-max band."""
 
     def draw(fig, ax) -> None:
         for method, runs in curves.items():
-            runs = [r for r in runs if len(r)]
-            if not runs:
+            rewards = [c.rewards for c in runs if len(c.rewards)]
+            if not rewards:
                 continue
-            n = min(len(r) for r in runs)
-            sm = np.stack([stats.ewma(r[:n], alpha) for r in runs])
+            n = min(len(r) for r in rewards)
+            sm = np.stack([stats.ewma(r[:n], alpha) for r in rewards])
             x = np.arange(n)
-            (line,) = ax.plot(x, sm.mean(0), label=f"{method} ({len(runs)} seed(s))")
-            if len(runs) > 1:
+            (line,) = ax.plot(x, sm.mean(0), label=f"{method} ({len(rewards)} seed(s))")
+            if len(rewards) > 1:
                 ax.fill_between(x, sm.min(0), sm.max(0), color=line.get_color(), alpha=0.2)
         ax.set_xlabel("episode")
         ax.set_ylabel(f"training reward, EWMA (alpha={alpha})")
@@ -51,6 +52,34 @@ def plot_training(curves: dict[str, list[np.ndarray]], alpha: float) -> bytes:
         ax.legend()
 
     return png(draw, figsize=(8, 4.5))
+
+
+def plot_runs(curves: dict[str, list[RunCurve]], alpha: float) -> bytes:
+    """Every run by agent step, one panel per method and one colour per seed: the evaluations
+    during training (dots) and the EWMA of its training reward (thin line)."""
+    cols = 2 if len(curves) > 1 else 1
+    rows = max(1, -(-len(curves) // cols))
+
+    def draw(fig, axes) -> None:
+        flat = axes.ravel()
+        for ax, (method, runs) in zip(flat, curves.items(), strict=False):
+            for i, c in enumerate(sorted(runs, key=lambda c: c.seed)):
+                color = f"C{i}"
+                if len(c.rewards):
+                    ax.plot(c.steps, stats.ewma(c.rewards, alpha), color=color, lw=0.8, alpha=0.6)
+                ax.plot(c.eval_steps, c.eval_means, "o-", color=color, ms=3, label=f"seed {c.seed}")
+            ax.set_title(method)
+            ax.set_xlabel("agent steps")
+            ax.set_ylabel("reward")
+            ax.set_ylim(-21.5, 21.5)
+            ax.grid(alpha=0.3)
+            ax.legend(loc="upper left", fontsize=8)
+        for ax in flat[len(curves) :]:
+            ax.set_visible(False)
+        fig.suptitle(f"dots: evaluation during training; line: training reward, EWMA ({alpha})")
+        fig.tight_layout()
+
+    return png(draw, nrows=rows, ncols=cols, figsize=(6 * cols, 3.6 * rows), squeeze=False)
 
 
 def plot_histograms(samples: dict[str, np.ndarray]) -> bytes:

@@ -56,6 +56,13 @@ def _sections(report: Report) -> list[tuple[str, str, pd.DataFrame | None, str |
             "fig_training.png",
         ),
         (
+            "Every run, by agent step",
+            "Per method and seed: the evaluations during training (mean of the greedy games) "
+            "and the EWMA of the training reward.",
+            None,
+            "fig_runs.png",
+        ),
+        (
             "Table 3: test rewards",
             f"{report.games} greedy test games per model.",
             None,

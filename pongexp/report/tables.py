@@ -1,7 +1,10 @@
-"""The report's tables from its models: Table 1 (training), the training curves behind
-Table 2, bootstrap CIs, how smoothly each method plays, the probability of improvement."""
+"""The report's tables from its models: Table 1 (training), the runs' curves behind Table 2
+and the per-run figure, bootstrap CIs, how smoothly each method plays, the probability of
+improvement."""
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 import pandas as pd
@@ -31,12 +34,34 @@ def training_table(client, models: list[ModelEntry]) -> tuple[pd.DataFrame, pd.D
     return per_run, mean.reset_index()
 
 
-def training_curves(client, models: list[ModelEntry]) -> dict[str, list[np.ndarray]]:
-    """Per method, the episode rewards of each seed's run in episode order."""
-    out: dict[str, list[np.ndarray]] = {}
+@dataclass(frozen=True, kw_only=True)
+class RunCurve:
+    """One model's training run: each episode's reward and the agent steps at its end, and
+    the evaluations during training (mean of the greedy games) at their agent steps."""
+
+    seed: int
+    steps: np.ndarray
+    rewards: np.ndarray
+    eval_steps: np.ndarray
+    eval_means: np.ndarray
+
+
+def run_curves(client, models: list[ModelEntry]) -> dict[str, list[RunCurve]]:
+    """Per method, the curves of each seed's run (episodes in order)."""
+
+    def history(run_id: str, key: str) -> tuple[np.ndarray, np.ndarray]:
+        hist = sorted(client.get_metric_history(run_id, key), key=lambda x: x.step)
+        return np.array([h.step for h in hist]), np.array([h.value for h in hist])
+
+    out: dict[str, list[RunCurve]] = {}
     for m in models:
-        hist = sorted(client.get_metric_history(m.run_id, "episode_reward"), key=lambda x: x.step)
-        out.setdefault(m.method, []).append(np.array([h.value for h in hist]))
+        _, rewards = history(m.run_id, "episode_reward")
+        _, steps = history(m.run_id, "episode_steps")  # cumulative agent steps, per episode
+        eval_steps, eval_means = history(m.run_id, "eval_reward_mean")
+        curve = RunCurve(
+            seed=m.seed, steps=steps, rewards=rewards, eval_steps=eval_steps, eval_means=eval_means
+        )
+        out.setdefault(m.method, []).append(curve)
     return out
 
 
