@@ -9,7 +9,6 @@ import sys
 import time
 import urllib.request
 
-import pytest
 from backends import free_port
 from conftest import ctrl_c_as_from_a_terminal, headless_chromium
 
@@ -24,7 +23,9 @@ def _rendered_dom(url: str, profile) -> str:
     return out.stdout
 
 
-def test_ui_opens_on_the_study_runs_not_on_genai_pages(tmp_path, empty_store):
+def test_ui_opens_on_the_study_runs_not_on_genai_pages_and_sigterm_frees_its_port(
+    tmp_path, empty_store
+):
     headless_chromium(tmp_path / "chrome")  # skips where Chromium is missing
     uri = empty_store(tmp_path)
     client = mlflow_client(uri)
@@ -34,8 +35,13 @@ def test_ui_opens_on_the_study_runs_not_on_genai_pages(tmp_path, empty_store):
     client.log_metric(run.info.run_id, "episode_reward", -20.0, step=0)
     client.set_terminated(run.info.run_id)
     port = free_port()
-    proc = _start_ui(  # in a session of its own: mlflow ui starts job runners, stop them all
-        uri, port, stdout=subprocess.PIPE, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"}
+    proc = _start_ui(
+        uri,
+        port,
+        stdout=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+        preexec_fn=ctrl_c_as_from_a_terminal,
     )
     try:
         line = proc.stdout.readline()
@@ -48,36 +54,40 @@ def test_ui_opens_on_the_study_runs_not_on_genai_pages(tmp_path, empty_store):
                 break
         assert "dqn-none-s7" in dom  # the runs table
         assert "first trace" not in dom  # not the GenAI start page ("Send your first trace")
-    finally:
-        os.killpg(proc.pid, signal.SIGTERM)
-        try:
-            proc.wait(60)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
-
-
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
-def test_ui_stopped_by_a_signal_leaves_no_server_on_its_port(sig, tmp_path, empty_store):
-    # the server (and its workers) once outlived `pongexp ui`, holding the port
-    uri = empty_store(tmp_path)
-    port = free_port()
-    # in a session of its own: only the signal below reaches it, as from a terminal
-    proc = _start_ui(uri, port, stdout=subprocess.DEVNULL, preexec_fn=ctrl_c_as_from_a_terminal)
-    try:
-        _wait_until_it_answers(port, proc)
-        proc.send_signal(sig)  # to pongexp alone, not its group
-        assert proc.wait(60) == 128 + sig
-        t0 = time.time()
-        while _answers(port) or not _free(port):  # every process of the server is gone
-            assert time.time() - t0 < 30, f"port {port} still held after `pongexp ui` ended"
-            time.sleep(0.2)
+        _stopped_by(proc, port, signal.SIGTERM)
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
 
 
+def test_ui_stopped_by_ctrl_c_leaves_no_server_on_its_port(tmp_path, empty_store):
+    # the server (and its workers) once outlived `pongexp ui`, holding the port; SIGTERM is
+    # checked after the page above
+    uri = empty_store(tmp_path)
+    port = free_port()
+    proc = _start_ui(uri, port, stdout=subprocess.DEVNULL, preexec_fn=ctrl_c_as_from_a_terminal)
+    try:
+        _wait_until_it_answers(port, proc)
+        _stopped_by(proc, port, signal.SIGINT)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+
+
+def _stopped_by(proc, port: int, sig: int) -> None:
+    """Send ``sig`` to `pongexp ui` alone (not its group, as from a terminal); it must end
+    128 + ``sig`` and leave no process of the server on ``port``."""
+    proc.send_signal(sig)
+    assert proc.wait(60) == 128 + sig
+    t0 = time.time()
+    while _answers(port) or not _free(port):  # every process of the server is gone
+        assert time.time() - t0 < 30, f"port {port} still held after `pongexp ui` ended"
+        time.sleep(0.2)
+
+
 def _start_ui(uri: str, port: int, **popen) -> subprocess.Popen:
-    """``pongexp ui`` on study ``uistudy`` of ``uri``, in a session of its own."""
+    """``pongexp ui`` on study ``uistudy`` of ``uri``, in a session of its own: only the
+    signals sent to it reach it, and the job runners it starts are its own."""
     cmd = [sys.executable, "-m", "pongexp.cli", "ui", "--study", "uistudy"]
     cmd += ["--port", str(port), "--tracking-uri", uri]
     return subprocess.Popen(cmd, stderr=subprocess.DEVNULL, start_new_session=True, **popen)
