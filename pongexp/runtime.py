@@ -23,6 +23,12 @@ class Terminated(KeyboardInterrupt):
     kept, a tuning trial re-queued)."""
 
 
+def interrupted_status(interrupt: KeyboardInterrupt) -> int:
+    """The exit status of a command that ``interrupt`` stopped: 128 + its signal's number
+    (130 for Ctrl-C, 143 for SIGTERM), as a shell reports a process that the signal killed."""
+    return 128 + (signal.SIGTERM if isinstance(interrupt, Terminated) else signal.SIGINT)
+
+
 class _Shield:
     """The main thread's place in ``uninterrupted`` blocks (only it receives signals, and
     the blocks change nothing elsewhere, so one instance serves)."""

@@ -119,7 +119,10 @@ def test_two_workers_run_each_cell_exactly_once(backend, tmp_path):
     assert len(runs(backend)[1]) == 4 and len(trials(backend)) == 4
 
 
-def test_kill_9_of_a_worker_then_grid_again_finishes(backend, tmp_path):
+def test_kill_9_of_a_worker_and_sigterm_to_the_grid_then_grid_again_finishes(backend, tmp_path):
+    # a stretch of work ends badly: one worker is killed, then the grid (started in the
+    # background, where Ctrl-C is ignored) gets `kill PID`; its other worker must end its
+    # run KILLED, not train on without it; the same command then resumes both runs
     study = write_study(tmp_path, episodes=3, memories='["none"]')
     proc = subprocess.Popen(
         grid_cmd(study, backend),
@@ -129,23 +132,33 @@ def test_kill_9_of_a_worker_then_grid_again_finishes(backend, tmp_path):
         stderr=subprocess.STDOUT,
         text=True,
     )
-    victim = None
+    started: dict[str, tuple[int, str]] = {}  # cell: (its worker's pid, its run), once logged
     t0 = time.time()
-    while victim is None and time.time() - t0 < 300:
+    while len(started) < 2 and time.time() - t0 < 300:
         assert proc.poll() is None, proc.stdout.read()[-3000:]
-        for t in trials(backend):
-            if t.state == TrialState.RUNNING and "pid" in t.user_attrs:
-                c, rs = runs(backend) if _has_experiment(backend) else (None, [])
-                for r in rs:
-                    if r.data.tags["pongexp.cell"] == t.user_attrs["cell"] and c.get_metric_history(
-                        r.info.run_id, "episode_reward"
-                    ):
-                        victim = (int(t.user_attrs["pid"]), r.info.run_id, t.user_attrs["cell"])
+        running = {
+            t.user_attrs["cell"]: int(t.user_attrs["pid"])
+            for t in trials(backend)
+            if t.state == TrialState.RUNNING and "pid" in t.user_attrs
+        }
+        if len(running) == 2 and _has_experiment(backend):
+            c, rs = runs(backend)
+            for r in rs:
+                cell = r.data.tags["pongexp.cell"]
+                if cell in running and c.get_metric_history(r.info.run_id, "episode_reward"):
+                    started[cell] = (running[cell], r.info.run_id)
         time.sleep(0.3)
-    assert victim is not None, "no worker reached a checkpoint"
-    os.kill(victim[0], signal.SIGKILL)
-    first = proc.communicate(timeout=600)[0]
-    assert proc.returncode != 0, first[-2000:]  # one cell left unfinished
+    assert len(started) == 2, "the two workers reached no checkpoint"
+    victim, other = sorted(started)
+    os.kill(started[victim][0], signal.SIGKILL)
+    proc.send_signal(signal.SIGTERM)  # the grid's process alone, not its group
+    first = proc.communicate(timeout=120)[0]
+    assert proc.returncode == 128 + signal.SIGTERM, first[-3000:]
+    with pytest.raises(ProcessLookupError):
+        os.kill(started[other][0], 0)  # gone with the grid
+    c, rs = runs(backend)
+    status = {r.data.tags["pongexp.cell"]: r.info.status for r in rs}
+    assert status == {victim: "RUNNING", other: "KILLED"}  # a kill -9 ends nothing
     out = subprocess.run(
         grid_cmd(study, backend),
         cwd=tmp_path,
@@ -155,15 +168,18 @@ def test_kill_9_of_a_worker_then_grid_again_finishes(backend, tmp_path):
         timeout=600,
     )
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
-    assert "re-queued 1 cell" in out.stdout
+    assert "re-queued 1 cell" in out.stdout  # the dead worker's; the stopped one queued again
     c, rs = runs(backend)
     assert len(rs) == 2 and all(r.info.status == "FINISHED" for r in rs)
-    killed = [r for r in rs if r.data.tags["pongexp.cell"] == victim[2]]
-    assert [r.info.run_id for r in killed] == [victim[1]]  # resumed in the same run
-    steps = sorted(m.step for m in c.get_metric_history(victim[1], "episode_reward"))
-    assert steps == [0, 1, 2]
-    states = [t.state for t in trials(backend) if t.user_attrs["cell"] == victim[2]]
-    assert states.count(TrialState.COMPLETE) == 1 and TrialState.FAIL in states
+    assert {r.data.tags["pongexp.cell"]: r.info.run_id for r in rs} == {
+        cell: run_id for cell, (_, run_id) in started.items()
+    }  # each resumed in its own run
+    for _, run_id in started.values():
+        steps = sorted(m.step for m in c.get_metric_history(run_id, "episode_reward"))
+        assert steps == [0, 1, 2]
+    for cell in started:
+        states = [t.state for t in trials(backend) if t.user_attrs["cell"] == cell]
+        assert states.count(TrialState.COMPLETE) == 1 and TrialState.FAIL in states
 
 
 @pytest.mark.postgres

@@ -22,6 +22,7 @@ from pongexp.campaign.workers import (
     watch,
 )
 from pongexp.config import StudyConfig, make_config
+from pongexp.runtime import interrupted_status
 from pongexp.stats import recent_mean
 from pongexp.tracking.store import resolve_uri
 
@@ -197,9 +198,9 @@ def launch(
     procs = spawn(workers, args)
     try:
         watch(procs, lambda: status_table(cell_queue)[0])
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as e:
         print("grid interrupted: run the same command again to finish what is left")
-        return 130
+        return interrupted_status(e)
     text, count = status_table(cell_queue)
     print(text)
     if count["done"] == total:

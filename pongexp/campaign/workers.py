@@ -19,7 +19,7 @@ from typing import Any, NamedTuple
 
 from pongexp.campaign import workqueue
 from pongexp.config import ConfigError
-from pongexp.runtime import StopTraining
+from pongexp.runtime import StopTraining, Terminated, stop_signals
 from pongexp.stats import smoothed
 from pongexp.tracking.store import experiment_id, init_store, mlflow_client
 
@@ -163,33 +163,40 @@ def spawn(workers: int, args: list[str], per_worker: Callable[[int], list[str]] 
 
 def watch(procs: list[subprocess.Popen], status: Callable[[], str]) -> int:
     """Show ``status()`` until every worker has exited: a live view on a terminal, else a line
-    every 30 s. Ctrl-C stops the workers (``stop``) and is raised again. Returns 0 when every
-    worker exited with 0, else 1."""
+    every 30 s. Ctrl-C, or SIGTERM under ``stop_signals`` (``Terminated``), stops the workers
+    (``stop``) and is raised again. Returns 0 when every worker exited with 0, else 1."""
     try:
-        if sys.stdout.isatty():
-            from rich.live import Live
+        with stop_signals():  # SIGTERM to this process alone (`kill PID`) stops the workers too
+            if sys.stdout.isatty():
+                from rich.live import Live
 
-            with Live(refresh_per_second=1) as live:
+                with Live(refresh_per_second=1) as live:
+                    while any(p.poll() is None for p in procs):
+                        live.update(status())
+                        time.sleep(2)
+            else:
+                last = time.monotonic()
                 while any(p.poll() is None for p in procs):
-                    live.update(status())
-                    time.sleep(2)
-        else:
-            last = time.monotonic()
-            while any(p.poll() is None for p in procs):
-                if time.monotonic() - last > WATCH_EVERY_S:
-                    last = time.monotonic()
-                    print(status(), flush=True)
-                time.sleep(1)
-    except KeyboardInterrupt:
-        stop(procs)
+                    if time.monotonic() - last > WATCH_EVERY_S:
+                        last = time.monotonic()
+                        print(status(), flush=True)
+                    time.sleep(1)
+    except KeyboardInterrupt as e:
+        stop(procs, forward=isinstance(e, Terminated))
         raise
     return int(any(p.returncode != 0 for p in procs))
 
 
-def stop(procs: list[subprocess.Popen], grace_s: float = STOP_GRACE_S) -> None:
+def stop(
+    procs: list[subprocess.Popen], *, grace_s: float = STOP_GRACE_S, forward: bool = False
+) -> None:
     """Stop local workers: each had the Ctrl-C too (one process group) and gets ``grace_s`` to
     end its run KILLED and re-queue its trial; one still running then gets SIGTERM, which
-    does the same, and is killed if it does not end within ``grace_s`` more."""
+    does the same, and is killed if it does not end within ``grace_s`` more. ``forward``: the
+    signal reached this process alone (``kill PID``), so each worker gets SIGTERM at once."""
+    if forward:
+        for p in procs:
+            p.terminate()
     deadline = time.monotonic() + grace_s
     for p in procs:
         try:

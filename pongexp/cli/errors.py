@@ -3,7 +3,6 @@ status 2; an interrupt as one line and 128 + the signal's number."""
 
 from __future__ import annotations
 
-import signal
 import sys
 from collections.abc import Callable
 from functools import wraps
@@ -12,7 +11,7 @@ from typing import Any
 import typer
 
 from pongexp.config import ConfigError
-from pongexp.runtime import Terminated
+from pongexp.runtime import interrupted_status
 from pongexp.tracking.cell_lock import CellBusy
 from pongexp.tracking.checkpoint import CheckpointError
 
@@ -48,7 +47,6 @@ def one_line_errors(fn: Callable) -> Callable:
             raise typer.Exit(2) from None
         except KeyboardInterrupt as e:  # Ctrl-C, or SIGTERM in a training run (Terminated)
             typer.echo("interrupted: progress up to the last checkpoint is kept", err=True)
-            code = signal.SIGTERM if isinstance(e, Terminated) else signal.SIGINT
-            raise typer.Exit(128 + code) from None
+            raise typer.Exit(interrupted_status(e)) from None
 
     return wrapper

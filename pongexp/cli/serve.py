@@ -11,7 +11,7 @@ import time
 
 import typer
 
-from pongexp.runtime import Terminated, stop_signals
+from pongexp.runtime import interrupted_status, stop_signals
 
 
 def serve_until_stopped(cmd: list[str], grace_s: float = 15.0) -> None:
@@ -25,7 +25,7 @@ def serve_until_stopped(cmd: list[str], grace_s: float = 15.0) -> None:
         with stop_signals():
             code = proc.wait()
     except KeyboardInterrupt as e:
-        code = 128 + (signal.SIGTERM if isinstance(e, Terminated) else signal.SIGINT)
+        code = interrupted_status(e)
     finally:
         _stop_group(proc, grace_s)
     if code:

@@ -17,6 +17,7 @@ from typing import Any
 from pongexp.campaign import workqueue
 from pongexp.campaign.workers import deadline_after, minutes_left, open_stores, spawn, watch
 from pongexp.config import ConfigError, StudyConfig
+from pongexp.runtime import interrupted_status
 from pongexp.tune.config import TuneSpec, parse_tune_table
 from pongexp.tune.export import export_best
 from pongexp.tune.parent import log_parent
@@ -94,9 +95,9 @@ def tune(
             # worker's last trial can make stale; with every local worker gone they are final.
             for method, parent_id in parents.items():
                 log_parent(stores.client, parent_id, method_studies[method], target)
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as e:
         print("tuning interrupted: run the same command again to continue", flush=True)
-        return 130
+        return interrupted_status(e)
     return max(status, _finish(study, spec, method_studies, target, export))
 
 
