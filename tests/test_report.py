@@ -14,6 +14,7 @@ from pongexp.report.games import evaluate_model
 from pongexp.report.models import LABELS
 from pongexp.report.tables import PONG_ACTIONS, run_curves
 from pongexp.runner import train
+from pongexp.runtime import cpu_name
 from pongexp.tracking.store import mlflow_client
 
 # one worker builds the module fixture once (make test: --dist loadgroup)
@@ -53,6 +54,7 @@ def test_report_files_tables_and_html(models, tmp_path):
     assert len(r.table4) == 6 and set(r.table4["better"]) <= set(LABELS.values())
     assert list(r.table1_mean["method"]) == ["DQN", "DQN+LSTM", "SARSA", "SARSA+LSTM"]
     assert len(r.table1) == 4 and (r.table1["steps"] > 0).all()
+    assert set(r.table1["cpu"]) == {cpu_name()} and set(r.table1["precision"]) == {"fp32"}
     assert all(len(m.rewards) == 4 for m in r.models)
     assert len(r.ci) == 4 and (r.ci["mean_ci_low"] <= r.ci["mean"]).all()
     assert any("per-seed" in n for n in r.notes)  # one seed: said, not silently skipped

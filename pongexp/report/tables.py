@@ -14,10 +14,12 @@ from pongexp.report.models import ModelEntry
 
 
 def training_table(client, models: list[ModelEntry]) -> tuple[pd.DataFrame, pd.DataFrame]:
-    """Table 1: steps, episodes and wall time per run, and their mean per method."""
+    """Table 1: steps, episodes and wall time per run, with how it computed (torch threads,
+    precision, CPU: what its hours depend on), and their mean per method."""
     rows = []
     for m in models:
-        met = client.get_run(m.run_id).data.metrics
+        data = client.get_run(m.run_id).data
+        met, tags = data.metrics, data.tags
         rows.append(
             {
                 "method": m.method,
@@ -26,6 +28,9 @@ def training_table(client, models: list[ModelEntry]) -> tuple[pd.DataFrame, pd.D
                 "steps": int(met.get("total_steps", 0)),
                 "episodes": int(met.get("total_episodes", 0)),
                 "wall_hours": met.get("wall_seconds", 0.0) / 3600,
+                "threads": tags.get("pongexp.torch_threads", ""),
+                "precision": tags.get("pongexp.precision", ""),
+                "cpu": tags.get("pongexp.cpu", ""),
             }
         )
     per_run = pd.DataFrame(rows)
