@@ -39,6 +39,7 @@ grid: setup
 # the study's finished runs and registered models (tuning: its trials and their parent run)
 # -> ARCHIVE (no checkpoints, no replay)
 archive: setup
+	mkdir -p "$(dir $(ARCHIVE))"
 	$(BIN)/pongexp export $(STUDY) "$(ARCHIVE)"
 
 # the whole pipeline in minutes: studies/demo.toml's four cells on 2 workers, then the report

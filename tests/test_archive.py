@@ -487,6 +487,22 @@ def test_refused_import_leaves_a_store_as_it_was(source, tmp_path, empty_store):
     assert db.exists()
 
 
+def test_make_archive_writes_a_new_studys_archive_where_no_folder_was(source, tmp_path):
+    # the first `make archive` of a study: results/NAME/ does not exist yet
+    root, uri, archive = source
+    venv = Path(sys.executable).parent.parent
+    if not (venv / ".done").exists():
+        pytest.skip("not run from the Makefile's virtual environment")
+    target = tmp_path / "results" / "arc" / "archive"
+    make = ["make", "-s", "-C", str(REPO), "archive", f"VENV={venv}"]
+    make += [f"STUDY={root / 'arc.toml'}", f"ARCHIVE={target}", f"TRACKING_URI={uri}"]
+    out = subprocess.run(make, capture_output=True, text=True, timeout=600, check=False)
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert "exported 2 finished run(s)" in out.stdout
+    manifest = json.loads((target / "manifest.json").read_text())
+    assert manifest["runs"] == json.loads((archive / "manifest.json").read_text())["runs"]
+
+
 def test_make_grid_imports_the_study_archive_first_and_trains_nothing(
     source, tmp_path, empty_store
 ):
