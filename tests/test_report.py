@@ -4,6 +4,7 @@ import subprocess
 
 import numpy as np
 import pytest
+import scipy.stats
 from conftest import REPO, headless_chromium, pongexp_cmd
 
 from pongexp.config import load_study
@@ -58,6 +59,14 @@ def test_report_files_tables_and_html(models, tmp_path):
     assert all(len(m.rewards) == 4 for m in r.models)
     assert len(r.ci) == 4 and (r.ci["mean_ci_low"] <= r.ci["mean"]).all()
     assert any("per-seed" in n for n in r.notes)  # one seed: said, not silently skipped
+    # each model's own games: one row per model, its figures those of its rewards
+    assert len(r.per_model) == 4
+    for row, m in zip(r.per_model.itertuples(), r.models, strict=True):
+        assert (row.method, row.seed, row.games) == (m.method, m.seed, 4)
+        assert row.mean == pytest.approx(m.rewards.mean())
+        assert row.iqm == pytest.approx(scipy.stats.trim_mean(m.rewards, 0.25))
+        assert (row.min, row.max) == (m.rewards.min(), m.rewards.max())
+        assert row.min <= row.mean_ci_low <= row.mean <= row.mean_ci_high <= row.max
     out = tmp_path / "out"
     write(r, out)
     for name in (
@@ -66,6 +75,7 @@ def test_report_files_tables_and_html(models, tmp_path):
         "table1.csv",
         "table4.csv",
         "ci.csv",
+        "per_model.csv",
         "fig_training.png",
         "fig_runs.png",
         "fig_test_hist.png",
@@ -77,6 +87,7 @@ def test_report_files_tables_and_html(models, tmp_path):
     assert len(list(out.glob("game_*.gif"))) == 4
     md = (out / "report.md").read_text()
     assert "Table 4" in md and "Table 1" in md and "Every run, by agent step" in md
+    assert "Each model's test games" in md
     # the per-run figure's curves: each episode at the agent steps it ended at, and the
     # evaluations during training at theirs, the last one at the run's end
     curves = run_curves(mlflow_client(uri), r.models)

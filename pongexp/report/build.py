@@ -17,6 +17,7 @@ from pongexp.report.tables import (
     action_table,
     confidence_table,
     improvement_matrix,
+    model_table,
     run_curves,
     training_table,
 )
@@ -34,6 +35,7 @@ class Report:
     table1_mean: pd.DataFrame
     table4: pd.DataFrame
     ci: pd.DataFrame
+    per_model: pd.DataFrame
     poi: pd.DataFrame
     per_seed: pd.DataFrame
     actions: pd.DataFrame
@@ -114,6 +116,7 @@ def build(
         table1_mean=t1m,
         table4=table4,
         ci=confidence_table(models),
+        per_model=model_table(models),
         poi=improvement_matrix(samples),
         per_seed=per_seed,
         actions=actions,

@@ -82,6 +82,14 @@ def _sections(report: Report) -> list[tuple[str, str, pd.DataFrame | None, str |
             None,
         ),
         (
+            "Each model's test games",
+            "One row per registered model (method and seed): the mean of its games with a 95% "
+            "percentile-bootstrap CI, the IQM, the lowest and the highest game; how far the "
+            "seeds of one method lie apart.",
+            report.per_model,
+            None,
+        ),
+        (
             "Probability of improvement",
             "P(row > column) + 0.5 P(tie) over test games.",
             report.poi.reset_index(names="method"),
@@ -127,6 +135,7 @@ def write(report: Report, out: Path) -> list[Path]:
         ("table1_mean.csv", report.table1_mean),
         ("table4.csv", report.table4),
         ("ci.csv", report.ci),
+        ("per_model.csv", report.per_model),
         ("per_seed_tests.csv", report.per_seed),
         ("actions.csv", report.actions),
     ):

@@ -1,6 +1,6 @@
 """The report's tables from its models: Table 1 (training), the runs' curves behind Table 2
-and the per-run figure, bootstrap CIs, how smoothly each method plays, the probability of
-improvement."""
+and the per-run figure, bootstrap CIs per method and per model, how smoothly each method
+plays, the probability of improvement."""
 
 from __future__ import annotations
 
@@ -80,6 +80,29 @@ def confidence_table(models: list[ModelEntry], *, n_resamples: int = 2000) -> pd
             point, lo, hi = stats.stratified_bootstrap_ci(groups, st, n_resamples=n_resamples)
             row |= {st: point, f"{st}_ci_low": lo, f"{st}_ci_high": hi}
         rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def model_table(models: list[ModelEntry], *, n_resamples: int = 2000) -> pd.DataFrame:
+    """Each model's test games, one row per method and seed: the mean with a percentile
+    bootstrap 95% CI over its games, the IQM, the lowest and the highest game."""
+    rows = []
+    for m in models:
+        point, lo, hi = stats.stratified_bootstrap_ci([m.rewards], "mean", n_resamples=n_resamples)
+        rows.append(
+            {
+                "method": m.method,
+                "seed": m.seed,
+                "version": m.version,
+                "games": len(m.rewards),
+                "mean": point,
+                "mean_ci_low": lo,
+                "mean_ci_high": hi,
+                "iqm": stats.iqm(m.rewards),
+                "min": float(m.rewards.min()),
+                "max": float(m.rewards.max()),
+            }
+        )
     return pd.DataFrame(rows)
 
 
