@@ -67,6 +67,12 @@ def test_report_files_tables_and_html(models, tmp_path):
         assert row.iqm == pytest.approx(scipy.stats.trim_mean(m.rewards, 0.25))
         assert (row.min, row.max) == (m.rewards.min(), m.rewards.max())
         assert row.min <= row.mean_ci_low <= row.mean <= row.mean_ci_high <= row.max
+    # between seeds (one each here): 1 where the row's seed mean is higher, 0.5 on a tie
+    means = dict(zip(r.per_model["method"], r.per_model["mean"], strict=True))
+    for a in means:
+        for b in means:
+            expect = np.nan if a == b else (means[a] > means[b]) + 0.5 * (means[a] == means[b])
+            np.testing.assert_equal(r.seed_poi.loc[a, b], expect)
     out = tmp_path / "out"
     write(r, out)
     for name in (
@@ -76,6 +82,7 @@ def test_report_files_tables_and_html(models, tmp_path):
         "table4.csv",
         "ci.csv",
         "per_model.csv",
+        "seed_prob_improvement.csv",
         "fig_training.png",
         "fig_runs.png",
         "fig_test_hist.png",
@@ -87,7 +94,7 @@ def test_report_files_tables_and_html(models, tmp_path):
     assert len(list(out.glob("game_*.gif"))) == 4
     md = (out / "report.md").read_text()
     assert "Table 4" in md and "Table 1" in md and "Every run, by agent step" in md
-    assert "Each model's test games" in md
+    assert "Each model's test games" in md and "between seeds" in md
     # the per-run figure's curves: each episode at the agent steps it ended at, and the
     # evaluations during training at theirs, the last one at the run's end
     curves = run_curves(mlflow_client(uri), r.models)

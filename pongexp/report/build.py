@@ -37,6 +37,7 @@ class Report:
     ci: pd.DataFrame
     per_model: pd.DataFrame
     poi: pd.DataFrame
+    seed_poi: pd.DataFrame
     per_seed: pd.DataFrame
     actions: pd.DataFrame
     notes: list[str]
@@ -118,6 +119,7 @@ def build(
         ci=confidence_table(models),
         per_model=model_table(models),
         poi=improvement_matrix(samples),
+        seed_poi=improvement_matrix(seeds),
         per_seed=per_seed,
         actions=actions,
         notes=notes,

@@ -96,6 +96,14 @@ def _sections(report: Report) -> list[tuple[str, str, pd.DataFrame | None, str |
             None,
         ),
         (
+            "Probability of improvement between seeds",
+            "P(row's seed mean > column's) + 0.5 P(tie) over every pair of one seed of each "
+            "method (3 seeds each: 9 pairs); 1 means every seed of the row beat every seed of "
+            "the column. What the seeds say when there are too few of them for a test.",
+            report.seed_poi.reset_index(names="method"),
+            None,
+        ),
+        (
             "How smoothly the agents play",
             "Action changes per step of the test games (mean over games; the range of the "
             "per-seed means) and the share of each action: the paper's proposed future work.",
@@ -142,6 +150,7 @@ def write(report: Report, out: Path) -> list[Path]:
         df.to_csv(out / name, index=False)
         files.append(out / name)
     report.poi.to_csv(out / "prob_improvement.csv")
+    report.seed_poi.to_csv(out / "seed_prob_improvement.csv")
     rewards = pd.DataFrame(
         [
             {"method": m.method, "seed": m.seed, "version": m.version, "game": i, "reward": v}

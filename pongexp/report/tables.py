@@ -138,7 +138,8 @@ def action_table(models: list[ModelEntry]) -> pd.DataFrame:
 
 
 def improvement_matrix(samples: dict[str, np.ndarray]) -> pd.DataFrame:
-    """P(row method's test reward > column method's) + half the ties."""
+    """P(row method's value > column method's) + half the ties: over test games, or over the
+    seeds' mean test rewards."""
     names = list(samples)
     mat = [
         [
