@@ -56,6 +56,11 @@ def test_report_files_tables_and_html(models, tmp_path):
     assert list(r.table1_mean["method"]) == ["DQN", "DQN+LSTM", "SARSA", "SARSA+LSTM"]
     assert len(r.table1) == 4 and (r.table1["steps"] > 0).all()
     assert set(r.table1["cpu"]) == {cpu_name()} and set(r.table1["precision"]) == {"fp32"}
+    for row, m in zip(r.table1.itertuples(), r.models, strict=True):
+        rates = [
+            h.value for h in mlflow_client(uri).get_metric_history(m.run_id, "steps_per_second")
+        ]
+        assert rates and row.steps_per_s == pytest.approx(np.median(rates)) and row.steps_per_s > 0
     assert all(len(m.rewards) == 4 for m in r.models)
     assert len(r.ci) == 4 and (r.ci["mean_ci_low"] <= r.ci["mean"]).all()
     assert any("per-seed" in n for n in r.notes)  # one seed: said, not silently skipped
