@@ -56,10 +56,9 @@ def test_report_files_tables_and_html(models, tmp_path):
     assert list(r.table1_mean["method"]) == ["DQN", "DQN+LSTM", "SARSA", "SARSA+LSTM"]
     assert len(r.table1) == 4 and (r.table1["steps"] > 0).all()
     assert set(r.table1["cpu"]) == {cpu_name()} and set(r.table1["precision"]) == {"fp32"}
+    client = mlflow_client(uri)
     for row, m in zip(r.table1.itertuples(), r.models, strict=True):
-        rates = [
-            h.value for h in mlflow_client(uri).get_metric_history(m.run_id, "steps_per_second")
-        ]
+        rates = [h.value for h in client.get_metric_history(m.run_id, "steps_per_second")]
         assert rates and row.steps_per_s == pytest.approx(np.median(rates)) and row.steps_per_s > 0
     assert all(len(m.rewards) == 4 for m in r.models)
     assert len(r.ci) == 4 and (r.ci["mean_ci_low"] <= r.ci["mean"]).all()
@@ -112,7 +111,6 @@ def test_report_files_tables_and_html(models, tmp_path):
             assert c.eval_steps[-1] == steps[(method, c.seed)]
             assert ((c.eval_means >= -21) & (c.eval_means <= 21)).all()
     # the report run keeps out of the training runs' table and charts: its own experiment
-    client = mlflow_client(uri)
     run_id = rep.log_report_run(r, out, tracking_uri=uri)
     study_exp = client.get_experiment_by_name("rep").experiment_id
     assert client.get_run(run_id).info.experiment_id != study_exp

@@ -98,8 +98,8 @@ def _sections(report: Report) -> list[tuple[str, str, pd.DataFrame | None, str |
         (
             "Probability of improvement between seeds",
             "P(row's seed mean > column's) + 0.5 P(tie) over every pair of one seed of each "
-            "method (3 seeds each: 9 pairs); 1 means every seed of the row beat every seed of "
-            "the column. What the seeds say when there are too few of them for a test.",
+            "method (n × m pairs for n and m seeds); 1 means every seed of the row beat every "
+            "seed of the column. What the seeds say when there are too few of them for a test.",
             report.seed_poi.reset_index(names="method"),
             None,
         ),
