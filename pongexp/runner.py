@@ -5,6 +5,7 @@ trained model, and end the run FINISHED, KILLED or FAILED."""
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -30,10 +31,18 @@ class RunResult(TrainResult):
 class Runner:
     """The run of one cell: ``tracker`` (a RunTracker) owns the MLflow run, and
     ``Trainer(cfg, **trainer_args)`` trains (``runner.trainer``; ``env``, ``progress``,
-    ``on_episode``, ``eval_env``, ``on_eval``)."""
+    ``on_episode``, ``eval_env``, ``on_eval``). ``on_resume(episodes, rewards)`` is called
+    once when the run resumes from a checkpoint, with the episodes it holds (a progress
+    display starts there, not at episode 0)."""
 
-    def __init__(self, cfg: RunConfig, tracker: RunTracker, **trainer_args: Any):
-        self.cfg, self.tracker = cfg, tracker
+    def __init__(
+        self,
+        cfg: RunConfig,
+        tracker: RunTracker,
+        on_resume: Callable[[int, list[float]], None] | None = None,
+        **trainer_args: Any,
+    ):
+        self.cfg, self.tracker, self.on_resume = cfg, tracker, on_resume
         self.trainer = Trainer(cfg, **trainer_args)
         self.pending: list[list] = []  # metric records not yet confirmed in MLflow
         self._checkpointed_at = time.monotonic()
@@ -88,6 +97,8 @@ class Runner:
             self.pending = [list(r) for r in state.pop("pending")]
             self.trainer.load_state_dict(state)
             result.resumed_from = self.trainer.episodes
+            if self.on_resume is not None:
+                self.on_resume(self.trainer.episodes, list(self.trainer.rewards))
         return True
 
     def _tag_compute(self) -> None:

@@ -389,6 +389,55 @@ def test_a_running_trial_shows_its_progress_and_last_reported_value(tmp_path):
     assert line.endswith("reported -20.50 at 150,004")
 
 
+def test_a_resumed_run_shows_its_episodes_before_its_first_new_one(store):
+    """``grid --status`` and ``tune`` of a run resumed from a checkpoint: the episodes it
+    holds at once, not ``episode 0`` until its first new game ends (minutes on Pong)."""
+    from envs import CueEnv, bookkeeping_config
+
+    from pongexp.runner import Runner
+    from pongexp.stats import smoothed
+    from pongexp.tracking.run import RunTracker
+
+    cfg = bookkeeping_config("resumed", episodes=6)
+
+    def stop_at_the_fourth(i, rewards):
+        if i == 3:  # the 4th game ended before its checkpoint: the last holds 3
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        Runner(
+            cfg,
+            RunTracker(cfg, store),
+            env=CueEnv(2),
+            progress=False,
+            on_episode=stop_at_the_fourth,
+        ).run()
+    study = optuna.create_study()  # a real in-memory study: the resumed cell's new trial
+    trial = study.ask()
+    progress = ProgressAttr(trial, every_s=3600.0)
+    seen, held = [], []
+
+    def first_new_episode(i, rewards):
+        seen.append(study.trials[0].user_attrs.get("progress"))
+        progress(i, rewards)
+
+    def on_resume(episodes, rewards):
+        held.extend(rewards)
+        progress.write(episodes, rewards)
+
+    res = Runner(
+        cfg,
+        RunTracker(cfg, store),
+        on_resume=on_resume,
+        env=CueEnv(2),
+        progress=False,
+        on_episode=first_new_episode,
+    ).run()
+    assert res.resumed_from == 3 and len(held) == 3
+    assert seen[0] == {"episode": 3, "ewma": round(smoothed(held), 2)}
+    assert study.trials[0].user_attrs["progress"]["episode"] == 4  # then the first new game
+
+
 def test_a_trial_without_a_value_fails_with_the_reason(store, tmp_path, capsys):
     # 60 agent steps: no episode ends, so the trial has no training reward
     study = write_study(tmp_path, "episodes = 0\ntotal_steps = 60\nmax_failures = 2")

@@ -125,7 +125,9 @@ def run_worker(
             if threads:
                 cfg = cfg.replace(torch_threads=threads)
             tracker = RunTracker(cfg, uri, extra_tags={"pongexp.trial": trial.number})
-            runner = Runner(cfg, tracker, progress=False, on_episode=on_episode)
+            runner = Runner(
+                cfg, tracker, on_resume=on_episode.write, progress=False, on_episode=on_episode
+            )
         except Exception as e:
             trial.set_user_attr("error", failure_reason(e))
             raise

@@ -209,7 +209,14 @@ def _train_seed(
             reporter.on_episode(index, rewards)
 
     on_eval = reporter.on_eval if reporter else None
-    runner = Runner(cfg, tracker, progress=False, on_episode=on_episode, on_eval=on_eval)
+    runner = Runner(
+        cfg,
+        tracker,
+        on_resume=progress.write,
+        progress=False,
+        on_episode=on_episode,
+        on_eval=on_eval,
+    )
     trainer = runner.trainer
     trained = False
     try:
