@@ -39,6 +39,7 @@ class Runner:
         self,
         cfg: RunConfig,
         tracker: RunTracker,
+        *,
         on_resume: Callable[[int, list[float]], None] | None = None,
         **trainer_args: Any,
     ):
