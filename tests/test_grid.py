@@ -24,8 +24,9 @@ name = "tiny"
 [run]
 episodes = {episodes}
 total_steps = 0
+max_episode_frames = {frames}
 num_envs = 1
-learning_starts = 300
+learning_starts = 100
 train_every = 16
 batch_size = 16
 seq_len = 4
@@ -39,9 +40,13 @@ seed = [0]
 """
 
 
-def write_study(tmp_path, episodes=1, algorithms='["dqn", "sarsa"]', memories='["none", "lstm"]'):
+def write_study(
+    tmp_path, episodes=1, algorithms='["dqn", "sarsa"]', memories='["none", "lstm"]', frames=1000
+):
+    """A tiny grid of one seed; its episodes cut at ``frames`` (1000: 250 agent steps)."""
     p = tmp_path / "tiny.toml"
-    p.write_text(STUDY.format(episodes=episodes, algorithms=algorithms, memories=memories))
+    text = STUDY.format(episodes=episodes, algorithms=algorithms, memories=memories, frames=frames)
+    p.write_text(text)
     return p
 
 
@@ -123,7 +128,8 @@ def test_kill_9_of_a_worker_and_sigterm_to_the_grid_then_grid_again_finishes(bac
     # a stretch of work ends badly: one worker is killed, then the grid (started in the
     # background, where Ctrl-C is ignored) gets `kill PID`; its other worker must end its
     # run KILLED, not train on without it; the same command then resumes both runs
-    study = write_study(tmp_path, episodes=3, memories='["none"]')
+    # whole games (~850 agent steps): time to see both runs logging before either ends
+    study = write_study(tmp_path, episodes=3, memories='["none"]', frames=108_000)
     proc = subprocess.Popen(
         grid_cmd(study, backend),
         cwd=tmp_path,

@@ -17,10 +17,11 @@ from pongexp.runtime import cpu_name
 
 pytestmark = pytest.mark.slow
 
-TINY = {
+TINY = {  # episodes cut at 2000 frames: 500 agent steps, well past learning_starts
     "num_envs": 2,
     "episodes": 2,
     "total_steps": 0,
+    "max_episode_frames": 2000,
     "learning_starts": 300,
     "train_every": 16,
     "batch_size": 16,
@@ -128,7 +129,8 @@ def _wait_for_checkpoint(root: Path, proc, timeout=240):
 
 
 def _train_args() -> list[str]:
-    """``pongexp train`` of a 5-episode demo run that checkpoints after every episode."""
+    """``pongexp train`` of a 5-episode demo run (500 agent steps each) that checkpoints after
+    every episode."""
     return [
         *pongexp_cmd(),
         "train",
@@ -139,6 +141,8 @@ def _train_args() -> list[str]:
         "num_envs=1",
         "--set",
         "episodes=5",
+        "--set",
+        "max_episode_frames=2000",
         "--set",
         "total_steps=0",
         "--set",

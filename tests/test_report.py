@@ -25,13 +25,14 @@ TINY = {
     "num_envs": 1,
     "episodes": 2,
     "total_steps": 0,
+    "max_episode_frames": 1000,
     "learning_starts": 300,
     "train_every": 16,
     "batch_size": 16,
     "seq_len": 4,
     "burn_in": 2,
     "checkpoint_every": 2,
-    "eval_every": 1000,
+    "eval_every": 200,
     "eval_games": 1,
     "precision": "fp32",
     "study": "rep",
@@ -107,7 +108,7 @@ def test_report_files_tables_and_html(models, tmp_path):
         for c in runs:
             assert len(c.rewards) == len(c.steps) == 2
             assert 0 < c.steps[0] < c.steps[1] == steps[(method, c.seed)]
-            assert len(c.eval_steps) >= 2 and c.eval_steps[0] == 1000
+            assert len(c.eval_steps) >= 2 and c.eval_steps[0] == 200
             assert c.eval_steps[-1] == steps[(method, c.seed)]
             assert ((c.eval_means >= -21) & (c.eval_means <= 21)).all()
     # the report run keeps out of the training runs' table and charts: its own experiment
