@@ -72,6 +72,8 @@ def test_corrupted_checkpoint_in_a_run_stops_the_resume(cli_env, tmp_path):
         "--set",
         "episodes=1",
         "--set",
+        "max_episode_frames=1000",
+        "--set",
         "total_steps=0",
         "--set",
         "learning_starts=100000",
