@@ -109,6 +109,9 @@ def test_two_workers_run_each_cell_exactly_once(backend, tmp_path):
     ts = trials(backend)
     assert len(ts) == 4 and all(t.state == TrialState.COMPLETE for t in ts)
     assert {t.user_attrs["run_id"] for t in ts} == {r.info.run_id for r in rs}
+    # the progress `grid --status` shows: each run's agent steps at its end
+    steps = {r.info.run_id: int(r.data.metrics["total_steps"]) for r in rs}
+    assert {t.user_attrs["run_id"]: t.user_attrs["progress"]["steps"] for t in ts} == steps
     for r in rs:
         name = f"pong-{r.data.tags['pongexp.algorithm']}-{r.data.tags['pongexp.memory']}"
         assert [v.run_id for v in c.search_model_versions(f"name = '{name}'")] == [r.info.run_id]

@@ -96,7 +96,8 @@ def test_queue_records_of_the_wrong_shape_do_not_break_grid_status(cli_env, tmp_
     queue.enqueue_trial({}, user_attrs={"cell": [1], "name": "list-cell"})
     queue.enqueue_trial({}, user_attrs={"cell": "c", "error": {"x": 1}})
     running = queue.ask()  # takes the first waiting one: cell "a"
-    running.set_user_attr("progress", {"episode": "3", "ewma": "x"})
+    bad = {"episode": "3", "ewma": "x", "steps": -5, "steps_per_s": True, "eval": ["x", 1]}
+    running.set_user_attr("progress", bad)
     running.set_user_attr("host", __import__("socket").gethostname())
     running.set_user_attr("pid_start", "1")
     running.set_user_attr("pid", "abc")
@@ -106,6 +107,7 @@ def test_queue_records_of_the_wrong_shape_do_not_break_grid_status(cli_env, tmp_
     out = run_pongexp(args, cli_env, tmp_path)
     assert out.returncode == 0 and "Traceback" not in out.stderr, out.stderr[-2000:]
     assert "running  5" not in out.stdout and "running  a " in out.stdout, out.stdout
+    assert "steps" not in out.stdout and "eval" not in out.stdout, out.stdout
 
 
 def _store_on(disk) -> str:

@@ -124,6 +124,7 @@ def test_tuning_study_prunes_tracks_every_trial_and_exports_the_best(store, tmp_
     assert ts[1].state == TrialState.PRUNED and ts[1].params["eps_start"] == 0.0
     assert isinstance(ts[2].params["eps_decay_steps"], int)
     assert all(t.user_attrs["progress"]["episode"] >= 1 for t in ts)  # what the status shows
+    assert all(t.user_attrs["progress"]["steps"] > 0 for t in ts)
 
     c, parent, kids = nested_runs(store)
     assert sorted(kids) == [0, 1, 2, 3]
@@ -387,6 +388,49 @@ def test_a_running_trial_shows_its_progress_and_last_reported_value(tmp_path):
     line = running_line(study.trials[0])
     assert line.startswith(f"trial 0 (lr={trial.params['lr']:.3g}): episode 1, reward(ewma) -21.00")
     assert line.endswith("reported -20.50 at 150,004")
+
+
+def test_status_shows_a_runs_agent_steps_of_its_budget_rate_and_last_evaluation(store, tmp_path):
+    """A run with a step budget: ``grid --status`` and ``tune`` say how far it is (agent steps
+    of the budget), how fast it goes and its last evaluation, not only its episode count."""
+    from envs import CueEnv, bookkeeping_config
+
+    from pongexp.campaign import grid
+    from pongexp.runner import Runner
+    from pongexp.tracking.run import RunTracker
+
+    cfg = bookkeeping_config("steps", episodes=1).replace(
+        episodes=0, total_steps=200, eval_every=100, eval_games=1
+    )
+    queue = grid.open_queue(f"journal:{tmp_path / 'q.journal'}", "steps")
+    queue.enqueue_trial({}, user_attrs={"cell": cfg.cell_key, "name": cfg.run_name})
+    trial = queue.ask()  # a real queue's running cell
+    progress = ProgressAttr(trial, every_s=0.0)  # written at every episode
+    runner = Runner(
+        cfg,
+        RunTracker(cfg, store),
+        env=CueEnv(2),
+        eval_env=CueEnv(1),
+        progress=False,
+        on_episode=progress,
+    )
+    progress.watch(runner.trainer)
+    res = runner.run()
+    (cell,) = grid.workqueue.cell_states(queue)
+    shown = cell.progress
+    assert shown["steps"] == res.steps == 200 and shown["total_steps"] == 200
+    # the last evaluation before the last episode's end (the final one, at 200, comes after)
+    assert [s for s, _ in res.evals] == [100, 200] and shown["eval"] == (
+        100,
+        round(res.evals[0][1], 2),
+    )
+    assert shown["steps_per_s"] > 0
+    text, _ = grid.status_table(queue)
+    rate, mean = f"{shown['steps_per_s']:,.0f} steps/s", shown["eval"][1]
+    assert f"steps 200 of 200  {rate}  eval {mean:+.2f} at 100" in text, text
+    line = running_line(queue.trials[0])
+    assert f"reward(ewma) {shown['ewma']:+.2f}, steps 200 of 200, {rate}, " in line, line
+    assert line.endswith(f", eval {mean:+.2f} at 100"), line
 
 
 def test_a_resumed_run_shows_its_episodes_before_its_first_new_one(store):

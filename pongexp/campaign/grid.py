@@ -128,6 +128,7 @@ def run_worker(
             runner = Runner(
                 cfg, tracker, on_resume=on_episode.write, progress=False, on_episode=on_episode
             )
+            on_episode.watch(runner.trainer)
         except Exception as e:
             trial.set_user_attr("error", failure_reason(e))
             raise
@@ -160,7 +161,8 @@ def status_table(cell_queue) -> tuple[str, Counter]:
             progress = cell.progress
             ewma = f"{progress['ewma']:+6.2f}" if "ewma" in progress else "     -"  # none yet
             episode = progress.get("episode", 0)
-            lines.append(f"  running  {cell.name:<18} episode {episode:>4}  reward(ewma) {ewma}")
+            line = f"  running  {cell.name:<18} episode {episode:>4}  reward(ewma) {ewma}"
+            lines.append("  ".join([line, *workqueue.progress_parts(progress)]))
         elif cell.state == "failed":
             lines.append(f"  failed   {cell.name:<18} {cell.error[:80]}")
     return "\n".join(lines), count

@@ -105,12 +105,20 @@ def minutes_left(deadline: float | None) -> list[str]:
 
 
 class ProgressAttr:
-    """``on_episode`` hook that keeps a running trial's ``progress`` attribute (episodes so far
-    and the smoothed reward, as ``grid --status`` and ``tune`` show them) at most every
-    ``every_s`` seconds, so the storage is not written at every episode."""
+    """``on_episode`` hook that keeps a running trial's ``progress`` attribute (as ``grid
+    --status`` and ``tune`` show it) at most every ``every_s`` seconds, so the storage is not
+    written at every episode: episodes so far and the smoothed reward; once ``watch`` gave it
+    the run's trainer, also its agent steps (and budget), steps/s since the last write and
+    last evaluation."""
 
     def __init__(self, trial, every_s: float):
         self.trial, self.every_s, self.last = trial, every_s, -math.inf  # the first: now
+        self.trainer = None
+        self.written: tuple[float, int] | None = None  # (clock, agent steps) of the last write
+
+    def watch(self, trainer) -> None:
+        """Write ``trainer``'s agent steps, rate and evaluations with each progress."""
+        self.trainer = trainer
 
     def __call__(self, index: int, rewards: list[float]) -> None:
         if time.monotonic() - self.last > self.every_s:
@@ -120,7 +128,19 @@ class ProgressAttr:
     def write(self, episodes: int, rewards: list[float]) -> None:
         value = smoothed(rewards)
         ewma = round(value, 2) if math.isfinite(value) else 0.0
-        self.trial.set_user_attr("progress", {"episode": episodes, "ewma": ewma})
+        progress: dict[str, Any] = {"episode": episodes, "ewma": ewma}
+        if self.trainer is not None:
+            now, steps = time.monotonic(), int(self.trainer.steps)
+            progress |= {"steps": steps, "total_steps": int(self.trainer.cfg.total_steps)}
+            if self.written is not None and now > self.written[0] and steps >= self.written[1]:
+                progress["steps_per_s"] = round(
+                    (steps - self.written[1]) / (now - self.written[0]), 1
+                )
+            if self.trainer.evals:
+                step, mean = self.trainer.evals[-1]
+                progress["eval"] = [int(step), round(float(mean), 2)]
+            self.written = (now, steps)
+        self.trial.set_user_attr("progress", progress)
 
 
 def claim(trial) -> None:

@@ -246,28 +246,54 @@ def cell_states(study) -> list[CellState]:
                 name=name if isinstance(name, str) else str(key),
                 state=names.get(t.state, "failed"),
                 trial=t.number,
-                progress=_progress(t.user_attrs.get("progress")),
+                progress=read_progress(t.user_attrs.get("progress")),
                 error=error if isinstance(error, str) else repr(error)[:200],
             )
         )
     return sorted(out, key=lambda c: c.name)
 
 
-def _progress(raw) -> dict:
-    """A trial's ``progress`` attribute as the status view reads it: ``episode`` an int and
-    ``ewma`` a finite number, each left out when the storage holds something else (any writer
-    of the storage can put any JSON there)."""
+def read_progress(raw) -> dict:
+    """A trial's ``progress`` attribute as a status view reads it: ``episode``, ``steps`` and
+    ``total_steps`` non-negative ints, ``ewma`` and ``steps_per_s`` finite numbers, ``eval`` an
+    (agent step, mean reward) pair; each left out when the storage holds something else (any
+    writer of the storage can put any JSON there)."""
     import math
+
+    def count(x) -> bool:
+        return isinstance(x, int) and not isinstance(x, bool) and x >= 0
+
+    def number(x) -> bool:
+        return isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
 
     if not isinstance(raw, dict):
         return {}
-    out = {}
-    episode, ewma = raw.get("episode"), raw.get("ewma")
-    if isinstance(episode, int) and not isinstance(episode, bool):
-        out["episode"] = episode
-    if isinstance(ewma, int | float) and not isinstance(ewma, bool) and math.isfinite(ewma):
-        out["ewma"] = float(ewma)
+    out: dict = {}
+    for key in ("episode", "steps", "total_steps"):
+        if count(raw.get(key)):
+            out[key] = raw[key]
+    for key in ("ewma", "steps_per_s"):
+        if number(raw.get(key)):
+            out[key] = float(raw[key])
+    pair = raw.get("eval")
+    if isinstance(pair, list) and len(pair) == 2 and count(pair[0]) and number(pair[1]):
+        out["eval"] = (pair[0], float(pair[1]))
     return out
+
+
+def progress_parts(progress: dict) -> list[str]:
+    """What a progress attribute (as ``read_progress`` checked it) says beyond its
+    episodes and reward: agent steps of the budget, recent steps/s, the last evaluation."""
+    parts = []
+    if "steps" in progress:
+        total = progress.get("total_steps", 0)
+        parts.append(f"steps {progress['steps']:,}" + (f" of {total:,}" if total else ""))
+    if "steps_per_s" in progress:
+        parts.append(f"{progress['steps_per_s']:,.0f} steps/s")
+    if "eval" in progress:
+        step, mean = progress["eval"]
+        parts.append(f"eval {mean:+.2f} at {step:,}")
+    return parts
 
 
 def recover_dead_local(study) -> list[str]:

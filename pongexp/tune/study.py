@@ -14,7 +14,13 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
-from pongexp.campaign.workqueue import StorageError, open_storage, resolve_storage
+from pongexp.campaign.workqueue import (
+    StorageError,
+    open_storage,
+    progress_parts,
+    read_progress,
+    resolve_storage,
+)
 from pongexp.config import StudyConfig
 from pongexp.tune.config import TuneSpec
 
@@ -167,12 +173,13 @@ def format_params(params: dict[str, Any]) -> str:
 
 
 def running_line(trial) -> str:
-    """One line about a running trial: its episodes so far, smoothed training reward and last
-    intermediate value (what pruning judges)."""
+    """One line about a running trial: its episodes so far, smoothed training reward, agent
+    steps, steps/s, last evaluation and last intermediate value (what pruning judges)."""
     line = f"trial {trial.number} ({format_params(trial.params)})"
-    progress = trial.user_attrs.get("progress")
-    if progress:
+    progress = read_progress(trial.user_attrs.get("progress"))
+    if "episode" in progress and "ewma" in progress:
         line += f": episode {progress['episode']}, reward(ewma) {progress['ewma']:+.2f}"
+        line += "".join(f", {part}" for part in progress_parts(progress))
     if trial.intermediate_values:
         step = max(trial.intermediate_values)
         line += f", reported {trial.intermediate_values[step]:+.2f} at {step:,}"

@@ -218,6 +218,7 @@ def _train_seed(
         on_eval=on_eval,
     )
     trainer = runner.trainer
+    progress.watch(trainer)
     trained = False
     try:
         result = run_cell(trial, runner)
