@@ -494,6 +494,29 @@ def test_tune_enqueue_that_is_not_a_list_is_one_line(tmp_path):
         parse_tune_table(load_study(p))
 
 
+SPACES = {
+    "step nan": ("lr = { low = 1e-5, high = 1e-3, step = nan }", "tune.space.lr.step"),
+    "step inf": ("lr = { low = 1e-5, high = 1e-3, step = inf }", "tune.space.lr.step"),
+    "low -inf": ("lr = { low = -inf, high = 1e-3 }", "tune.space.lr.low"),
+    "high nan": ("lr = { low = 1e-5, high = nan }", "tune.space.lr.high"),
+    "low a bool": ("lr = { low = true, high = 1e-3 }", "tune.space.lr.low"),
+    "int step a float": ("batch_size = { low = 16, high = 64, step = 1.5 }", "step"),
+}
+
+
+@pytest.mark.parametrize("case", list(SPACES))
+def test_a_search_space_bound_that_is_not_a_finite_number_is_one_line(case, tmp_path):
+    from pongexp.config import ConfigError, load_study
+    from pongexp.tune.run import parse_tune_table
+
+    line, needle = SPACES[case]
+    p = tmp_path / "t.toml"
+    p.write_text(f"[tune]\n[tune.space]\n{line}\n")
+    with pytest.raises(ConfigError, match=needle) as err:
+        parse_tune_table(load_study(p))
+    assert "\n" not in str(err.value)
+
+
 def test_tune_with_a_quote_in_the_study_name_is_one_line(cli_env, tmp_path):
     p = tmp_path / "q.toml"
     p.write_text(

@@ -7,7 +7,6 @@ nothing is unpickled (the model's weights are checked by ``registry.load_policy`
 
 from __future__ import annotations
 
-import math
 import os
 import posixpath
 import re
@@ -15,7 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 from typing import Any
 
-from pongexp.config import ConfigError, check_study_name
+from pongexp.config import ConfigError, check_study_name, is_count, is_int, is_real
 from pongexp.tracking.store import TAG
 from pongexp.tracking.untrusted import read_format_json, read_json
 
@@ -121,7 +120,7 @@ def _str_map(value: Any, label: str, max_chars: int) -> dict[str, str]:
 
 
 def _int(value: Any, label: str) -> int:
-    if not isinstance(value, int) or isinstance(value, bool) or not 0 <= value < 2**63:
+    if not is_count(value) or value >= 2**63:
         raise ArchiveError(f"{label} is not a non-negative integer")
     return value
 
@@ -204,7 +203,7 @@ def _read_run(root: Path, name: str, study: str) -> ArchivedRun:
             if not (
                 isinstance(row, list)
                 and len(row) == 3
-                and all(isinstance(x, int) and not isinstance(x, bool) for x in row[:2])
+                and all(is_int(x) for x in row[:2])
                 and 0 <= row[0] < 2**63
                 and 0 <= row[1] < 2**63
                 and isinstance(row[2], (int, float))
@@ -277,7 +276,7 @@ def _cell_tags(tags: dict[str, str], study: str, label: str) -> None:
 
 def _game_reward(x: Any, game: str) -> bool:
     """Whether ``x`` can be a test game's reward: a finite number, within -21..21 on Pong."""
-    if not isinstance(x, int | float) or isinstance(x, bool) or not math.isfinite(x):
+    if not is_real(x):
         return False
     return game != "pong" or -21 <= x <= 21
 

@@ -19,6 +19,7 @@ import socket
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from pongexp.config import is_count, is_real
 from pongexp.tracking.cell_lock import process_start
 
 DEFAULT_STORAGE = "journal:optuna.journal"
@@ -258,25 +259,17 @@ def read_progress(raw) -> dict:
     ``total_steps`` non-negative ints, ``ewma`` and ``steps_per_s`` finite numbers, ``eval`` an
     (agent step, mean reward) pair; each left out when the storage holds something else (any
     writer of the storage can put any JSON there)."""
-    import math
-
-    def count(x) -> bool:
-        return isinstance(x, int) and not isinstance(x, bool) and x >= 0
-
-    def number(x) -> bool:
-        return isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
-
     if not isinstance(raw, dict):
         return {}
     out: dict = {}
     for key in ("episode", "steps", "total_steps"):
-        if count(raw.get(key)):
+        if is_count(raw.get(key)):
             out[key] = raw[key]
     for key in ("ewma", "steps_per_s"):
-        if number(raw.get(key)):
+        if is_real(raw.get(key)):
             out[key] = float(raw[key])
     pair = raw.get("eval")
-    if isinstance(pair, list) and len(pair) == 2 and count(pair[0]) and number(pair[1]):
+    if isinstance(pair, list) and len(pair) == 2 and is_count(pair[0]) and is_real(pair[1]):
         out["eval"] = (pair[0], float(pair[1]))
     return out
 

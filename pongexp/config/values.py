@@ -11,10 +11,25 @@ from typing import Any
 from pongexp.config.run import FIELDS, ConfigError, RunConfig
 
 
+def is_int(x: Any) -> bool:
+    """Whether ``x`` is an int and not a bool (``True`` is an int to Python, never to a file)."""
+    return isinstance(x, int) and not isinstance(x, bool)
+
+
+def is_count(x: Any) -> bool:
+    """Whether ``x`` is a non-negative int (not a bool)."""
+    return is_int(x) and x >= 0
+
+
+def is_real(x: Any) -> bool:
+    """Whether ``x`` is a finite int or float (not a bool, NaN or an infinity)."""
+    return isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
+
+
 def _check_value(key: str, value: Any) -> Any:
     f = FIELDS[key]
     want = type(f.default)
-    if want is float and isinstance(value, int) and not isinstance(value, bool):
+    if want is float and is_int(value):
         value = float(value)
     if want is bool and not isinstance(value, bool):
         raise ConfigError(f"{key}: expected true or false, got {value!r}")

@@ -19,6 +19,7 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
+from pongexp.config import is_count
 from pongexp.tracking.store import TrackingError, first_line
 from pongexp.tracking.untrusted import read_json
 
@@ -145,7 +146,7 @@ def parse_pointer(path: str | Path, where: str = "") -> dict:
     if not isinstance(digest, str) or not re.fullmatch(r"[0-9a-f]{64}", digest):
         raise CheckpointError(f"{label}: sha256 {digest!r} is not a SHA-256 digest")
     episodes = data.get("episodes", 0)
-    if not isinstance(episodes, int) or isinstance(episodes, bool) or episodes < 0:
+    if not is_count(episodes):
         raise CheckpointError(f"{label}: episodes {episodes!r} is not a count")
     return {"file": name, "sha256": digest, "episodes": episodes}
 

@@ -30,6 +30,7 @@ from typing import Any
 import torch
 
 from pongexp.agent.nets import ExportedPolicy, QNetwork
+from pongexp.config import is_int
 from pongexp.tracking.store import (
     TrackingError,
     first_line,
@@ -262,13 +263,13 @@ def _check_policy(model_uri: str, path: Path) -> dict[str, Any]:
     if not (
         isinstance(shape, list)
         and len(shape) == 3
-        and all(isinstance(x, int) and not isinstance(x, bool) for x in shape)
+        and all(is_int(x) for x in shape)
         and 1 <= shape[0] <= 16
         and all(36 <= x <= 1024 for x in shape[1:])
     ):
         raise ModelLoadError(f"{bad}: obs_shape {shape!r} is not [stack, height, width]")
     n = policy.get("n_actions")
-    if not (isinstance(n, int) and not isinstance(n, bool) and 1 <= n <= 18):
+    if not (is_int(n) and 1 <= n <= 18):
         raise ModelLoadError(f"{bad}: n_actions {n!r} is not 1..18")
     if policy.get("memory") not in ("none", "lstm"):
         raise ModelLoadError(f"{bad}: memory {policy.get('memory')!r} is not none or lstm")

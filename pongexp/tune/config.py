@@ -11,7 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field, fields
 from typing import Any
 
-from pongexp.config import FIELDS, ConfigError, RunConfig, StudyConfig
+from pongexp.config import FIELDS, ConfigError, RunConfig, StudyConfig, is_int, is_real
 
 OBJECTIVES = ("train_reward", "eval", "eval_curve")
 PRUNERS = ("median", "hyperband", "none")
@@ -92,14 +92,6 @@ _KEYS = {
 }
 
 
-def _is_int(v: Any) -> bool:
-    return isinstance(v, int) and not isinstance(v, bool)
-
-
-def is_number(v: Any) -> bool:
-    return isinstance(v, int | float) and not isinstance(v, bool)
-
-
 def _prefixed(prefix: str, e: ConfigError) -> ConfigError:
     return ConfigError(f"{prefix}: {e}")
 
@@ -167,7 +159,7 @@ def _parse_dim(study: StudyConfig, name: str, raw: Any) -> ParamSpace:
         if sub not in raw:
             raise ConfigError(f"{key}.{sub}: missing")
         v = raw[sub]
-        if not (_is_int(v) if ftype is int else is_number(v)):
+        if not (is_int(v) if ftype is int else is_real(v)):
             raise ConfigError(f"{key}.{sub}: expected {ftype.__name__}, got {v!r}")
     low, high = raw["low"], raw["high"]
     log, step = raw.get("log", False), raw.get("step")
@@ -178,7 +170,7 @@ def _parse_dim(study: StudyConfig, name: str, raw: Any) -> ParamSpace:
     if log and low <= 0:
         raise ConfigError(f"{key}.low: must be > 0 with log = true, got {low!r}")
     if step is not None:
-        if not (_is_int(step) if ftype is int else is_number(step)) or step <= 0:
+        if not (is_int(step) if ftype is int else is_real(step)) or step <= 0:
             raise ConfigError(f"{key}.step: expected a positive {ftype.__name__}, got {step!r}")
         if log:
             raise ConfigError(f"{key}.step: cannot be combined with log = true")
@@ -204,7 +196,7 @@ def parse_tune_table(study: StudyConfig) -> TuneSpec:
     for key, lo in _INT_KEYS.items():
         if key in raw:
             v = raw[key]
-            if not _is_int(v) or v < lo:
+            if not is_int(v) or v < lo:
                 raise ConfigError(f"tune.{key}: expected an integer >= {lo}, got {v!r}")
             kw[key] = v
     for key, choices in (("objective", OBJECTIVES), ("pruner", PRUNERS)):
@@ -216,7 +208,7 @@ def parse_tune_table(study: StudyConfig) -> TuneSpec:
     budget = []
     for key in ("episodes", "total_steps"):
         if key in raw:
-            if not _is_int(raw[key]) or raw[key] < 0:
+            if not is_int(raw[key]) or raw[key] < 0:
                 raise ConfigError(f"tune.{key}: expected an integer >= 0, got {raw[key]!r}")
             budget.append((key, raw[key]))
     for algo, mem in methods:  # the trial budget must give a valid run for every method

@@ -13,8 +13,9 @@ import json
 import time
 
 from pongexp.archive.read import BEST_RUN
+from pongexp.config import is_real
 from pongexp.tracking.store import TAG, log_tags, quoted
-from pongexp.tune.config import TuneSpec, is_number
+from pongexp.tune.config import TuneSpec
 from pongexp.tune.study import TrialCounts, best_trial, count_trials
 
 
@@ -79,7 +80,7 @@ def log_parent(client, parent_id: str, method_study, target: int) -> TrialCounts
         tags[BEST_RUN] = str(best.user_attrs.get("run_id", ""))
         for key, value in best.params.items():
             tags[f"best.{key}"] = repr(value) if isinstance(value, float) else str(value)
-            if is_number(value):
+            if is_real(value):
                 metrics.append(Metric(f"best_{key}", float(value), now, step))
     client.log_batch(parent_id, metrics=metrics)
     log_tags(client, parent_id, tags)
