@@ -76,6 +76,13 @@ def mann_whitney_one_sided(x: Any, y: Any) -> dict[str, Any]:
     }
 
 
+def mann_whitney_less(x: Any, y: Any) -> float:
+    """The p-value of the one-sided Mann-Whitney U test whose alternative is fixed: "x is
+    stochastically less than y" (scipy's default method, as ``mann_whitney_one_sided``)."""
+    xa, ya = _as_1d(x, "x"), _as_1d(y, "y")
+    return float(_sps().mannwhitneyu(xa, ya, alternative="less").pvalue)
+
+
 def bonferroni(pvals: Sequence[float], alpha: float = 0.05) -> tuple[float, list[bool]]:
     """Bonferroni correction: threshold ``alpha / m``; reject where ``p < threshold`` (strict).
 

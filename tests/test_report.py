@@ -78,6 +78,15 @@ def test_report_files_tables_and_html(models, tmp_path):
         for b in means:
             expect = np.nan if a == b else (means[a] > means[b]) + 0.5 * (means[a] == means[b])
             np.testing.assert_equal(r.seed_poi.loc[a, b], expect)
+    # beside the paper: each method's figures and the paper's six tests again on these games
+    assert list(r.paper["method"]) == list(r.ci["method"])
+    assert list(r.paper["mean"]) == list(r.ci["mean"]) and r.paper["paper_mean"].iloc[0] == -18.18
+    assert list(r.paper["steps"]) == list(r.table1_mean["steps"])
+    assert len(r.paper_tests) == 6
+    for row in r.paper_tests.itertuples():
+        x = next(m.rewards for m in r.models if m.method == row.method_1)
+        y = next(m.rewards for m in r.models if m.method == row.method_2)
+        assert row.p == pytest.approx(scipy.stats.mannwhitneyu(x, y, alternative="less").pvalue)
     out = tmp_path / "out"
     write(r, out)
     for name in (
@@ -93,6 +102,8 @@ def test_report_files_tables_and_html(models, tmp_path):
         "fig_test_hist.png",
         "fig_actions.png",
         "actions.csv",
+        "paper.csv",
+        "paper_tests.csv",
         "test_rewards.csv",
     ):
         assert (out / name).stat().st_size > 0, name
@@ -100,6 +111,7 @@ def test_report_files_tables_and_html(models, tmp_path):
     md = (out / "report.md").read_text()
     assert "Table 4" in md and "Table 1" in md and "Every run, by agent step" in md
     assert "Each model's test games" in md and "between seeds" in md
+    assert "Beside the paper: its Table 1 and test means" in md and "Table 4 again" in md
     # the per-run figure's curves: each episode at the agent steps it ended at, and the
     # evaluations during training at theirs, the last one at the run's end
     curves = run_curves(mlflow_client(uri), r.models)

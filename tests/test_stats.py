@@ -7,12 +7,14 @@ import pandas as pd
 import pytest
 from scipy import stats as sps
 
+from pongexp.report.paper import PAPER_RUNS, PAPER_TESTS, beside_the_paper, paper_tests
 from pongexp.stats import (
     PAIRWISE_COLUMNS,
     bonferroni,
     ewma,
     holm,
     iqm,
+    mann_whitney_less,
     mann_whitney_one_sided,
     pairwise_tests,
     per_seed_tests,
@@ -54,6 +56,97 @@ def test_mann_whitney_matches_scipy(x_better):
     assert r["rank_biserial"] == pytest.approx(2 * ref.statistic / n - 1)
     assert r["prob_improvement"] == pytest.approx(probability_of_improvement(hi, lo))
     assert 0.5 < r["prob_improvement"] <= 1.0
+
+
+def test_mann_whitney_less_keeps_its_direction():
+    # x below y in all 9 pairs: U_x = 0, exact p = 1 / C(6, 3) = 0.05; the other way round 1
+    assert mann_whitney_less([1.0, 2.0, 3.0], [4.0, 5.0, 6.0]) == pytest.approx(0.05)
+    assert mann_whitney_less([4.0, 5.0, 6.0], [1.0, 2.0, 3.0]) == pytest.approx(1.0)
+    rng = np.random.default_rng(2)
+    x, y = rng.integers(-21, 22, 60), rng.integers(-21, 22, 50)  # ties, as in Pong scores
+    assert mann_whitney_less(x, y) == pytest.approx(
+        sps.mannwhitneyu(x, y, alternative="less").pvalue
+    )
+
+
+def _paper_samples():
+    """Four methods in the paper's order of merit (DQN worst, SARSA+LSTM best), 100 games each,
+    three seeds' means each; SARSA and DQN+LSTM drawn alike."""
+    rng = np.random.default_rng(4)
+    centre = {"DQN": -18.0, "DQN+LSTM": -16.0, "SARSA": -16.0, "SARSA+LSTM": -14.0}
+    games = {m: rng.normal(c, 2.0, 100).round() for m, c in centre.items()}
+    seeds = {m: np.array([c - 1, c, c + 1]) for m, c in centre.items()}
+    seeds["DQN"] = np.array([-17.5, -19.0, -16.0])
+    return games, seeds
+
+
+def test_the_papers_tests_run_again_in_the_papers_direction():
+    games, seeds = _paper_samples()
+    df = paper_tests(games, seeds)
+    assert len(df) == 6
+    assert [(r.method_1, r.method_2) for r in df.itertuples()] == [t[:2] for t in PAPER_TESTS]
+    for row, (_, _, paper_p, paper_reject) in zip(df.itertuples(), PAPER_TESTS, strict=True):
+        x, y = games[row.method_1], games[row.method_2]
+        ref = sps.mannwhitneyu(x, y, alternative="less").pvalue
+        assert (row.paper_p, row.paper_reject) == (paper_p, paper_reject)
+        assert row.p == pytest.approx(ref)
+        assert row.reject == (ref < 0.05 / 6) and row.same_verdict == (row.reject == paper_reject)
+        assert row.prob_improvement == pytest.approx(probability_of_improvement(y, x))
+        assert (row.mean_1, row.mean_2) == pytest.approx((x.mean(), y.mean()))
+    by_pair = df.set_index(["method_1", "method_2"])
+    # DQN+LSTM's seeds -17, -16, -15 against DQN's -17.5, -19, -16: 7 of 9 pairs won, 1 tie
+    assert by_pair.loc[("DQN", "DQN+LSTM"), "seed_prob_improvement"] == pytest.approx(7.5 / 9)
+    assert by_pair.loc[("DQN", "SARSA+LSTM"), "same_verdict"]
+    # the paper's one non-rejection (SARSA vs DQN+LSTM, drawn alike here) is not rejected either
+    assert not by_pair.loc[("SARSA", "DQN+LSTM"), "reject"]
+    # a test the paper did in the other direction fails here: p near 1, a different verdict
+    flipped = {**games, "DQN": games["SARSA+LSTM"] + 3, "SARSA+LSTM": games["DQN"]}
+    row = paper_tests(flipped, seeds).set_index(["method_1", "method_2"]).loc[("DQN", "SARSA+LSTM")]
+    assert row.p > 0.99 and not row.reject and not row.same_verdict
+
+
+def test_the_papers_tests_keep_the_pairs_the_study_has():
+    games, seeds = _paper_samples()
+    three = {m: games[m] for m in ("DQN", "SARSA", "SARSA+LSTM")}
+    df = paper_tests(three, seeds)
+    assert [(r.method_1, r.method_2) for r in df.itertuples()] == [
+        ("DQN", "SARSA"),
+        ("DQN", "SARSA+LSTM"),
+        ("SARSA", "SARSA+LSTM"),
+    ]
+    assert paper_tests({"DQN": games["DQN"]}, seeds).empty  # one method: no pair
+
+
+def test_beside_the_paper_puts_each_methods_figures_beside_the_studys():
+    ci = pd.DataFrame(
+        [
+            {
+                "method": m,
+                "mean": -i,
+                "mean_ci_low": -i - 1,
+                "mean_ci_high": -i + 1,
+                "iqm": -i,
+                "iqm_ci_low": -i - 2,
+                "iqm_ci_high": -i + 2,
+            }
+            for i, m in enumerate(["DQN", "SARSA+LSTM", "SARSA+GRU"])
+        ]
+    )
+    t1m = pd.DataFrame(
+        {
+            "method": ["DQN", "SARSA+LSTM", "SARSA+GRU"],
+            "steps": [5e5, 6e5, 7e5],
+            "wall_hours": [4.0, 5.0, 6.0],
+        }
+    )
+    df = beside_the_paper(ci, t1m).set_index("method")
+    assert list(df.index) == ["DQN", "SARSA+LSTM"]  # a method the paper did not run: left out
+    assert df.loc["DQN", "paper_mean"] == -18.18 and df.loc["SARSA+LSTM", "paper_mean"] == -15.17
+    assert df.loc["SARSA+LSTM", "paper_steps"] == 573_230
+    assert df.loc["DQN", "paper_hours"] == pytest.approx(4 + 57 / 60) == PAPER_RUNS["DQN"][1]
+    assert df.loc["SARSA+LSTM", "paper_hours"] == pytest.approx(6 + 8 / 60)
+    assert (df.loc["SARSA+LSTM", "mean"], df.loc["SARSA+LSTM", "steps"]) == (-1, 6e5)
+    assert df.loc["SARSA+LSTM", "wall_hours"] == 5.0 and df.loc["SARSA+LSTM", "iqm_ci_low"] == -3
 
 
 def test_mann_whitney_equal_means_picks_x():

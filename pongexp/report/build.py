@@ -13,6 +13,7 @@ import pandas as pd
 from pongexp import stats
 from pongexp.report.figures import plot_actions, plot_histograms, plot_runs, plot_training
 from pongexp.report.models import ModelEntry, ReportError, find_models, test_rewards
+from pongexp.report.paper import beside_the_paper, paper_tests
 from pongexp.report.tables import (
     action_table,
     confidence_table,
@@ -39,6 +40,8 @@ class Report:
     poi: pd.DataFrame
     seed_poi: pd.DataFrame
     per_seed: pd.DataFrame
+    paper: pd.DataFrame
+    paper_tests: pd.DataFrame
     actions: pd.DataFrame
     notes: list[str]
     figures: dict[str, bytes]
@@ -88,6 +91,12 @@ def build(
             f"Tests on per-seed means need >= 5 seeds per method (fewest: {fewest}); skipped."
         )
     t1, t1m = training_table(client, models)
+    ci = confidence_table(models)
+    if all(client.get_run(m.run_id).data.params.get("game") == "pong" for m in models):
+        paper, retests = beside_the_paper(ci, t1m), paper_tests(samples, seeds)
+    else:
+        paper, retests = pd.DataFrame(), pd.DataFrame()
+        notes.append("The study is not on Pong: the paper's figures are left out.")
     actions = action_table(models)
     curves = run_curves(client, models)
     figures = {
@@ -116,11 +125,13 @@ def build(
         table1=t1,
         table1_mean=t1m,
         table4=table4,
-        ci=confidence_table(models),
+        ci=ci,
         per_model=model_table(models),
         poi=improvement_matrix(samples),
         seed_poi=improvement_matrix(seeds),
         per_seed=per_seed,
+        paper=paper,
+        paper_tests=retests,
         actions=actions,
         notes=notes,
         figures=figures,

@@ -48,7 +48,12 @@ def _sections(report: Report) -> list[tuple[str, str, pd.DataFrame | None, str |
     t4 = report.table4
     return [
         ("Table 1: training steps and time", "Per run, from the MLflow runs.", report.table1, None),
-        ("Table 1 (mean over seeds)", "", report.table1_mean, None),
+        (
+            "Table 1 (mean over seeds)",
+            "Per method, the mean of its seeds' runs.",
+            report.table1_mean,
+            None,
+        ),
         (
             "Table 2: training reward (EWMA)",
             "Mean over seeds; the band spans the seeds.",
@@ -79,6 +84,24 @@ def _sections(report: Report) -> list[tuple[str, str, pd.DataFrame | None, str |
             "Mean and IQM with 95% stratified bootstrap CIs",
             "Resampling games within each seed's model (scipy.stats.bootstrap, percentile).",
             report.ci,
+            None,
+        ),
+        (
+            "Beside the paper: its Table 1 and test means",
+            "The paper's figures (one seed per method, 100 test games, hours on one GTX 1650 "
+            "Ti) beside the study's: the mean and IQM of the pooled test games with their 95% "
+            "CIs, agent steps and wall hours as means over seeds (where they ran: Table 1).",
+            report.paper,
+            None,
+        ),
+        (
+            "Beside the paper: its Table 4 again",
+            "The paper's one-sided tests (method 1 stochastically less than method 2), each run "
+            "again on the study's pooled test games in the paper's direction, rejected at "
+            f"Bonferroni {0.05 / max(len(report.paper_tests), 1):.4f}; same_verdict: whether "
+            "the study agrees. prob_improvement: P(method 2 > method 1) + 0.5 P(tie) over test "
+            "games; seed_prob_improvement: the same over the seeds' mean rewards.",
+            report.paper_tests,
             None,
         ),
         (
@@ -145,6 +168,8 @@ def write(report: Report, out: Path) -> list[Path]:
         ("ci.csv", report.ci),
         ("per_model.csv", report.per_model),
         ("per_seed_tests.csv", report.per_seed),
+        ("paper.csv", report.paper),
+        ("paper_tests.csv", report.paper_tests),
         ("actions.csv", report.actions),
     ):
         df.to_csv(out / name, index=False)
@@ -234,6 +259,14 @@ def print_tables(report: Report) -> None:
         ),
         "Mean / IQM with 95% bootstrap CIs": (report.ci, None),
         "Table 1 (mean over seeds)": (report.table1_mean, None),
+        "Beside the paper (all columns: paper.csv)": (
+            report.paper,
+            ["method", "paper_mean", "mean", "mean_ci_low", "mean_ci_high", "paper_hours"],
+        ),
+        "The paper's Table 4 again (all columns: paper_tests.csv)": (
+            report.paper_tests,
+            ["method_1", "method_2", "paper_p", "p", "paper_reject", "reject", "same_verdict"],
+        ),
         "Action changes per step (all columns: actions.csv)": (
             report.actions,
             ["method", "changes_per_step", "seed_min", "seed_max", "steps_per_game"],
