@@ -61,6 +61,7 @@ def test_report_files_tables_and_html(models, tmp_path):
     for row, m in zip(r.table1.itertuples(), r.models, strict=True):
         rates = [h.value for h in client.get_metric_history(m.run_id, "steps_per_second")]
         assert rates and row.steps_per_s == pytest.approx(np.median(rates)) and row.steps_per_s > 0
+        assert row.hours_at_median_rate == pytest.approx(row.steps / row.steps_per_s / 3600)
     assert all(len(m.rewards) == 4 for m in r.models)
     assert len(r.ci) == 4 and (r.ci["mean_ci_low"] <= r.ci["mean"]).all()
     assert any("per-seed" in n for n in r.notes)  # one seed: said, not silently skipped

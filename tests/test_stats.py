@@ -137,6 +137,7 @@ def test_beside_the_paper_puts_each_methods_figures_beside_the_studys():
             "method": ["DQN", "SARSA+LSTM", "SARSA+GRU"],
             "steps": [5e5, 6e5, 7e5],
             "wall_hours": [4.0, 5.0, 6.0],
+            "hours_at_median_rate": [2.0, 3.0, 4.0],
         }
     )
     df = beside_the_paper(ci, t1m).set_index("method")
@@ -147,6 +148,7 @@ def test_beside_the_paper_puts_each_methods_figures_beside_the_studys():
     assert df.loc["SARSA+LSTM", "paper_hours"] == pytest.approx(6 + 8 / 60)
     assert (df.loc["SARSA+LSTM", "mean"], df.loc["SARSA+LSTM", "steps"]) == (-1, 6e5)
     assert df.loc["SARSA+LSTM", "wall_hours"] == 5.0 and df.loc["SARSA+LSTM", "iqm_ci_low"] == -3
+    assert df.loc["SARSA+LSTM", "hours_at_median_rate"] == 3.0
 
 
 def test_mann_whitney_equal_means_picks_x():

@@ -90,7 +90,8 @@ def _sections(report: Report) -> list[tuple[str, str, pd.DataFrame | None, str |
             "Beside the paper: its Table 1 and test means",
             "The paper's figures (one seed per method, 100 test games, hours on one GTX 1650 "
             "Ti) beside the study's: the mean and IQM of the pooled test games with their 95% "
-            "CIs, agent steps and wall hours as means over seeds (where they ran: Table 1).",
+            "CIs; agent steps, wall hours and the hours the steps take at the run's median "
+            "rate (without pauses), as means over seeds (where they ran: Table 1).",
             report.paper,
             None,
         ),
@@ -261,7 +262,15 @@ def print_tables(report: Report) -> None:
         "Table 1 (mean over seeds)": (report.table1_mean, None),
         "Beside the paper (all columns: paper.csv)": (
             report.paper,
-            ["method", "paper_mean", "mean", "mean_ci_low", "mean_ci_high", "paper_hours"],
+            [
+                "method",
+                "paper_mean",
+                "mean",
+                "mean_ci_low",
+                "mean_ci_high",
+                "paper_hours",
+                "hours_at_median_rate",
+            ],
         ),
         "The paper's Table 4 again (all columns: paper_tests.csv)": (
             report.paper_tests,

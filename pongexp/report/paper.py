@@ -31,7 +31,7 @@ PAPER_TESTS = [
 
 def beside_the_paper(ci: pd.DataFrame, table1_mean: pd.DataFrame) -> pd.DataFrame:
     """Per method the paper ran: its test mean, steps and hours beside the study's (pooled test
-    games with their CIs, steps and wall hours as means over seeds)."""
+    games with their CIs; steps, wall hours and hours at the median rate as means over seeds)."""
     train = table1_mean.set_index("method")
     rows = []
     for row in ci.itertuples():
@@ -52,6 +52,7 @@ def beside_the_paper(ci: pd.DataFrame, table1_mean: pd.DataFrame) -> pd.DataFram
                 "steps": train.loc[row.method, "steps"],
                 "paper_hours": hours,
                 "wall_hours": train.loc[row.method, "wall_hours"],
+                "hours_at_median_rate": train.loc[row.method, "hours_at_median_rate"],
             }
         )
     return pd.DataFrame(rows)

@@ -15,29 +15,33 @@ from pongexp.report.models import ModelEntry
 
 def training_table(client, models: list[ModelEntry]) -> tuple[pd.DataFrame, pd.DataFrame]:
     """Table 1: steps, episodes and wall time per run, the median of its logged steps per
-    second (which, unlike the wall time, a pause of the run hardly moves), how it computed
-    (torch threads, precision, CPU: what its hours depend on), and their mean per method."""
+    second (which, unlike the wall time, a pause of the run hardly moves) and the hours its steps
+    take at that rate, how it computed (torch threads, precision, CPU: what its hours depend
+    on), and their mean per method."""
     rows = []
     for m in models:
         data = client.get_run(m.run_id).data
         met, tags = data.metrics, data.tags
         rates = [h.value for h in client.get_metric_history(m.run_id, "steps_per_second")]
+        rate = float(np.median(rates)) if rates else float("nan")
+        steps = int(met.get("total_steps", 0))
         rows.append(
             {
                 "method": m.method,
                 "seed": m.seed,
                 "version": m.version,
-                "steps": int(met.get("total_steps", 0)),
+                "steps": steps,
                 "episodes": int(met.get("total_episodes", 0)),
                 "wall_hours": met.get("wall_seconds", 0.0) / 3600,
-                "steps_per_s": float(np.median(rates)) if rates else float("nan"),
+                "steps_per_s": rate,
+                "hours_at_median_rate": steps / rate / 3600 if rate > 0 else float("nan"),
                 "threads": tags.get("pongexp.torch_threads", ""),
                 "precision": tags.get("pongexp.precision", ""),
                 "cpu": tags.get("pongexp.cpu", ""),
             }
         )
     per_run = pd.DataFrame(rows)
-    cols = ["steps", "episodes", "wall_hours", "steps_per_s"]
+    cols = ["steps", "episodes", "wall_hours", "steps_per_s", "hours_at_median_rate"]
     mean = per_run.groupby("method", sort=False)[cols].mean()
     mean.insert(0, "seeds", per_run.groupby("method", sort=False).size())
     return per_run, mean.reset_index()
