@@ -57,8 +57,10 @@ tune: setup
 tune-report: setup
 	$(BIN)/pongexp tune-report $(STUDY)
 
+# the report of STUDY's registered models -> OUT (default reports/NAME)
+OUT ?=
 report: setup
-	$(BIN)/pongexp report $(STUDY)
+	$(BIN)/pongexp report $(STUDY) $(if $(OUT),--out "$(OUT)")
 
 # the MLflow UI on the study's training runs (the page's address is printed)
 ui: setup
