@@ -377,6 +377,15 @@ def _games(rewards):
     return cached_games_that_no_game_gives
 
 
+def _actions(edit, needle: str):
+    def cached_action_statistics_that_do_not_add_up(archive: Path, tmp: Path) -> str:
+        game = next((_run_dir(archive) / "eval").iterdir())
+        game.write_text(json.dumps(edit(json.loads(game.read_text()))))
+        return needle
+
+    return cached_action_statistics_that_do_not_add_up
+
+
 @pytest.mark.parametrize(
     "spoil",
     [
@@ -407,6 +416,10 @@ def _games(rewards):
         _games(lambda n: [float("nan")] * n),
         _games(lambda n: [float("inf")] * n),
         _games(lambda n: [22.0] * n),
+        _actions(lambda d: d | {"action_steps": d["action_steps"][1:]}, "games each"),
+        _actions(lambda d: d | {"action_counts": [[1] * 19] * len(d["rewards"])}, "add up"),
+        _actions(lambda d: d | {"action_changes": d["action_steps"]}, "add up"),
+        _actions(lambda d: {k: v for k, v in d.items() if k != "action_counts"}, "games each"),
     ],
 )
 def test_hostile_archive_is_one_line_and_writes_nothing(source, tmp_path, spoil):

@@ -1,6 +1,8 @@
 """The report end to end on tiny registered models; evaluation reproducibility; bad input."""
 
+import json
 import subprocess
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,7 +14,7 @@ from pongexp.report import build as rep
 from pongexp.report.figures import plot_actions
 from pongexp.report.files import write
 from pongexp.report.games import evaluate_model
-from pongexp.report.models import LABELS
+from pongexp.report.models import LABELS, ReportError
 from pongexp.report.tables import PONG_ACTIONS, run_curves
 from pongexp.runner import train
 from pongexp.runtime import cpu_name
@@ -190,6 +192,70 @@ def test_cli_errors_for_missing_models(models, tmp_path):
         )
         lines = out.stderr.strip().splitlines()
         assert out.returncode != 0 and len(lines) == 1 and needle in lines[0], out.stderr
+
+
+def _cache_file(client, run_id: str, games: int) -> Path:
+    """Where a model's cached test games lie in the store (its run's artifact folder)."""
+    root = client.get_run(run_id).info.artifact_uri.removeprefix("file://")
+    return Path(root) / "eval" / f"test_rewards-G{games}-S0.json"
+
+
+DAMAGED_CACHES = {
+    "fewer games": (lambda d: d | {"rewards": []}, "does not hold a list of 1 rewards"),
+    "a NaN reward": (lambda d: d | {"rewards": [float("nan")]}, "no game can give"),
+    "a score past 21": (lambda d: d | {"rewards": [30]}, "no game can give"),
+    "counts that miss a step": (
+        lambda d: d | {"action_steps": [d["action_steps"][0] + 1]},
+        "do not add up",
+    ),
+    "more changes than steps": (
+        lambda d: d | {"action_changes": [d["action_steps"][0]]},
+        "do not add up",
+    ),
+    "action lists of another length": (
+        lambda d: d | {"action_steps": d["action_steps"] * 2},
+        "not 1 games each",
+    ),
+}
+
+
+def test_a_damaged_cache_of_test_games_is_one_line_and_replay_replaces_it(models, tmp_path):
+    root, uri = models
+    client = mlflow_client(uri)
+    first = rep.build("rep", games=1, tracking_uri=uri, gifs=False, progress=lambda s: None)
+    m = first.models[0]
+    path = _cache_file(client, m.run_id, 1)
+    good = json.loads(path.read_text())
+    assert good["rewards"] == m.rewards.tolist()
+    for case, (spoil, needle) in DAMAGED_CACHES.items():
+        path.write_text(json.dumps(spoil(dict(good))))
+        with pytest.raises(ReportError) as refused:
+            rep.build("rep", games=1, tracking_uri=uri, gifs=False, progress=lambda s: None)
+        msg = str(refused.value)
+        assert needle in msg and m.run_id in msg and "\n" not in msg, (case, msg)
+    # the command says so in one line and exits non-zero; the file is left as it is
+    out = subprocess.run(
+        [*pongexp_cmd(), "report", "rep", "--games", "1", "--no-gif", "--out", str(tmp_path)],
+        env={"MLFLOW_TRACKING_URI": uri, "PATH": "/usr/bin:/bin", "OMP_NUM_THREADS": "1"},
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    lines = out.stderr.strip().splitlines()
+    assert out.returncode != 0 and len(lines) == 1 and "not 1 games each" in lines[0], out.stderr
+    assert json.loads(path.read_text())["action_steps"] == good["action_steps"] * 2
+    # --replay plays the games again and writes a sound cache, which the next report reads
+    again = rep.build(
+        "rep", games=1, tracking_uri=uri, gifs=False, replay=True, progress=lambda s: None
+    )
+    assert np.array_equal(again.models[0].rewards, m.rewards)  # same seed, same games
+    assert json.loads(path.read_text()) == good
+    # a cache from before action statistics (rewards alone) is played again, not refused
+    path.write_text(json.dumps({"rewards": good["rewards"]}))
+    old = rep.build("rep", games=1, tracking_uri=uri, gifs=False, progress=lambda s: None)
+    assert old.models[0].eval_seconds is not None and old.models[1].eval_seconds is None
+    assert json.loads(path.read_text()) == good
 
 
 def test_action_plot_takes_seeds_that_played_alike():

@@ -14,9 +14,9 @@ from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 from typing import Any
 
-from pongexp.config import ConfigError, check_study_name, is_count, is_int, is_real
+from pongexp.config import ConfigError, check_study_name, is_count, is_int
 from pongexp.tracking.store import TAG
-from pongexp.tracking.untrusted import read_format_json, read_json
+from pongexp.tracking.untrusted import check_test_games, read_format_json, read_json
 
 FORMAT = "pongexp-archive"
 FORMAT_VERSION = 1
@@ -224,12 +224,11 @@ def _read_run(root: Path, name: str, study: str) -> ArchivedRun:
         if not EVAL_FILE.fullmatch(rel):
             raise ArchiveError(f"{label}: artifact {rel!r} is not eval/test_rewards-G*-S*.json")
         cached = read_json(path, f"{label}: {rel}", MAX_JSON_BYTES, ArchiveError)
-        rewards = cached.get("rewards") if isinstance(cached, dict) else None
         games = int(re.search(r"-G([0-9]+)-", rel)[1])
-        if not isinstance(rewards, list) or len(rewards) != games:
-            raise ArchiveError(f"{label}: {rel} does not hold a list of {games} rewards")
-        if not all(_game_reward(x, params.get("game", "pong")) for x in rewards):
-            raise ArchiveError(f"{label}: {rel} holds a reward that no game can give")
+        game = params.get("game", "pong")
+        check_test_games(
+            cached, games=games, game=game, label=f"{label}: {rel}", error=ArchiveError
+        )
     model = run.get("model")
     model_name, model_tags = None, {}
     if model is not None and kind != "cell":
@@ -272,13 +271,6 @@ def _cell_tags(tags: dict[str, str], study: str, label: str) -> None:
     seed = tags.get(f"{TAG}seed", "0")
     if not (seed.isascii() and seed.isdigit() and len(seed) <= 9):
         raise ArchiveError(f"{label}: {TAG}seed {seed[:20]!r} is not a seed")
-
-
-def _game_reward(x: Any, game: str) -> bool:
-    """Whether ``x`` can be a test game's reward: a finite number, within -21..21 on Pong."""
-    if not is_real(x):
-        return False
-    return game != "pong" or -21 <= x <= 21
 
 
 def _check_model(folder: Path, label: str) -> None:

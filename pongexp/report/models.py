@@ -72,24 +72,31 @@ def find_models(client, study: str) -> list[ModelEntry]:
     return out
 
 
-def _read_cached(path: Path) -> tuple[np.ndarray, ActionStats]:
-    """Rewards and action statistics of a cached test-games file, an untrusted file from the
-    store read with the archive's bound (ReportError if unreadable, KeyError if incomplete)."""
+def _read_cached(
+    path: Path, games: int, game: str, label: str
+) -> tuple[np.ndarray, ActionStats] | None:
+    """``(rewards, action statistics)`` of a cached test-games file, an untrusted file from
+    the store read with the archive's bound and checked (ReportError, one line, if it is
+    damaged); None for a file that predates action statistics."""
     from pongexp.archive.read import MAX_JSON_BYTES
-    from pongexp.tracking.untrusted import read_json
+    from pongexp.tracking.untrusted import check_test_games, read_json
 
-    cached = read_json(path, f"cached test games {path.name}", MAX_JSON_BYTES, ReportError)
+    cached = read_json(path, label, MAX_JSON_BYTES, ReportError)
+    check_test_games(cached, games=games, game=game, label=label, error=ReportError)
+    if "action_steps" not in cached:
+        return None
     actions = ActionStats(
         np.array(cached["action_steps"], dtype=np.int64),
         np.array(cached["action_changes"], dtype=np.int64),
         np.array(cached["action_counts"], dtype=np.int64),
     )
-    return np.array(cached["rewards"]), actions
+    return np.array(cached["rewards"], dtype=float), actions
 
 
 def test_rewards(client, m: ModelEntry, *, games: int, seed: int, uri: str, replay: bool) -> None:
     """Fill ``m.rewards`` and ``m.actions``: from the run's cached artifact, else (or when the
-    cache predates action statistics) by playing ``games`` games."""
+    cache predates action statistics) by playing ``games`` games. A damaged cache is a one-line
+    ReportError (``--replay`` plays the games again and replaces it)."""
     from pongexp.report.games import evaluate_model
 
     art = f"eval/test_rewards-G{games}-S{seed}.json"
@@ -97,10 +104,15 @@ def test_rewards(client, m: ModelEntry, *, games: int, seed: int, uri: str, repl
         with tempfile.TemporaryDirectory() as tmp:
             try:
                 path = client.download_artifacts(m.run_id, art, tmp)
-                m.rewards, m.actions = _read_cached(Path(path))
-                return
             except Exception:  # noqa: BLE001 - not cached yet
-                pass
+                path = None
+            if path is not None:
+                game = client.get_run(m.run_id).data.params.get("game", "pong")
+                label = f"{m.method} seed {m.seed} (run {m.run_id}): {art}"
+                cached = _read_cached(Path(path), games, game, label)
+                if cached is not None:
+                    m.rewards, m.actions = cached
+                    return
     t0 = time.perf_counter()
     rewards, _, _ = evaluate_model(
         f"models:/{m.name}/{m.version}", games=games, seed=seed, tracking_uri=uri, actions=m.actions

@@ -1,10 +1,13 @@
-"""Reading small untrusted files (checkpoint pointers, ``policy.json``): bounded and checked."""
+"""Reading small untrusted files (checkpoint pointers, ``policy.json``, cached test games):
+bounded and checked."""
 
 from __future__ import annotations
 
 import json
 from pathlib import Path
 from typing import Any
+
+from pongexp.config import is_count, is_real
 
 
 def read_json(path: str | Path, label: str, max_bytes: int, error: type[Exception]) -> Any:
@@ -39,4 +42,39 @@ def read_format_json(
             f"{label}: format version {data.get('format_version')!r} is not {version} "
             "(written by another pongexp version)"
         )
+    return data
+
+
+def check_test_games(
+    data: Any, *, games: int, game: str, label: str, error: type[Exception]
+) -> dict[str, Any]:
+    """The content of a cached test-games file (``eval/test_rewards-G{games}-S{seed}.json``):
+    ``rewards``, ``games`` finite numbers (within -21..21 on Pong), and the games' action
+    statistics where the file has them: ``action_steps`` and ``action_changes``, ``games``
+    counts each (changes fewer than steps), and ``action_counts``, one row per game of 1 to 18
+    counts that sum to its steps. ``data`` without any ``action_*`` key predates them and is
+    returned as it is; anything else raises ``error`` with one line that starts with ``label``."""
+    rewards = data.get("rewards") if isinstance(data, dict) else None
+    if not isinstance(rewards, list) or len(rewards) != games:
+        raise error(f"{label} does not hold a list of {games} rewards")
+    if not all(is_real(x) and (game != "pong" or -21 <= x <= 21) for x in rewards):
+        raise error(f"{label} holds a reward that no game can give")
+    keys = ("action_steps", "action_changes", "action_counts")
+    if not any(k in data for k in keys):
+        return data
+    steps, changes, counts = (data.get(k) for k in keys)
+    if not all(isinstance(v, list) and len(v) == games for v in (steps, changes, counts)):
+        raise error(f"{label}: action statistics are not {games} games each")
+    width = len(counts[0]) if counts and isinstance(counts[0], list) else 0
+    for s, c, row in zip(steps, changes, counts, strict=True):
+        if not (
+            is_count(s)
+            and is_count(c)
+            and c < max(s, 1)
+            and isinstance(row, list)
+            and 1 <= len(row) == width <= 18
+            and all(is_count(x) for x in row)
+            and sum(row) == s
+        ):
+            raise error(f"{label}: a game's action statistics do not add up")
     return data
