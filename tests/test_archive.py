@@ -475,6 +475,24 @@ def test_a_run_renamed_to_no_plain_folder_name_is_refused_before_export_writes(
     assert victim.read_text() == "mine" and not (tmp_path / "archive" / "runs").exists()
 
 
+def test_damaged_cached_games_in_the_store_are_refused_before_export_writes_them(source, tmp_path):
+    # once copied as they were, into an archive that import then refused
+    _, _, archive = source
+    uri = new_store(tmp_path / "b")
+    import_archive(archive, uri, progress=lambda s: None)
+    first = min(runs_of(uri).values(), key=lambda r: r.info.run_name)  # the first exported
+    root = Path(first.info.artifact_uri.removeprefix("file://"))
+    cache = root / "eval" / f"test_rewards-G{GAMES}-S0.json"
+    data = json.loads(cache.read_text())
+    cache.write_text(json.dumps(data | {"action_counts": data["action_counts"][1:]}))
+    with pytest.raises(ArchiveError) as refused:
+        export_study("arc", tmp_path / "out", uri, progress=lambda s: None)
+    msg = str(refused.value)
+    assert first.info.run_id in msg and "action statistics are not" in msg and "\n" not in msg
+    assert "0 of 2 run(s) were written" in msg
+    assert not (tmp_path / "out").exists()
+
+
 def test_export_onto_a_full_disk_is_one_line_and_leaves_nothing(source, small_disk):
     # once a traceback and an empty runs/ left behind
     _, uri, _ = source

@@ -223,12 +223,7 @@ def _read_run(root: Path, name: str, study: str) -> ArchivedRun:
         path = _file(folder, rel, label)
         if not EVAL_FILE.fullmatch(rel):
             raise ArchiveError(f"{label}: artifact {rel!r} is not eval/test_rewards-G*-S*.json")
-        cached = read_json(path, f"{label}: {rel}", MAX_JSON_BYTES, ArchiveError)
-        games = int(re.search(r"-G([0-9]+)-", rel)[1])
-        game = params.get("game", "pong")
-        check_test_games(
-            cached, games=games, game=game, label=f"{label}: {rel}", error=ArchiveError
-        )
+        check_eval_file(path, rel, params.get("game", "pong"), label)
     model = run.get("model")
     model_name, model_tags = None, {}
     if model is not None and kind != "cell":
@@ -261,6 +256,14 @@ def _read_run(root: Path, name: str, study: str) -> ArchivedRun:
         model_tags,
         kind,
     )
+
+
+def check_eval_file(path: Path, rel: str, game: str, label: str) -> None:
+    """Raise a one-line ArchiveError unless ``path`` holds sound cached test games for the
+    name ``rel`` (``eval/test_rewards-G{games}-S{seed}.json``) of a run on ``game``."""
+    cached = read_json(path, f"{label}: {rel}", MAX_JSON_BYTES, ArchiveError)
+    games = int(re.search(r"-G([0-9]+)-", rel)[1])
+    check_test_games(cached, games=games, game=game, label=f"{label}: {rel}", error=ArchiveError)
 
 
 def _cell_tags(tags: dict[str, str], study: str, label: str) -> None:

@@ -43,6 +43,7 @@ from pongexp.archive.read import (
     ArchivedRun,
     ArchiveError,
     archive_kind,
+    check_eval_file,
     check_run_folder,
     read_archive,
     read_manifest,
@@ -105,9 +106,11 @@ def _export_run(client, uri: str, run, out: Path, sources: dict[str, str]) -> No
         a.path for a in client.list_artifacts(run_id, "eval") if EVAL_FILE.fullmatch(a.path)
     )
     with tempfile.TemporaryDirectory() as tmp:
-        for path in evals:
+        for path in evals:  # what import would refuse is refused here, before it is written
             (out / "eval").mkdir(exist_ok=True)
             shutil.copyfile(client.download_artifacts(run_id, path, tmp), out / path)
+            label = f"run {run_id} ({run.info.run_name[:60]!r})"
+            check_eval_file(out / path, path, run.data.params.get("game", "pong"), label)
     model = None
     version = _model_version(client, run)
     if version is not None:
@@ -203,15 +206,15 @@ def export_study(
             "runs": sorted(set(kept) | set(folders)),
         }
         _write_whole(root / "manifest.json", _dump(manifest))
-    except OSError as e:  # a full disk, a read-only folder: what was there stays as it was
+    except (OSError, ArchiveError) as e:  # a full disk, a read-only folder, a damaged file
         for path in reversed(made):
             with contextlib.suppress(OSError):
                 path.rmdir()  # only if empty
+        done = f"{len(folders)} of {len(runs)} run(s) were written, the manifest is as it was"
+        if isinstance(e, ArchiveError):
+            raise ArchiveError(f"{e}; {done}") from None
         why = e.strerror or type(e).__name__
-        raise ArchiveError(
-            f"archive {str(root)!r} cannot be written: {why}; {len(folders)} of {len(runs)} "
-            "run(s) were written, the manifest is as it was"
-        ) from None
+        raise ArchiveError(f"archive {str(root)!r} cannot be written: {why}; {done}") from None
     return len(runs)
 
 
