@@ -2,7 +2,15 @@ import dataclasses
 
 import pytest
 
-from pongexp.config import ConfigError, RunConfig, load_study, make_config, parse_override
+from pongexp.config import (
+    MAX_SEED,
+    ConfigError,
+    RunConfig,
+    load_study,
+    make_config,
+    parse_override,
+    seed_of_tag,
+)
 
 
 def test_defaults_are_the_papers_settings():
@@ -129,3 +137,9 @@ def test_a_study_file_that_would_be_misread_is_refused(text, needle, tmp_path):
 def test_set_study_is_refused():
     with pytest.raises(ConfigError, match="--set study: a run's study is its file's"):
         parse_override("study=other")
+
+
+def test_a_seed_tag_is_read_only_as_str_wrote_a_seed():
+    assert [seed_of_tag(t) for t in ("0", "7", str(MAX_SEED))] == [0, 7, MAX_SEED]
+    for bad in (str(MAX_SEED + 1), "abc", "-1", "1.5", " 1", "", "١", "9" * 10, 5, None):
+        assert seed_of_tag(bad) is None, bad

@@ -258,6 +258,18 @@ def test_a_damaged_cache_of_test_games_is_one_line_and_replay_replaces_it(models
     assert json.loads(path.read_text()) == good
 
 
+def test_a_model_whose_seed_tag_is_not_a_seed_is_one_line(models):
+    # the tag is editable in the MLflow UI; it once ended the report with a ValueError
+    _, uri = models
+    client = mlflow_client(uri)
+    try:
+        client.set_model_version_tag("pong-sarsa-lstm", "1", "pongexp.seed", "abc")
+        with pytest.raises(ReportError, match="pong-sarsa-lstm version 1: tag pongexp.seed 'abc'"):
+            rep.build("rep", games=1, tracking_uri=uri, gifs=False, progress=lambda s: None)
+    finally:
+        client.set_model_version_tag("pong-sarsa-lstm", "1", "pongexp.seed", "0")
+
+
 def test_action_plot_takes_seeds_that_played_alike():
     # agents that lose every game alike: the pooled change rate comes out one rounding step
     # below the seeds' minimum, and matplotlib refuses a negative error bar

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 from typing import Any
 
-from pongexp.config import ConfigError, check_study_name, is_count, is_int
+from pongexp.config import ConfigError, check_study_name, is_count, is_int, seed_of_tag
 from pongexp.tracking.store import TAG
 from pongexp.tracking.untrusted import check_test_games, read_format_json, read_json
 
@@ -272,7 +272,7 @@ def _cell_tags(tags: dict[str, str], study: str, label: str) -> None:
     if tags.get(f"{TAG}study", study) != study:
         raise ArchiveError(f"{label}: {TAG}study {tags[f'{TAG}study'][:60]!r} is not {study!r}")
     seed = tags.get(f"{TAG}seed", "0")
-    if not (seed.isascii() and seed.isdigit() and len(seed) <= 9):
+    if seed_of_tag(seed) is None:
         raise ArchiveError(f"{label}: {TAG}seed {seed[:20]!r} is not a seed")
 
 

@@ -23,6 +23,7 @@ from pongexp.config.values import (
     is_real,
     make_config,
     parse_override,
+    seed_of_tag,
 )
 
 __all__ = [
@@ -42,4 +43,5 @@ __all__ = [
     "load_study",
     "make_config",
     "parse_override",
+    "seed_of_tag",
 ]

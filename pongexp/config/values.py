@@ -8,7 +8,7 @@ import re
 import tomllib
 from typing import Any
 
-from pongexp.config.run import FIELDS, ConfigError, RunConfig
+from pongexp.config.run import FIELDS, MAX_SEED, ConfigError, RunConfig
 
 
 def is_int(x: Any) -> bool:
@@ -24,6 +24,14 @@ def is_count(x: Any) -> bool:
 def is_real(x: Any) -> bool:
     """Whether ``x`` is a finite int or float (not a bool, NaN or an infinity)."""
     return isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
+
+
+def seed_of_tag(text: Any) -> int | None:
+    """The seed a ``pongexp.seed`` tag holds (as ``str(seed)`` wrote it: decimal digits, at most
+    MAX_SEED), else None: tags come from stores and archives anyone can edit."""
+    if not (isinstance(text, str) and text.isascii() and text.isdigit() and len(text) <= 9):
+        return None
+    return int(text) if int(text) <= MAX_SEED else None
 
 
 def _check_value(key: str, value: Any) -> Any:

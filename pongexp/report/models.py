@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from pongexp.agent.play import ActionStats
-from pongexp.config import FIELDS
+from pongexp.config import FIELDS, seed_of_tag
 
 
 def method_label(algorithm: str, memory: str) -> str:
@@ -54,19 +54,28 @@ class ModelEntry:
 
 def find_models(client, study: str) -> list[ModelEntry]:
     """Every registered version of the study's models (``registry.find_study_models``), in
-    the order of METHODS, then by seed and version."""
+    the order of METHODS, then by seed and version; a ReportError (one line) for a version
+    whose seed tag is not a seed."""
     from pongexp.tracking.registry import find_study_models
 
-    out = [
-        ModelEntry(
-            method=LABELS[method],
-            name=version.name,
-            version=version.version,
-            run_id=version.run_id,
-            seed=int(version.tags.get("pongexp.seed", 0)),
+    out = []
+    for method, version in find_study_models(client, study, METHODS):
+        tag = version.tags.get("pongexp.seed", "0")
+        seed = seed_of_tag(tag)
+        if seed is None:
+            raise ReportError(
+                f"model {version.name} version {version.version}: tag pongexp.seed "
+                f"{str(tag)[:20]!r} is not a seed"
+            )
+        out.append(
+            ModelEntry(
+                method=LABELS[method],
+                name=version.name,
+                version=version.version,
+                run_id=version.run_id,
+                seed=seed,
+            )
         )
-        for method, version in find_study_models(client, study, METHODS)
-    ]
     order = list(LABELS.values())
     out.sort(key=lambda m: (order.index(m.method), m.seed, int(m.version)))
     return out
