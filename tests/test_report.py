@@ -1,6 +1,7 @@
 """The report end to end on tiny registered models; evaluation reproducibility; bad input."""
 
 import json
+import shutil
 import subprocess
 from pathlib import Path
 
@@ -268,6 +269,32 @@ def test_a_model_whose_seed_tag_is_not_a_seed_is_one_line(models):
             rep.build("rep", games=1, tracking_uri=uri, gifs=False, progress=lambda s: None)
     finally:
         client.set_model_version_tag("pong-sarsa-lstm", "1", "pongexp.seed", "0")
+
+
+@pytest.mark.parametrize(
+    ("key", "value", "needle"),
+    [
+        ("total_steps", float("nan"), "metric total_steps holds nan, not a count"),
+        ("wall_seconds", -5.0, "metric wall_seconds holds -5.0, not a count"),
+        ("steps_per_second", float("nan"), "metric steps_per_second holds nan"),
+        ("episode_reward", float("nan"), "metric episode_reward holds nan, not a finite number"),
+        ("eval_reward_mean", float("nan"), "metric eval_reward_mean holds nan"),
+    ],
+)
+def test_a_run_metric_no_run_writes_is_one_line_before_any_game(
+    models, tmp_path, key, value, needle
+):
+    # any writer of the store can log any number; a NaN once ended the report in a ValueError
+    _, uri = models
+    shutil.copy(uri.removeprefix("sqlite:///"), tmp_path / "copy.db")  # the runs, not their files
+    copy = f"sqlite:///{tmp_path / 'copy.db'}"
+    client = mlflow_client(copy)
+    run_id = client.get_model_version("pong-dqn-none", "1").run_id
+    client.log_metric(run_id, key, value, step=10**9)
+    with pytest.raises(ReportError, match=needle) as refused:
+        rep.build("rep", games=3, tracking_uri=copy, gifs=False, progress=lambda s: None)
+    assert run_id in str(refused.value) and "\n" not in str(refused.value)
+    assert not _cache_file(client, run_id, 3).exists()  # no game played
 
 
 def test_action_plot_takes_seeds_that_played_alike():

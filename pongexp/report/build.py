@@ -66,6 +66,8 @@ def build(
     models = find_models(client, study)
     if not models:
         raise ReportError(f"no registered models are tagged with study {study!r}")
+    t1, t1m = training_table(client, models)  # the runs' metrics checked before any game
+    curves = run_curves(client, models)
     for i, m in enumerate(models, 1):
         test_rewards(client, m, games=games, seed=seed, uri=uri, replay=replay)
         how = "cached" if m.eval_seconds is None else f"played in {m.eval_seconds:.1f} s"
@@ -90,7 +92,6 @@ def build(
         notes.append(
             f"Tests on per-seed means need >= 5 seeds per method (fewest: {fewest}); skipped."
         )
-    t1, t1m = training_table(client, models)
     ci = confidence_table(models)
     if all(client.get_run(m.run_id).data.params.get("game") == "pong" for m in models):
         paper, retests = beside_the_paper(ci, t1m), paper_tests(samples, seeds)
@@ -98,7 +99,6 @@ def build(
         paper, retests = pd.DataFrame(), pd.DataFrame()
         notes.append("The study is not on Pong: the paper's figures are left out.")
     actions = action_table(models)
-    curves = run_curves(client, models)
     figures = {
         "fig_training.png": plot_training(curves, ewma_alpha),
         "fig_runs.png": plot_runs(curves, ewma_alpha),

@@ -10,7 +10,22 @@ import numpy as np
 import pandas as pd
 
 from pongexp import stats
-from pongexp.report.models import ModelEntry
+from pongexp.report.models import ModelEntry, ReportError
+
+
+def _finite(m: ModelEntry, key: str, values: list[float]) -> np.ndarray:
+    """``values`` of the metric ``key`` of ``m``'s run, all finite and not negative where
+    ``key`` counts (steps, episodes, seconds, rates); a one-line ReportError otherwise: any
+    writer of the store can log any number."""
+    a = np.asarray(values, dtype=float)
+    counts = not key.endswith(("reward", "reward_mean"))
+    bad = ~np.isfinite(a) | ((a < 0) if counts else False)
+    if bad.any():
+        raise ReportError(
+            f"{m.method} seed {m.seed} (run {m.run_id}): metric {key} holds {float(a[bad][0])!r}, "
+            f"not a {'count' if counts else 'finite number'}"
+        )
+    return a
 
 
 def training_table(client, models: list[ModelEntry]) -> tuple[pd.DataFrame, pd.DataFrame]:
@@ -22,17 +37,21 @@ def training_table(client, models: list[ModelEntry]) -> tuple[pd.DataFrame, pd.D
     for m in models:
         data = client.get_run(m.run_id).data
         met, tags = data.metrics, data.tags
-        rates = [h.value for h in client.get_metric_history(m.run_id, "steps_per_second")]
-        rate = float(np.median(rates)) if rates else float("nan")
-        steps = int(met.get("total_steps", 0))
+        history = client.get_metric_history(m.run_id, "steps_per_second")
+        rates = _finite(m, "steps_per_second", [h.value for h in history])
+        rate = float(np.median(rates)) if len(rates) else float("nan")
+        steps, episodes, wall = (
+            float(_finite(m, key, [met.get(key, 0.0)])[0])
+            for key in ("total_steps", "total_episodes", "wall_seconds")
+        )
         rows.append(
             {
                 "method": m.method,
                 "seed": m.seed,
                 "version": m.version,
-                "steps": steps,
-                "episodes": int(met.get("total_episodes", 0)),
-                "wall_hours": met.get("wall_seconds", 0.0) / 3600,
+                "steps": int(steps),
+                "episodes": int(episodes),
+                "wall_hours": wall / 3600,
                 "steps_per_s": rate,
                 "hours_at_median_rate": steps / rate / 3600 if rate > 0 else float("nan"),
                 "threads": tags.get("pongexp.torch_threads", ""),
@@ -62,15 +81,15 @@ class RunCurve:
 def run_curves(client, models: list[ModelEntry]) -> dict[str, list[RunCurve]]:
     """Per method, the curves of each seed's run (episodes in order)."""
 
-    def history(run_id: str, key: str) -> tuple[np.ndarray, np.ndarray]:
-        hist = sorted(client.get_metric_history(run_id, key), key=lambda x: x.step)
-        return np.array([h.step for h in hist]), np.array([h.value for h in hist])
+    def history(m: ModelEntry, key: str) -> tuple[np.ndarray, np.ndarray]:
+        hist = sorted(client.get_metric_history(m.run_id, key), key=lambda x: x.step)
+        return np.array([h.step for h in hist]), _finite(m, key, [h.value for h in hist])
 
     out: dict[str, list[RunCurve]] = {}
     for m in models:
-        _, rewards = history(m.run_id, "episode_reward")
-        _, steps = history(m.run_id, "episode_steps")  # cumulative agent steps, per episode
-        eval_steps, eval_means = history(m.run_id, "eval_reward_mean")
+        _, rewards = history(m, "episode_reward")
+        _, steps = history(m, "episode_steps")  # cumulative agent steps, per episode
+        eval_steps, eval_means = history(m, "eval_reward_mean")
         curve = RunCurve(
             seed=m.seed, steps=steps, rewards=rewards, eval_steps=eval_steps, eval_means=eval_means
         )
