@@ -13,12 +13,11 @@ from pongexp import stats
 from pongexp.report.models import ModelEntry, ReportError
 
 
-def _finite(m: ModelEntry, key: str, values: list[float]) -> np.ndarray:
-    """``values`` of the metric ``key`` of ``m``'s run, all finite and not negative where
-    ``key`` counts (steps, episodes, seconds, rates); a one-line ReportError otherwise: any
-    writer of the store can log any number."""
+def _finite(m: ModelEntry, key: str, values: list[float], *, counts: bool) -> np.ndarray:
+    """``values`` of the metric ``key`` of ``m``'s run, all finite, and not negative where they
+    ``counts`` (steps, episodes, seconds, rates); a one-line ReportError otherwise: any writer
+    of the store can log any number."""
     a = np.asarray(values, dtype=float)
-    counts = not key.endswith(("reward", "reward_mean"))
     bad = ~np.isfinite(a) | ((a < 0) if counts else False)
     if bad.any():
         raise ReportError(
@@ -38,10 +37,10 @@ def training_table(client, models: list[ModelEntry]) -> tuple[pd.DataFrame, pd.D
         data = client.get_run(m.run_id).data
         met, tags = data.metrics, data.tags
         history = client.get_metric_history(m.run_id, "steps_per_second")
-        rates = _finite(m, "steps_per_second", [h.value for h in history])
+        rates = _finite(m, "steps_per_second", [h.value for h in history], counts=True)
         rate = float(np.median(rates)) if len(rates) else float("nan")
         steps, episodes, wall = (
-            float(_finite(m, key, [met.get(key, 0.0)])[0])
+            float(_finite(m, key, [met.get(key, 0.0)], counts=True)[0])
             for key in ("total_steps", "total_episodes", "wall_seconds")
         )
         rows.append(
@@ -81,15 +80,16 @@ class RunCurve:
 def run_curves(client, models: list[ModelEntry]) -> dict[str, list[RunCurve]]:
     """Per method, the curves of each seed's run (episodes in order)."""
 
-    def history(m: ModelEntry, key: str) -> tuple[np.ndarray, np.ndarray]:
+    def history(m: ModelEntry, key: str, counts: bool) -> tuple[np.ndarray, np.ndarray]:
         hist = sorted(client.get_metric_history(m.run_id, key), key=lambda x: x.step)
-        return np.array([h.step for h in hist]), _finite(m, key, [h.value for h in hist])
+        values = _finite(m, key, [h.value for h in hist], counts=counts)
+        return np.array([h.step for h in hist]), values
 
     out: dict[str, list[RunCurve]] = {}
     for m in models:
-        _, rewards = history(m, "episode_reward")
-        _, steps = history(m, "episode_steps")  # cumulative agent steps, per episode
-        eval_steps, eval_means = history(m, "eval_reward_mean")
+        _, rewards = history(m, "episode_reward", counts=False)
+        _, steps = history(m, "episode_steps", counts=True)  # cumulative agent steps, per episode
+        eval_steps, eval_means = history(m, "eval_reward_mean", counts=False)
         curve = RunCurve(
             seed=m.seed, steps=steps, rewards=rewards, eval_steps=eval_steps, eval_means=eval_means
         )
