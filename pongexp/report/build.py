@@ -93,7 +93,7 @@ def build(
             f"Tests on per-seed means need >= 5 seeds per method (fewest: {fewest}); skipped."
         )
     ci = confidence_table(models)
-    if all(client.get_run(m.run_id).data.params.get("game") == "pong" for m in models):
+    if all(m.game == "pong" for m in models):
         paper, retests = beside_the_paper(ci, t1m), paper_tests(samples, seeds)
     else:
         paper, retests = pd.DataFrame(), pd.DataFrame()

@@ -47,6 +47,7 @@ class ModelEntry:
     version: str
     run_id: str
     seed: int
+    game: str  # the run's ``game`` param: the range of its scores, whether the paper compares
     rewards: np.ndarray = field(default_factory=lambda: np.zeros(0))
     actions: ActionStats = field(default_factory=lambda: ActionStats())
     eval_seconds: float | None = None  # None: read from the cache
@@ -54,8 +55,8 @@ class ModelEntry:
 
 def find_models(client, study: str) -> list[ModelEntry]:
     """Every registered version of the study's models (``registry.find_study_models``), in
-    the order of METHODS, then by seed and version; a ReportError (one line) for a version
-    whose seed tag is not a seed."""
+    the order of METHODS, then by seed and version, each with its run's game; a ReportError
+    (one line) for a version whose seed tag is not a seed."""
     from pongexp.tracking.registry import find_study_models
 
     out = []
@@ -74,6 +75,7 @@ def find_models(client, study: str) -> list[ModelEntry]:
                 version=version.version,
                 run_id=version.run_id,
                 seed=seed,
+                game=client.get_run(version.run_id).data.params.get("game", "pong"),
             )
         )
     order = list(LABELS.values())
@@ -116,9 +118,8 @@ def test_rewards(client, m: ModelEntry, *, games: int, seed: int, uri: str, repl
             except Exception:  # noqa: BLE001 - not cached yet
                 path = None
             if path is not None:
-                game = client.get_run(m.run_id).data.params.get("game", "pong")
                 label = f"{m.method} seed {m.seed} (run {m.run_id}): {art}"
-                cached = _read_cached(Path(path), games, game, label)
+                cached = _read_cached(Path(path), games, m.game, label)
                 if cached is not None:
                     m.rewards, m.actions = cached
                     return
