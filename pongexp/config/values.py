@@ -31,7 +31,8 @@ def seed_of_tag(text: Any) -> int | None:
     MAX_SEED), else None: tags come from stores and archives anyone can edit."""
     if not (isinstance(text, str) and text.isascii() and text.isdigit() and len(text) <= 9):
         return None
-    return int(text) if int(text) <= MAX_SEED else None
+    seed = int(text)
+    return seed if seed <= MAX_SEED else None
 
 
 def _check_value(key: str, value: Any) -> Any:
