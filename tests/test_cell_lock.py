@@ -4,6 +4,7 @@ with a finished run is done."""
 
 from __future__ import annotations
 
+import re
 import signal
 import subprocess
 import sys
@@ -70,6 +71,37 @@ def test_a_holder_on_another_host_is_waited_for_until_it_is_silent(store):
     again = RunTracker(cfg, store)
     assert again.find() == "resume" and again.run_id == tracker.run_id
     again.release()
+
+
+@pytest.mark.parametrize(
+    ("beat", "held"),
+    [
+        ("1000600", True),
+        ("1000000", True),
+        ("998201", True),
+        ("998199", False),
+        ("abc", False),
+        ("inf", False),
+        ("-inf", False),
+        ("nan", False),
+    ],
+)
+def test_a_heartbeat_from_another_host_is_judged_by_its_age(beat, held):
+    """At now = 1,000,000: a heartbeat less than STALE_S old, or ahead of this host's clock
+    (clock skew), holds the cell; an older one, or one that is not a finite number (a
+    damaged tag), does not."""
+    tags = {cell_lock.HOLDER_TAG: "elsewhere 4242 99", cell_lock.HEARTBEAT_TAG: beat}
+    if not held:
+        cell_lock.check_holder(tags, "cell x", now=1_000_000.0)
+        return
+    with pytest.raises(CellBusy) as err:
+        cell_lock.check_holder(tags, "cell x", now=1_000_000.0)
+    message = str(err.value)
+    assert "\n" not in message and "process 4242 on host elsewhere" in message
+    if beat == "1000600":
+        assert "(last write dated 10 min ahead of this host's clock;" in message
+    else:
+        assert re.search(r"\(last write \d+ min ago;", message)
 
 
 @pytest.mark.slow

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import fcntl
 import hashlib
+import math
 import os
 import socket
 import tempfile
@@ -92,11 +93,21 @@ def check_holder(
             raise CellBusy(f"{what} is being trained by process {pid} on this host")
         return
     try:
-        silent = (now or time.time()) - float(tags.get(HEARTBEAT_TAG, "0"))
+        beat = float(tags.get(HEARTBEAT_TAG, "0"))
     except ValueError:
         return
+    if not math.isfinite(beat):  # damaged, as a tag that is not a number at all
+        return
+    silent = (now or time.time()) - beat
     if silent < stale_s:
+        # a heartbeat ahead of this host's clock (clock skew between hosts) is waited for
+        # until it is stale_s in the past, as any other
+        last = (
+            f"last write {silent / 60:.0f} min ago"
+            if silent >= 0
+            else f"last write dated {-silent / 60:.0f} min ahead of this host's clock"
+        )
         raise CellBusy(
-            f"{what} is being trained by process {pid} on host {host} (last write "
-            f"{silent / 60:.0f} min ago; taken over after {stale_s / 60:.0f} min of silence)"
+            f"{what} is being trained by process {pid} on host {host} ({last}; taken over "
+            f"after {stale_s / 60:.0f} min of silence)"
         )
