@@ -13,6 +13,7 @@ import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -48,6 +49,7 @@ class ModelEntry:
     run_id: str
     seed: int
     game: str  # the run's ``game`` param: the range of its scores, whether the paper compares
+    run_data: Any  # the run's ``RunData`` (metrics, params, tags), read once for Table 1
     rewards: np.ndarray = field(default_factory=lambda: np.zeros(0))
     actions: ActionStats = field(default_factory=lambda: ActionStats())
     eval_seconds: float | None = None  # None: read from the cache
@@ -55,7 +57,7 @@ class ModelEntry:
 
 def find_models(client, study: str) -> list[ModelEntry]:
     """Every registered version of the study's models (``registry.find_study_models``), in
-    the order of METHODS, then by seed and version, each with its run's game; a ReportError
+    the order of METHODS, then by seed and version, each with its run's data; a ReportError
     (one line) for a version whose seed tag is not a seed."""
     from pongexp.tracking.registry import find_study_models
 
@@ -68,6 +70,7 @@ def find_models(client, study: str) -> list[ModelEntry]:
                 f"model {version.name} version {version.version}: tag pongexp.seed "
                 f"{str(tag)[:20]!r} is not a seed"
             )
+        data = client.get_run(version.run_id).data
         out.append(
             ModelEntry(
                 method=LABELS[method],
@@ -75,7 +78,8 @@ def find_models(client, study: str) -> list[ModelEntry]:
                 version=version.version,
                 run_id=version.run_id,
                 seed=seed,
-                game=client.get_run(version.run_id).data.params.get("game", "pong"),
+                game=data.params.get("game", "pong"),
+                run_data=data,
             )
         )
     order = list(LABELS.values())
@@ -93,8 +97,7 @@ def _read_cached(
     from pongexp.tracking.untrusted import check_test_games, read_json
 
     cached = read_json(path, label, MAX_JSON_BYTES, ReportError)
-    check_test_games(cached, games=games, game=game, label=label, error=ReportError)
-    if "action_steps" not in cached:
+    if not check_test_games(cached, games=games, game=game, label=label, error=ReportError):
         return None
     actions = ActionStats(
         np.array(cached["action_steps"], dtype=np.int64),

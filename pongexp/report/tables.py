@@ -34,8 +34,7 @@ def training_table(client, models: list[ModelEntry]) -> tuple[pd.DataFrame, pd.D
     on), and their mean per method."""
     rows = []
     for m in models:
-        data = client.get_run(m.run_id).data
-        met, tags = data.metrics, data.tags
+        met, tags = m.run_data.metrics, m.run_data.tags
         history = client.get_metric_history(m.run_id, "steps_per_second")
         rates = _finite(m, "steps_per_second", [h.value for h in history], counts=True)
         rate = float(np.median(rates)) if len(rates) else float("nan")

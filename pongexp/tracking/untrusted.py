@@ -47,13 +47,14 @@ def read_format_json(
 
 def check_test_games(
     data: Any, *, games: int, game: str, label: str, error: type[Exception]
-) -> None:
-    """Raise ``error`` (one line starting with ``label``) unless ``data``, the content of a
-    cached test-games file (``eval/test_rewards-G{games}-S{seed}.json``), holds ``rewards``,
-    ``games`` finite numbers (within -21..21 on Pong), and the games' action statistics where
-    it has them: ``action_steps`` and ``action_changes``, ``games`` counts each (changes fewer
-    than steps), and ``action_counts``, one row per game of 1 to 18 counts that sum to its
-    steps. ``data`` without any ``action_*`` key predates them and passes on its rewards."""
+) -> bool:
+    """Whether ``data``, the content of a cached test-games file
+    (``eval/test_rewards-G{games}-S{seed}.json``), holds action statistics. Raise ``error``
+    (one line starting with ``label``) unless it holds ``rewards``, ``games`` finite numbers
+    (within -21..21 on Pong), and the games' action statistics where it has them:
+    ``action_steps`` and ``action_changes``, ``games`` counts each (changes fewer than steps),
+    and ``action_counts``, one row per game of 1 to 18 counts that sum to its steps. ``data``
+    without any ``action_*`` key predates them and passes on its rewards (False)."""
     rewards = data.get("rewards") if isinstance(data, dict) else None
     if not isinstance(rewards, list) or len(rewards) != games:
         raise error(f"{label} does not hold a list of {games} rewards")
@@ -61,7 +62,7 @@ def check_test_games(
         raise error(f"{label} holds a reward that no game can give")
     keys = ("action_steps", "action_changes", "action_counts")
     if not any(k in data for k in keys):
-        return
+        return False
     steps, changes, counts = (data.get(k) for k in keys)
     if not all(isinstance(v, list) and len(v) == games for v in (steps, changes, counts)):
         raise error(f"{label}: action statistics are not {games} games each")
@@ -77,3 +78,4 @@ def check_test_games(
             and sum(row) == s
         ):
             raise error(f"{label}: a game's action statistics do not add up")
+    return True
