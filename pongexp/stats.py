@@ -3,12 +3,14 @@
 The paper's comparison is a one-sided Mann-Whitney U test between each pair of methods, with
 the direction chosen by the sample means and a Bonferroni-corrected threshold (0.05 / 6 for four
 methods). Holm's step-down correction, effect sizes, smoothing (EWMA), the interquartile mean and
-a stratified bootstrap confidence interval complete the set.
+two bootstrap confidence intervals (over the games of given models, and over seeds and games)
+complete the set.
 """
 
 from __future__ import annotations
 
 import itertools
+import math
 from collections.abc import Mapping, Sequence
 from typing import Any, Literal
 
@@ -264,6 +266,50 @@ def stratified_bootstrap_ci(
     )
     ci = res.confidence_interval
     return point, float(ci.low), float(ci.high)
+
+
+def seed_bootstrap_ci(
+    groups: Sequence[Any],
+    statistic: Literal["mean", "iqm"] = "mean",
+    n_resamples: int = 2000,
+    confidence: float = 0.95,
+    seed: int = 0,
+) -> tuple[float, float, float]:
+    """Two-stage percentile-bootstrap CI of ``statistic`` over the pooled groups.
+
+    ``groups`` are one array of test-game rewards per seed. Each resample draws as many groups
+    as there are, with replacement, then each drawn group's values with replacement, and
+    computes the statistic over the pooled draws. Where ``stratified_bootstrap_ci`` holds the
+    trained models fixed, this asks what another set of seeds could give, so the spread between
+    seeds widens it. With few seeds it is coarse and a little narrow: the variance it gives the
+    mean of k seeds is (k - 1) / k of the usual estimate.
+
+    Returns ``(point, low, high)``, ``point`` the statistic of the pooled data; with one group
+    the spread between seeds is unknown and ``low`` and ``high`` are NaN.
+    """
+    fn = _stat_fn(statistic)
+    strata = [np.asarray(g, dtype=float).ravel() for g in groups]
+    strata = [g for g in strata if g.size]
+    if not strata:
+        raise ValueError("no data in groups")
+    point = float(fn(np.concatenate(strata)))
+    k = len(strata)
+    if k < 2:
+        return point, math.nan, math.nan
+    rng = np.random.default_rng(seed)
+    picks = rng.integers(k, size=(n_resamples, k))
+    if len({g.size for g in strata}) == 1:  # the usual case, as many games per seed: at once
+        data, n = np.stack(strata), strata[0].size
+        games = rng.integers(n, size=(n_resamples, k, n))
+        draws = fn(data[picks[..., None], games].reshape(n_resamples, k * n), axis=-1)
+    else:
+        draws = np.empty(n_resamples)
+        for r, row in enumerate(picks):
+            pooled = [strata[j][rng.integers(strata[j].size, size=strata[j].size)] for j in row]
+            draws[r] = fn(np.concatenate(pooled))
+    alpha = (1.0 - confidence) / 2.0
+    low, high = np.quantile(draws, [alpha, 1.0 - alpha])
+    return point, float(low), float(high)
 
 
 def probability_of_improvement(x: Any, y: Any) -> float:

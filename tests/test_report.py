@@ -67,6 +67,7 @@ def test_report_files_tables_and_html(models, tmp_path):
         assert row.hours_at_median_rate == pytest.approx(row.steps / row.steps_per_s / 3600)
     assert all(len(m.rewards) == 4 for m in r.models)
     assert len(r.ci) == 4 and (r.ci["mean_ci_low"] <= r.ci["mean"]).all()
+    assert r.ci[["mean_seed_ci_low", "iqm_seed_ci_high"]].isna().all(axis=None)  # one seed each
     assert any("per-seed" in n for n in r.notes)  # one seed: said, not silently skipped
     # each model's own games: one row per model, its figures those of its rewards
     assert len(r.per_model) == 4

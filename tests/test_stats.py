@@ -19,6 +19,7 @@ from pongexp.stats import (
     pairwise_tests,
     per_seed_tests,
     probability_of_improvement,
+    seed_bootstrap_ci,
     stratified_bootstrap_ci,
 )
 
@@ -125,9 +126,13 @@ def test_beside_the_paper_puts_each_methods_figures_beside_the_studys():
                 "mean": -i,
                 "mean_ci_low": -i - 1,
                 "mean_ci_high": -i + 1,
+                "mean_seed_ci_low": -i - 5,
+                "mean_seed_ci_high": -i + 5,
                 "iqm": -i,
                 "iqm_ci_low": -i - 2,
                 "iqm_ci_high": -i + 2,
+                "iqm_seed_ci_low": -i - 6,
+                "iqm_seed_ci_high": -i + 6,
             }
             for i, m in enumerate(["DQN", "SARSA+LSTM", "SARSA+GRU"])
         ]
@@ -149,6 +154,8 @@ def test_beside_the_paper_puts_each_methods_figures_beside_the_studys():
     assert (df.loc["SARSA+LSTM", "mean"], df.loc["SARSA+LSTM", "steps"]) == (-1, 6e5)
     assert df.loc["SARSA+LSTM", "wall_hours"] == 5.0 and df.loc["SARSA+LSTM", "iqm_ci_low"] == -3
     assert df.loc["SARSA+LSTM", "hours_at_median_rate"] == 3.0
+    assert df.loc["SARSA+LSTM", "mean_seed_ci_low"] == -6
+    assert df.loc["SARSA+LSTM", "iqm_seed_ci_high"] == 5
 
 
 def test_mann_whitney_equal_means_picks_x():
@@ -372,3 +379,55 @@ def test_bootstrap_bad_input():
         stratified_bootstrap_ci([], "mean")
     with pytest.raises(ValueError):
         stratified_bootstrap_ci([[1.0, 2.0]], "median")
+
+
+# --- two-stage (seed) bootstrap --------------------------------------------------------------
+
+
+def test_seed_bootstrap_by_hand():
+    # Two constant seeds, 0 and 10: the two seeds drawn are (0, 0), (10, 10) with probability
+    # 1/4 each and one of each with 1/2, so the resampled mean is 0, 10 or 5: CI [0, 10].
+    assert seed_bootstrap_ci([[0.0] * 3, [10.0] * 3]) == (5.0, 0.0, 10.0)
+    # Unequal sizes pool the games: one of each gives (2 * 0 + 4 * 10) / 6, the point too.
+    # The IQM of 0, 0, 10, 10, 10, 10 is 7.5 (the middle four); all of one seed: 0 or 10.
+    assert seed_bootstrap_ci([[0.0] * 2, [10.0] * 4], "iqm") == (7.5, 0.0, 10.0)
+    point, low, high = seed_bootstrap_ci([[0.0] * 2, [10.0] * 4])
+    assert (point, low, high) == (pytest.approx(40 / 6), 0.0, 10.0)
+
+
+def test_seed_bootstrap_widens_with_the_spread_between_seeds():
+    rng = np.random.default_rng(5)
+    apart = [rng.normal(mu, 1.0, 100) for mu in (-10.0, 0.0, 10.0)]
+    _, s_low, s_high = stratified_bootstrap_ci(apart)
+    _, low, high = seed_bootstrap_ci(apart)
+    assert s_high - s_low < 1.0 and -8.0 > low > -10.5 and 8.0 < high < 10.5
+    # seeds alike (the same games thrice): no spread between seeds to add
+    alike = [apart[1]] * 3
+    _, s_low, s_high = stratified_bootstrap_ci(alike, n_resamples=4000)
+    _, low, high = seed_bootstrap_ci(alike, n_resamples=4000)
+    assert high - low == pytest.approx(s_high - s_low, rel=0.15)
+
+
+def test_seed_bootstrap_covers_the_methods_mean_where_the_game_bootstrap_does_not():
+    # Each simulated study: 5 seeds whose true means spread (sd 3) around the method's mean 0,
+    # 100 games each (sd 1). CIs over the games of these models miss the method's mean.
+    rng = np.random.default_rng(11)
+    seed_hits = game_hits = 0
+    for i in range(100):
+        groups = [rng.normal(rng.normal(0.0, 3.0), 1.0, 100) for _ in range(5)]
+        _, low, high = seed_bootstrap_ci(groups, n_resamples=400, seed=i)
+        seed_hits += low <= 0.0 <= high
+        _, low, high = stratified_bootstrap_ci(groups, n_resamples=400, seed=i)
+        game_hits += low <= 0.0 <= high
+    assert seed_hits >= 75 and game_hits <= 25
+
+
+def test_seed_bootstrap_one_seed_and_bad_input():
+    point, low, high = seed_bootstrap_ci([[1.0, 2.0, 3.0]])
+    assert point == 2.0 and np.isnan(low) and np.isnan(high)
+    two = list(np.random.default_rng(0).normal(size=(2, 10)))
+    assert seed_bootstrap_ci(two) == seed_bootstrap_ci(two) != seed_bootstrap_ci(two, seed=1)
+    with pytest.raises(ValueError):
+        seed_bootstrap_ci([[], []])
+    with pytest.raises(ValueError):
+        seed_bootstrap_ci([[1.0], [2.0]], "median")

@@ -81,8 +81,11 @@ def _sections(report: Report) -> list[tuple[str, str, pd.DataFrame | None, str |
             None,
         ),
         (
-            "Mean and IQM with 95% stratified bootstrap CIs",
-            "Resampling games within each seed's model (scipy.stats.bootstrap, percentile).",
+            "Mean and IQM with 95% bootstrap CIs",
+            "ci: resampling the games within each seed's model (scipy.stats.bootstrap, "
+            "percentile), how sure the figure is for these trained models. seed_ci: resampling "
+            "the seeds, then each drawn seed's games (two-stage, percentile), what another set "
+            "of seeds could give; empty with one seed, coarse with few.",
             report.ci,
             None,
         ),
@@ -90,8 +93,9 @@ def _sections(report: Report) -> list[tuple[str, str, pd.DataFrame | None, str |
             "Beside the paper: its Table 1 and test means",
             "The paper's figures (one seed per method, 100 test games, hours on one GTX 1650 "
             "Ti) beside the study's: the mean and IQM of the pooled test games with their 95% "
-            "CIs; agent steps, wall hours and the hours the steps take at the run's median "
-            "rate (without pauses), as means over seeds (where they ran: Table 1).",
+            "CIs over games (ci) and over seeds (seed_ci); agent steps, wall hours and the "
+            "hours the steps take at the run's median rate (without pauses), as means over "
+            "seeds (where they ran: Table 1).",
             report.paper,
             None,
         ),
@@ -268,6 +272,8 @@ def print_tables(report: Report) -> None:
                 "mean",
                 "mean_ci_low",
                 "mean_ci_high",
+                "mean_seed_ci_low",
+                "mean_seed_ci_high",
                 "paper_hours",
                 "hours_at_median_rate",
             ],

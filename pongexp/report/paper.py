@@ -31,7 +31,8 @@ PAPER_TESTS = [
 
 def beside_the_paper(ci: pd.DataFrame, table1_mean: pd.DataFrame) -> pd.DataFrame:
     """Per method the paper ran: its test mean, steps and hours beside the study's (pooled test
-    games with their CIs; steps, wall hours and hours at the median rate as means over seeds)."""
+    games with their CIs over games and over seeds; steps, wall hours and hours at the median
+    rate as means over seeds)."""
     train = table1_mean.set_index("method")
     rows = []
     for row in ci.itertuples():
@@ -45,9 +46,13 @@ def beside_the_paper(ci: pd.DataFrame, table1_mean: pd.DataFrame) -> pd.DataFram
                 "mean": row.mean,
                 "mean_ci_low": row.mean_ci_low,
                 "mean_ci_high": row.mean_ci_high,
+                "mean_seed_ci_low": row.mean_seed_ci_low,
+                "mean_seed_ci_high": row.mean_seed_ci_high,
                 "iqm": row.iqm,
                 "iqm_ci_low": row.iqm_ci_low,
                 "iqm_ci_high": row.iqm_ci_high,
+                "iqm_seed_ci_low": row.iqm_seed_ci_low,
+                "iqm_seed_ci_high": row.iqm_seed_ci_high,
                 "paper_steps": steps,
                 "steps": train.loc[row.method, "steps"],
                 "paper_hours": hours,

@@ -97,14 +97,18 @@ def run_curves(client, models: list[ModelEntry]) -> dict[str, list[RunCurve]]:
 
 
 def confidence_table(models: list[ModelEntry], *, n_resamples: int = 2000) -> pd.DataFrame:
-    """Mean and IQM of test rewards per method with stratified (by seed) bootstrap 95% CIs."""
+    """Mean and IQM of test rewards per method with two bootstrap 95% CIs: ``ci`` resamples the
+    games within each seed's model (these trained models), ``seed_ci`` the seeds and then their
+    games (another set of seeds; empty with one seed)."""
     rows = []
     for method in dict.fromkeys(m.method for m in models):
         groups = [m.rewards for m in models if m.method == method]
         row = {"method": method, "seeds": len(groups), "games": int(sum(map(len, groups)))}
         for st in ("mean", "iqm"):
             point, lo, hi = stats.stratified_bootstrap_ci(groups, st, n_resamples=n_resamples)
+            _, seed_lo, seed_hi = stats.seed_bootstrap_ci(groups, st, n_resamples=n_resamples)
             row |= {st: point, f"{st}_ci_low": lo, f"{st}_ci_high": hi}
+            row |= {f"{st}_seed_ci_low": seed_lo, f"{st}_seed_ci_high": seed_hi}
         rows.append(row)
     return pd.DataFrame(rows)
 
