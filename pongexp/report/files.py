@@ -262,7 +262,19 @@ def print_tables(report: Report) -> None:
                 "prob_improvement",
             ],
         ),
-        "Mean / IQM with 95% bootstrap CIs": (report.ci, None),
+        "Mean / IQM with 95% bootstrap CIs (all columns: ci.csv)": (
+            report.ci,
+            [
+                "method",
+                "seeds",
+                "mean",
+                "mean_ci_low",
+                "mean_ci_high",
+                "mean_seed_ci_low",
+                "mean_seed_ci_high",
+                "iqm",
+            ],
+        ),
         "Table 1 (mean over seeds)": (report.table1_mean, None),
         "Beside the paper (all columns: paper.csv)": (
             report.paper,
