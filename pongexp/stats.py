@@ -216,6 +216,15 @@ def _stat_fn(statistic: str):
     raise ValueError(f"statistic must be 'mean' or 'iqm', got {statistic!r}")
 
 
+def _strata(groups: Sequence[Any]) -> list[np.ndarray]:
+    """The non-empty groups as flat float arrays; ``ValueError`` if there are none."""
+    strata = [np.asarray(g, dtype=float).ravel() for g in groups]
+    strata = [g for g in strata if g.size]
+    if not strata:
+        raise ValueError("no data in groups")
+    return strata
+
+
 def stratified_bootstrap_ci(
     groups: Sequence[Any],
     statistic: Literal["mean", "iqm"] = "mean",
@@ -236,10 +245,7 @@ def stratified_bootstrap_ci(
     Returns ``(point, low, high)`` where ``point`` is the statistic of the pooled data.
     """
     fn = _stat_fn(statistic)
-    strata = [np.asarray(g, dtype=float).ravel() for g in groups]
-    strata = [g for g in strata if g.size]
-    if not strata:
-        raise ValueError("no data in groups")
+    strata = _strata(groups)
     pooled = np.concatenate(strata)
     point = float(fn(pooled))
     constant = [bool(np.all(g == g[0])) for g in strata]
@@ -288,10 +294,7 @@ def seed_bootstrap_ci(
     the spread between seeds is unknown and ``low`` and ``high`` are NaN.
     """
     fn = _stat_fn(statistic)
-    strata = [np.asarray(g, dtype=float).ravel() for g in groups]
-    strata = [g for g in strata if g.size]
-    if not strata:
-        raise ValueError("no data in groups")
+    strata = _strata(groups)
     point = float(fn(np.concatenate(strata)))
     k = len(strata)
     if k < 2:
