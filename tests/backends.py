@@ -8,6 +8,7 @@ import socket
 import subprocess
 import sys
 import time
+import urllib.parse
 import urllib.request
 import uuid
 from contextlib import contextmanager
@@ -21,21 +22,24 @@ PG = os.environ.get("PONGEXP_TEST_PG", "postgresql://postgres@127.0.0.1:5432").r
 # how long an mlflow server may take to answer /health: 15-30 s on a quiet 2-core machine,
 # over 60 s while the other test worker trains
 SERVER_START_S = 240
-# the settings the README gives an mlflow server on PostgreSQL, and the most connections it
-# then holds: a pool of 1 + 2 for each of its two stores (tracking, registry), no job runner
+# the settings the README gives an mlflow server on PostgreSQL (with `--workers 1`), no job runner
 SERVER_POOL = {
     "MLFLOW_SQLALCHEMYSTORE_POOL_SIZE": "1",
     "MLFLOW_SQLALCHEMYSTORE_MAX_OVERFLOW": "2",
     "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false",
 }
-SERVER_CONNECTIONS = 6
+# the most connections such a server then holds, for its two stores (tracking, registry): the
+# `mlflow server` process keeps the one pooled connection each store opened when it created
+# them, before it started uvicorn; the one uvicorn worker a pool of 1 + 2 for each store
+STORES = 2
+SERVER_CONNECTIONS = STORES * 1 + STORES * (1 + 2)
 
 
 @dataclass
 class Stores:
     storage: str
     tracking_uri: str
-    databases: tuple[str, ...] = ()  # PostgreSQL: the Optuna and MLflow databases' names
+    server_pid: int = 0  # PostgreSQL: the process of the mlflow server
 
 
 def _admin(sql: str) -> None:
@@ -75,6 +79,12 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+@dataclass
+class Server:
+    url: str
+    pid: int  # the `mlflow server` process; its uvicorn worker is a child
+
+
 @contextmanager
 def mlflow_server(backend_uri: str, artifacts: Path):
     """``mlflow server`` on a free loopback port, backed by ``backend_uri``, serving artifacts."""
@@ -104,7 +114,7 @@ def mlflow_server(backend_uri: str, artifacts: Path):
     url = f"http://127.0.0.1:{port}"
     try:
         wait_for_server(url, proc, Path(log.name))
-        yield url
+        yield Server(url, proc.pid)
     finally:
         proc.terminate()
         try:
@@ -142,19 +152,50 @@ def stores(kind: str, tmp_path: Path):
         yield Stores(f"journal:{journal}", f"sqlite:///{db}")
         return
     with database() as optuna_db, database() as mlflow_db:
-        with mlflow_server(mlflow_db, tmp_path / "artifacts") as url:
-            names = tuple(db.rsplit("/", 1)[1] for db in (optuna_db, mlflow_db))
-            yield Stores(optuna_db, url, names)
+        with mlflow_server(mlflow_db, tmp_path / "artifacts") as server:
+            yield Stores(optuna_db, server.url, server.pid)
 
 
-def connections(databases: tuple[str, ...]) -> dict[str, int]:
-    """How many server connections each database has now (``pg_stat_activity``)."""
-    import psycopg
-
-    with psycopg.connect(f"{PG}/postgres", autocommit=True, connect_timeout=10) as conn:
-        rows = conn.execute(
-            "SELECT datname, count(*) FROM pg_stat_activity WHERE datname = ANY(%s) "
-            "GROUP BY datname",
-            (list(databases),),
-        ).fetchall()
-    return {name: 0 for name in databases} | dict(rows)
+def held_connections(root_pid: int) -> int:
+    """How many connections to the PostgreSQL server at ``PG`` the process ``root_pid`` and its
+    descendants hold now, read from /proc on their side: a connection they have closed is not
+    counted, though pg_stat_activity lists its backend until that has exited."""
+    port = urllib.parse.urlsplit(PG).port or 5432
+    children: dict[int, list[int]] = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            # the command name, in parentheses, may hold spaces: fields after the last ")"
+            ppid = int(stat.read_text().rsplit(")", 1)[1].split()[1])
+        except (OSError, IndexError, ValueError):
+            continue  # exited meanwhile
+        children.setdefault(ppid, []).append(int(stat.parent.name))
+    tree, todo = [], [root_pid]
+    while todo:
+        pid = todo.pop()
+        tree.append(pid)
+        todo += children.get(pid, [])
+    sockets = set()
+    for pid in tree:
+        try:
+            fds = list(Path(f"/proc/{pid}/fd").iterdir())
+        except OSError:
+            continue
+        for fd in fds:
+            try:
+                target = os.readlink(fd)
+            except OSError:
+                continue
+            if target.startswith("socket:["):
+                sockets.add(target[8:-1])
+    held = 0
+    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+        try:
+            rows = Path(table).read_text().splitlines()[1:]
+        except OSError:
+            continue
+        for row in rows:
+            f = row.split()
+            # remote address "HEX:PORT", state 01 = ESTABLISHED, then the socket's inode
+            if int(f[2].rsplit(":", 1)[1], 16) == port and f[3] == "01" and f[9] in sockets:
+                held += 1
+    return held

@@ -5,11 +5,12 @@ from __future__ import annotations
 import os
 import signal
 import subprocess
+import threading
 import time
 
 import optuna
 import pytest
-from backends import SERVER_CONNECTIONS, connections, stores
+from backends import SERVER_CONNECTIONS, database, held_connections, mlflow_server, stores
 from conftest import pongexp_cmd
 from mlflow.tracking import MlflowClient
 from optuna.trial import TrialState
@@ -194,11 +195,10 @@ def test_kill_9_of_a_worker_and_sigterm_to_the_grid_then_grid_again_finishes(bac
 @pytest.mark.postgres
 def test_a_grid_of_four_workers_stays_within_the_connection_bound(tmp_path):
     # every process of a grid holds at most CONNECTIONS_PER_PROCESS to the Optuna database,
-    # and the mlflow server its pool; sampled from pg_stat_activity while the grid runs
+    # and the mlflow server its pools; sampled from /proc while the grid runs
     study = write_study(tmp_path)
     workers = 4
     with stores("postgres", tmp_path) as s:
-        optuna_db, mlflow_db = s.databases
         proc = subprocess.Popen(
             grid_cmd(study, s, workers=workers),
             cwd=tmp_path,
@@ -207,21 +207,58 @@ def test_a_grid_of_four_workers_stays_within_the_connection_bound(tmp_path):
             stderr=subprocess.STDOUT,
             text=True,
         )
-        peak = {optuna_db: 0, mlflow_db: 0}
+        optuna, server = 0, 0
         t0 = time.time()
         while proc.poll() is None and time.time() - t0 < 600:
-            for name, count in connections(s.databases).items():
-                peak[name] = max(peak[name], count)
+            optuna = max(optuna, held_connections(proc.pid))
+            server = max(server, held_connections(s.server_pid))
             time.sleep(0.1)
         out = proc.communicate(timeout=60)[0]
     assert proc.returncode == 0, out[-3000:]
     print(
-        f"grid of {workers} workers: peak {peak[optuna_db]} Optuna connections "
-        f"(bound {(workers + 1) * CONNECTIONS_PER_PROCESS}), {peak[mlflow_db]} MLflow server "
+        f"grid of {workers} workers: peak {optuna} Optuna connections "
+        f"(bound {(workers + 1) * CONNECTIONS_PER_PROCESS}), {server} MLflow server "
         f"connections (bound {SERVER_CONNECTIONS})"
     )
-    assert 1 <= peak[optuna_db] <= (workers + 1) * CONNECTIONS_PER_PROCESS
-    assert 1 <= peak[mlflow_db] <= SERVER_CONNECTIONS
+    assert 1 <= optuna <= (workers + 1) * CONNECTIONS_PER_PROCESS
+    assert 1 <= server <= SERVER_CONNECTIONS
+
+
+@pytest.mark.postgres
+def test_an_mlflow_server_under_32_clients_stays_within_the_connection_bound(tmp_path):
+    # 32 threads log metrics and read registered models at once, more than the server's pools
+    # hold; its connections are sampled from /proc until every thread is done
+    clients = 32
+    with database() as backend, mlflow_server(backend, tmp_path / "artifacts") as server:
+        url = server.url
+        experiment = MlflowClient(url).create_experiment("load")
+        errors: list[BaseException] = []
+
+        def client(i: int) -> None:
+            try:
+                c = MlflowClient(url, url)
+                run_id = c.create_run(experiment).info.run_id
+                c.create_registered_model(f"m{i}")
+                for step in range(40):
+                    c.log_metric(run_id, "x", step, step=step)
+                    c.get_registered_model(f"m{i}")
+            except BaseException as e:  # noqa: BLE001 - reported by the main thread
+                errors.append(e)
+
+        threads = [threading.Thread(target=client, args=(i,)) for i in range(clients)]
+        for t in threads:
+            t.start()
+        peak = 0
+        while any(t.is_alive() for t in threads):
+            peak = max(peak, held_connections(server.pid))
+            time.sleep(0.05)
+        for t in threads:
+            t.join()
+        history = MlflowClient(url).search_runs([experiment], max_results=clients)
+    assert not errors, errors[0]
+    print(f"mlflow server, {clients} clients: peak {peak} connections (bound {SERVER_CONNECTIONS})")
+    assert len(history) == clients
+    assert 1 <= peak <= SERVER_CONNECTIONS
 
 
 def _has_experiment(s):
