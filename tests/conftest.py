@@ -7,6 +7,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 from collections.abc import Callable
 from pathlib import Path
 
@@ -55,6 +56,28 @@ def bf16_in_hardware(monkeypatch, present: bool) -> None:
 
     for name in CPU_BF16_CHECKS:
         monkeypatch.setattr(torch.cpu, name, lambda: present, raising=False)
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _temporary_files_in_the_suite(tmp_path_factory):
+    """The temporary files of the code under test (cell locks, MLflow's database init locks),
+    in this process and the commands it starts, go to the suite's own folder, not the host's
+    temporary folder; torch inductor's compile cache stays where it was, shared across runs."""
+    # codecache fixes its precompiled headers' folder when imported, the rest of the cache is
+    # looked up at each compile
+    import torch._inductor.codecache  # noqa: F401
+    from torch._inductor.runtime.cache_dir_utils import default_cache_dir
+
+    os.environ.setdefault("TORCHINDUCTOR_CACHE_DIR", default_cache_dir())
+    folder = str(tmp_path_factory.mktemp("tmp"))
+    saved = os.environ.get("TMPDIR"), tempfile.tempdir
+    os.environ["TMPDIR"], tempfile.tempdir = folder, folder
+    yield
+    if saved[0] is None:
+        os.environ.pop("TMPDIR")
+    else:
+        os.environ["TMPDIR"] = saved[0]
+    tempfile.tempdir = saved[1]
 
 
 @pytest.fixture(scope="session")
