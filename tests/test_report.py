@@ -6,6 +6,7 @@ import subprocess
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import pytest
 import scipy.stats
 from conftest import REPO, headless_chromium, pongexp_cmd
@@ -13,7 +14,7 @@ from conftest import REPO, headless_chromium, pongexp_cmd
 from pongexp.config import load_study
 from pongexp.report import build as rep
 from pongexp.report.figures import plot_actions
-from pongexp.report.files import write
+from pongexp.report.files import markdown_table, write
 from pongexp.report.games import evaluate_model
 from pongexp.report.models import LABELS, ReportError
 from pongexp.report.tables import PONG_ACTIONS, run_curves
@@ -308,3 +309,11 @@ def test_action_plot_takes_seeds_that_played_alike():
     table = pd.DataFrame([row | {"NOOP": 1.0}])
     assert table["changes_per_step"][0] < table["seed_min"][0]
     assert plot_actions(table)[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_report_tables_write_large_counts_with_separators():
+    df = pd.DataFrame(
+        {"seed": [2], "steps": [500_005], "mean": [12.377], "u": [76_768.0], "reject": [True]}
+    )
+    row = markdown_table(df).splitlines()[2]
+    assert row == "| 2 | 500,005 | 12.377 | 76,768 | yes |"

@@ -25,8 +25,12 @@ def markdown_table(df: pd.DataFrame) -> str:
 
 
 def _fmt(v) -> str:
+    """A cell: yes / no, counts of 10,000 and more with separators (seeds and versions below
+    that stay as they are), floats to 3 decimals or 3 significant digits when small."""
     if isinstance(v, (bool, np.bool_)):
         return "yes" if v else "no"
+    if isinstance(v, (int, np.integer)):
+        return f"{v:,}" if abs(v) >= 10_000 else str(v)
     if isinstance(v, (float, np.floating)):
         if np.isnan(v):
             return ""
@@ -39,8 +43,8 @@ def _fmt(v) -> str:
 
 
 def _html_formatters(df: pd.DataFrame) -> dict:
-    """Format every float column of ``df`` the way the terminal tables do."""
-    return {c: _fmt for c in df.columns if pd.api.types.is_float_dtype(df[c])}
+    """Format every number and yes / no column of ``df`` the way the Markdown tables do."""
+    return {c: _fmt for c in df.columns if pd.api.types.is_numeric_dtype(df[c])}
 
 
 def _sections(report: Report) -> list[tuple[str, str, pd.DataFrame | None, str | None]]:
