@@ -60,6 +60,8 @@ def plot_runs(curves: dict[str, list[RunCurve]], alpha: float) -> bytes:
     cols = 2 if len(curves) > 1 else 1
     rows = max(1, -(-len(curves) // cols))
 
+    from matplotlib.ticker import FuncFormatter
+
     def draw(fig, axes) -> None:
         flat = axes.ravel()
         for ax, (method, runs) in zip(flat, curves.items(), strict=False):
@@ -70,6 +72,7 @@ def plot_runs(curves: dict[str, list[RunCurve]], alpha: float) -> bytes:
                 ax.plot(c.eval_steps, c.eval_means, "o-", color=color, ms=3, label=f"seed {c.seed}")
             ax.set_title(method)
             ax.set_xlabel("agent steps")
+            ax.xaxis.set_major_formatter(FuncFormatter(lambda x, _: f"{x / 1000:g}k" if x else "0"))
             ax.set_ylabel("reward")
             ax.set_ylim(-21.5, 21.5)
             ax.grid(alpha=0.3)
