@@ -256,10 +256,11 @@ def print_tables(report: Report) -> None:
         "Table 4: one-sided Mann-Whitney U (all columns: table4.csv)": (
             report.table4,
             [
-                "better",
-                "worse",
+                "a",
+                "b",
                 "mean_a",
                 "mean_b",
+                "better",
                 "p",
                 "reject_bonferroni",
                 "reject_holm",
