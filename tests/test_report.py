@@ -302,8 +302,6 @@ def test_a_run_metric_no_run_writes_is_one_line_before_any_game(
 def test_action_plot_takes_seeds_that_played_alike():
     # agents that lose every game alike: the pooled change rate comes out one rounding step
     # below the seeds' minimum, and matplotlib refuses a negative error bar
-    import pandas as pd
-
     rate = 0.1 + 0.2  # 0.30000000000000004
     row = {"method": "DQN", "changes_per_step": 0.3, "seed_min": rate, "seed_max": rate}
     table = pd.DataFrame([row | {"NOOP": 1.0}])
