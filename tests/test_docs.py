@@ -1,6 +1,7 @@
 """The documentation holds together: every relative link in README.md and docs/ resolves, every
 README section, docs page or top-level Markdown file a comment names exists, and every test
-that docs/bad-input.md names is a test of the suite."""
+that docs/bad-input.md names is a test of the suite; the README's Findings quote the published
+report in results/fast."""
 
 from __future__ import annotations
 
@@ -110,3 +111,52 @@ def test_every_test_that_bad_input_names_exists():
         defined |= set(re.findall(r"^def (test_\w+)", path.read_text(encoding="utf-8"), re.M))
     named = set(re.findall(r"`(test_\w+)`", page))
     assert named and named - defined == set()
+
+
+FINDINGS_ROWS = {
+    "DQN": "DQN",
+    "DQN+LSTM": "DQN+LSTM",
+    "SARSA": "Deep SARSA",
+    "SARSA+LSTM": "Deep SARSA+LSTM",
+}
+
+
+def findings() -> str:
+    return (REPO / "README.md").read_text().split("\n## Findings\n", 1)[1].split("\n## ", 1)[0]
+
+
+def test_the_readme_findings_table_quotes_the_published_report():
+    # every figure of a method's row is the one in results/fast, to two decimals
+    import pandas as pd
+
+    rows = {
+        line.split("|")[1].strip(): line
+        for line in findings().splitlines()
+        if line.startswith("| ") and not line.startswith(("| method", "| ---"))
+    }
+    paper = pd.read_csv(REPO / "results/fast/paper.csv").set_index("method")
+    per_model = pd.read_csv(REPO / "results/fast/per_model.csv")
+    assert set(rows) == set(FINDINGS_ROWS.values())
+    for method, label in FINDINGS_ROWS.items():
+        r = paper.loc[method]
+        figures = [r.paper_mean, *r[[c for c in paper.columns if c.startswith(("mean", "iqm"))]]]
+        figures += list(per_model[per_model.method == method].sort_values("seed")["mean"])
+        assert len(figures) == 14
+        for v in figures:
+            assert f"{v:+.2f}" in rows[label], (label, v)
+        steps = f"{r.steps:,.0f}, {r.wall_hours:.2f}, {r.hours_at_median_rate:.2f}"
+        assert steps in rows[label], (label, steps)
+
+
+def test_every_p_value_the_findings_quote_is_one_of_the_report():
+    import pandas as pd
+
+    tests = pd.concat(
+        [pd.read_csv(REPO / f"results/fast/{name}.csv") for name in ("table4", "paper_tests")]
+    )
+    known = [v for c in ("p", "paper_p") for v in tests[c].dropna()]
+    quoted = re.findall(r"p\s+=\s+([0-9.]+(?:e-\d+)?)", findings())
+    assert len(quoted) >= 8
+    for text in quoted:
+        digits = len(text.split("e")[0].replace(".", "").lstrip("0"))
+        assert any(float(f"{v:.{digits}g}") == float(text) for v in known), text
