@@ -8,6 +8,7 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
+import pandas as pd
 import pytest
 from conftest import REPO
 
@@ -122,13 +123,12 @@ FINDINGS_ROWS = {
 
 
 def findings() -> str:
+    """The README's Findings section."""
     return (REPO / "README.md").read_text().split("\n## Findings\n", 1)[1].split("\n## ", 1)[0]
 
 
 def test_the_readme_findings_table_quotes_the_published_report():
     # every figure of a method's row is the one in results/fast, to two decimals
-    import pandas as pd
-
     rows = {
         line.split("|")[1].strip(): line
         for line in findings().splitlines()
@@ -149,8 +149,6 @@ def test_the_readme_findings_table_quotes_the_published_report():
 
 
 def test_every_p_value_the_findings_quote_is_one_of_the_report():
-    import pandas as pd
-
     tests = pd.concat(
         [pd.read_csv(REPO / f"results/fast/{name}.csv") for name in ("table4", "paper_tests")]
     )
