@@ -314,3 +314,29 @@ def test_stop_after_starts_no_cell_and_a_second_grid_finishes(tmp_path):
         assert out.returncode == 0, out.stderr
         assert "all 1 cells are done" in out.stdout and "--stop-after reached" not in out.stdout
         assert [r.info.status for r in runs(s)[1]] == ["FINISHED"]
+
+
+def test_a_grid_that_changed_trains_its_new_cells_though_the_queue_holds_done_ones(tmp_path):
+    """The done cells of an earlier grid in the same queue are not the study's own: a grid
+    whose seed (or any [run] value) changed trains its new cells instead of saying all is done."""
+    study = write_study(tmp_path, algorithms='["dqn"]', memories='["none"]')
+    with stores("local", tmp_path) as s:
+
+        def grid() -> subprocess.CompletedProcess:
+            return subprocess.run(
+                grid_cmd(study, s, workers=1),
+                cwd=tmp_path,
+                env=env(),
+                capture_output=True,
+                text=True,
+                timeout=300,
+            )
+
+        assert grid().returncode == 0
+        study.write_text(study.read_text().replace("seed = [0]", "seed = [1]"))
+        out = grid()
+        assert out.returncode == 0, out.stdout + out.stderr
+        assert "0 of 1 cells done, 1 queued now" in out.stdout
+        assert "all 1 cells are done" in out.stdout and "nothing to do" not in out.stdout
+        finished = {r.data.params["seed"] for r in runs(s)[1] if r.info.status == "FINISHED"}
+        assert finished == {"0", "1"}

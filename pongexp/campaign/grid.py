@@ -168,6 +168,14 @@ def status_table(cell_queue) -> tuple[str, Counter]:
     return "\n".join(lines), count
 
 
+def done_of(cell_queue, keys: set[str]) -> int:
+    """How many of the cells ``keys`` are done: a queue also holds the cells of earlier grids
+    of the same study (another seed or [run] value), which are not this grid's."""
+    return sum(
+        cell.state == "done" and cell.key in keys for cell in workqueue.cell_states(cell_queue)
+    )
+
+
 def launch(
     study: StudyConfig,
     workers: int,
@@ -185,15 +193,16 @@ def launch(
     for cell in study.cells():  # local workers run every cell on this machine
         check_cell(cell)
     cell_queue, queued, recovered = prepare(study, storage, tracking_uri)
-    _, count = status_table(cell_queue)
-    total = len(study.cells())
+    own = {cell.cell_key for cell in study.cells()}
+    total = len(own)
     if recovered:
         print(f"re-queued {len(recovered)} cell(s) of dead workers: {', '.join(recovered)}")
-    if count["done"] == total:
+    done = done_of(cell_queue, own)
+    if done == total:
         print(f"{study.name}: all {total} cells are done; nothing to do")
         return 0
     print(
-        f"{study.name}: {count['done']} of {total} cells done, {queued} queued now; "
+        f"{study.name}: {done} of {total} cells done, {queued} queued now; "
         f"starting {workers} worker(s)",
         flush=True,
     )
@@ -205,10 +214,10 @@ def launch(
     except KeyboardInterrupt as e:
         print("grid interrupted: run the same command again to finish what is left")
         return interrupted_status(e)
-    text, count = status_table(cell_queue)
-    print(text)
-    if count["done"] == total:
+    print(status_table(cell_queue)[0])
+    done = done_of(cell_queue, own)
+    if done == total:
         print(f"{study.name}: all {total} cells are done")
         return 0
-    print(f"{study.name}: {total - count['done']} cell(s) not done; run the command again")
+    print(f"{study.name}: {total - done} cell(s) not done; run the command again")
     return 1

@@ -112,7 +112,8 @@ def gather(plan: CheckPlan, *, games: int, seed: int, tracking_uri: str | None, 
     client = mlflow_client(uri)
     models = []
     for arm, s in plan.studies.items():
-        found = find_models(client, s.name)
+        seeds = {c.seed for c in s.cells()}  # an earlier check's other seeds are not this one's
+        found = [m for m in find_models(client, s.name) if m.seed in seeds]
         for m in found:
             test_rewards(client, m, games=games, seed=seed, uri=uri, replay=False)
             how = "cached" if m.eval_seconds is None else f"played in {m.eval_seconds:.1f} s"
