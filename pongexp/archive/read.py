@@ -16,7 +16,7 @@ from typing import Any
 
 from pongexp.config import ConfigError, check_study_name, is_count, is_int, seed_of_tag
 from pongexp.tracking.store import TAG
-from pongexp.tracking.untrusted import check_test_games, read_format_json, read_json
+from pongexp.tracking.untrusted import check_test_games, read_format_json, read_json, read_yaml
 
 FORMAT = "pongexp-archive"
 FORMAT_VERSION = 1
@@ -277,20 +277,14 @@ def _cell_tags(tags: dict[str, str], study: str, label: str) -> None:
 
 
 def _check_model(folder: Path, label: str) -> None:
-    """The model folder holds a pongexp MLmodel and a policy that loads without unpickling."""
-    import yaml
-
+    """The model folder holds a pongexp MLmodel (whose python_function flavor, if any, is
+    pongexp's own) and a policy that loads without unpickling."""
     from pongexp.tracking.registry import FLAVOR_NAME, ModelLoadError, load_policy
 
     for name in MODEL_FILES:
         _file(folder, f"model/{name}", label)
     mlmodel = folder / "model" / "MLmodel"
-    if mlmodel.stat().st_size > MAX_JSON_BYTES:
-        raise ArchiveError(f"{label}: model/MLmodel is too large")
-    try:
-        spec = yaml.safe_load(mlmodel.read_text(encoding="utf-8"))
-    except (UnicodeDecodeError, yaml.YAMLError):
-        raise ArchiveError(f"{label}: model/MLmodel is not valid YAML") from None
+    spec = read_yaml(mlmodel, f"{label}: model/MLmodel", MAX_JSON_BYTES, ArchiveError)
     if not isinstance(spec, dict) or FLAVOR_NAME not in (spec.get("flavors") or {}):
         raise ArchiveError(f"{label}: model/MLmodel is not a model of the pongexp flavor")
     try:

@@ -272,16 +272,24 @@ def _already_here(client, exp_id: str, run: ArchivedRun) -> tuple[str, str] | No
 
 def _register(client, exp_id: str, run_id: str, run: ArchivedRun) -> str:
     """Register the archived model files as a new version of ``run.model_name``; the same
-    MLflow calls as ``registry.log_policy``, with the files as they are."""
+    MLflow calls as ``registry.log_policy``, with the files as they are, completed by
+    ``registry.complete_model`` (the python_function flavor of a model archived before it,
+    the input example)."""
     from mlflow.entities import LoggedModelOutput
 
-    from pongexp.tracking.registry import FLAVOR_NAME, register_version
+    from pongexp.tracking.registry import FLAVOR_NAME, complete_model, register_version
 
     logged = client.create_logged_model(
         exp_id, name="model", source_run_id=run_id, model_type=FLAVOR_NAME
     )
     client.log_outputs(run_id, [LoggedModelOutput(logged.model_id, step=0)])
-    client.log_model_artifacts(logged.model_id, str(run.folder / "model"))
+    with tempfile.TemporaryDirectory() as tmp:
+        model = Path(tmp) / "model"
+        model.mkdir()
+        for name in MODEL_FILES:
+            shutil.copyfile(run.folder / "model" / name, model / name)
+        complete_model(model, logged, run_id)
+        client.log_model_artifacts(logged.model_id, str(model))
     tags = {**run.model_tags, f"{TAG}run_id": run_id, IMPORTED_FROM: run.source_run_id}
     return register_version(client, run.model_name, logged, run_id, tags)
 

@@ -9,6 +9,11 @@ flavor) holding two files of data, never code:
 - ``policy.json``: the format, the network's shape (memory, obs_shape, n_actions), the
   SHA-256 of ``weights.pt`` and the run's metadata (env settings, study, seed ...).
 
+Its ``MLmodel`` also carries the ``python_function`` flavor, whose loader is
+``pongexp.tracking.pyfunc`` (code from pongexp, data from the model folder), so that
+``mlflow.pyfunc.load_model`` and ``mlflow models serve`` take it; a model whose ``MLmodel``
+names another loader, code or a pickled ``python_model`` is refused.
+
 Loading rebuilds ``pongexp.nets.QNetwork`` from ``policy.json``, loads the weights into it and
 wraps it in ``ExportedPolicy``: ``policy(obs, h, c) -> (q, h, c)``. Models of the earlier
 TorchScript format (an MLflow ``pytorch`` flavor, ``data/model.pth``) are refused: loading them
@@ -31,6 +36,8 @@ import torch
 
 from pongexp.agent.nets import ExportedPolicy, QNetwork
 from pongexp.config import is_int
+from pongexp.tracking.pyfunc import FLAVOR_NAME as PYFUNC_FLAVOR
+from pongexp.tracking.pyfunc import add_pyfunc_flavor, check_pyfunc_conf, input_example
 from pongexp.tracking.store import (
     TrackingError,
     first_line,
@@ -39,12 +46,13 @@ from pongexp.tracking.store import (
     quiet_mlflow,
     resolve_uri,
 )
-from pongexp.tracking.untrusted import read_format_json
+from pongexp.tracking.untrusted import read_format_json, read_yaml
 
 FORMAT = "pongexp-policy"
 FORMAT_VERSION = 1
 POLICY_FILE = "policy.json"
 WEIGHTS_FILE = "weights.pt"
+MLMODEL_FILE = "MLmodel"
 FLAVOR_NAME = "pongexp"
 MAX_POLICY_BYTES = 1 << 20  # policy.json is a few hundred bytes
 MAX_WEIGHTS_BYTES = 1 << 30  # the paper's net is ~2 MB
@@ -84,9 +92,19 @@ def save_policy(net: QNetwork, meta: dict[str, Any], path: str | Path) -> Path:
 def save_model(path: str, mlflow_model, net: QNetwork, meta: dict[str, Any], **_: Any) -> None:
     """The flavor's ``save_model`` (called by ``mlflow.models.Model.log``): the policy files
     plus an ``MLmodel`` that names them."""
+    save_policy(net, meta, path)
+    write_mlmodel(path, mlflow_model)
+
+
+def write_mlmodel(path: str | Path, mlflow_model) -> None:
+    """Write the ``MLmodel`` of the policy folder ``path`` (``policy.json`` and ``weights.pt``,
+    checked): the ``pongexp`` flavor, and the ``python_function`` flavor whose loader is
+    ``pongexp.tracking.pyfunc`` (code from pongexp, data from the folder), with the signature
+    and an input example."""
     from mlflow.models.model import MLMODEL_FILE_NAME
 
-    save_policy(net, meta, path)
+    label = str(path)
+    policy = _check_policy(label, Path(path) / POLICY_FILE)
     mlflow_model.add_flavor(
         FLAVOR_NAME,
         format=FORMAT,
@@ -95,6 +113,7 @@ def save_model(path: str, mlflow_model, net: QNetwork, meta: dict[str, Any], **_
         weights=WEIGHTS_FILE,
         torch_version=torch.__version__.split("+")[0],
     )
+    add_pyfunc_flavor(mlflow_model, path, policy)
     mlflow_model.save(str(Path(path) / MLMODEL_FILE_NAME))
 
 
@@ -121,7 +140,6 @@ def log_policy(tracker, net: QNetwork, meta: dict[str, Any]) -> str:
     returns the version number. A run registers once: a version of the run that exists (made
     before a crash) is returned as it is. Only the tracker's client is used (no global state)."""
     from mlflow.entities import LoggedModelOutput
-    from mlflow.models import Model
 
     from pongexp.tracking.run import cell_tags
 
@@ -134,20 +152,44 @@ def log_policy(tracker, net: QNetwork, meta: dict[str, Any]) -> str:
         tracker.exp_id, name="model", source_run_id=run_id, model_type=FLAVOR_NAME
     )
     client.log_outputs(run_id, [LoggedModelOutput(logged.model_id, step=0)])
-    mlflow_model = Model(
+    with tempfile.TemporaryDirectory() as tmp:
+        cpu = copy.deepcopy(net).cpu().float().eval()
+        save_model(str(Path(tmp) / "model"), logged_mlmodel(logged, run_id, meta), cpu, meta)
+        client.log_model_artifacts(logged.model_id, str(Path(tmp) / "model"))
+    return register_version(
+        client, name, logged, run_id, {**cell_tags(tracker.cfg), "pongexp.run_id": run_id}
+    )
+
+
+def logged_mlmodel(logged, run_id: str, meta: dict[str, Any]):
+    """The ``mlflow.models.Model`` of the logged model ``logged`` of run ``run_id``."""
+    from mlflow.models import Model
+
+    return Model(
         artifact_path=logged.artifact_location,
         model_uuid=logged.model_id,
         run_id=run_id,
         metadata=meta,
         model_id=logged.model_id,
     )
-    with tempfile.TemporaryDirectory() as tmp:
-        cpu = copy.deepcopy(net).cpu().float().eval()
-        save_model(str(Path(tmp) / "model"), mlflow_model, cpu, meta)
-        client.log_model_artifacts(logged.model_id, str(Path(tmp) / "model"))
-    return register_version(
-        client, name, logged, run_id, {**cell_tags(tracker.cfg), "pongexp.run_id": run_id}
-    )
+
+
+def complete_model(path: Path, logged, run_id: str) -> None:
+    """Make the checked policy folder ``path`` (``policy.json``, ``weights.pt`` and an
+    ``MLmodel`` of the pongexp flavor, as an archive holds it) a model MLflow loads as
+    ``python_function``: an ``MLmodel`` written before that flavor is written anew (for the
+    logged model ``logged`` of run ``run_id``); one with it is kept as it is and gets back its
+    input example, which an archive leaves out (blank observations, made from ``policy.json``)."""
+    from mlflow.models import Model
+    from mlflow.models.utils import _save_example
+
+    policy = _check_policy(str(path), path / POLICY_FILE)
+    _check_mlmodel(str(path), path / MLMODEL_FILE)
+    spec = read_yaml(path / MLMODEL_FILE, str(path), MAX_POLICY_BYTES, ModelLoadError)
+    if PYFUNC_FLAVOR in spec["flavors"]:
+        _save_example(Model(), input_example(policy), str(path))
+    else:
+        write_mlmodel(path, logged_mlmodel(logged, run_id, policy.get("meta", {})))
 
 
 def register_version(client, name: str, logged, run_id: str, tags: dict[str, str]) -> str:
@@ -283,6 +325,29 @@ def _check_policy(model_uri: str, path: Path) -> dict[str, Any]:
     return policy
 
 
+def _fetch_mlmodel(model_uri: str, source: str, dst: str, tracking_uri: str) -> Path | None:
+    """The model's ``MLmodel`` as a local path, or None if it has none (a bare policy folder:
+    MLflow cannot load it either)."""
+    try:
+        path = _fetch(model_uri, source, MLMODEL_FILE, dst, tracking_uri)
+    except ModelLoadError:
+        return None
+    return path if path.is_file() else None
+
+
+def _check_mlmodel(model_uri: str, path: Path | None) -> None:
+    """Refuse a model whose ``MLmodel`` would have MLflow run code: a ``python_function``
+    flavor with another loader module, code paths or a pickled ``python_model``. Read as data
+    (safe YAML) before anything else of the model is loaded."""
+    if path is None:
+        return
+    bad = f"cannot load model {model_uri!r}"
+    spec = read_yaml(path, f"{bad}: {MLMODEL_FILE}", MAX_POLICY_BYTES, ModelLoadError)
+    if not isinstance(spec, dict):
+        raise ModelLoadError(f"{bad}: {MLMODEL_FILE} is not a table")
+    check_pyfunc_conf(spec.get("flavors"), bad, ModelLoadError)
+
+
 def _load_weights(model_uri: str, path: Path, policy: dict[str, Any]) -> QNetwork:
     bad = f"cannot load model {model_uri!r}"
     if not path.is_file():
@@ -387,6 +452,7 @@ def load_policy(model_uri: str, tracking_uri: str | None = None) -> Policy:
     source = _source(model_uri, uri)
     with tempfile.TemporaryDirectory() as tmp:
         policy = _check_policy(model_uri, _fetch(model_uri, source, POLICY_FILE, tmp, uri))
+        _check_mlmodel(model_uri, _fetch_mlmodel(model_uri, source, tmp, uri))
         net = _load_weights(model_uri, _fetch(model_uri, source, WEIGHTS_FILE, tmp, uri), policy)
     meta = {
         **policy.get("meta", {}),

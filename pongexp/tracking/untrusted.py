@@ -1,5 +1,5 @@
-"""Reading small untrusted files (checkpoint pointers, ``policy.json``, cached test games):
-bounded and checked."""
+"""Reading small untrusted files (checkpoint pointers, ``policy.json``, ``MLmodel``, cached
+test games): bounded and checked."""
 
 from __future__ import annotations
 
@@ -22,6 +22,23 @@ def read_json(path: str | Path, label: str, max_bytes: int, error: type[Exceptio
         return json.loads(p.read_text(encoding="utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError):
         raise error(f"{label} is not valid JSON") from None
+
+
+def read_yaml(path: str | Path, label: str, max_bytes: int, error: type[Exception]) -> Any:
+    """The YAML value in ``path`` (plain data: ``yaml.safe_load`` builds no objects), read only
+    if it is a file of at most ``max_bytes``; anything else raises ``error`` with one line that
+    starts with ``label``."""
+    import yaml
+
+    p = Path(path)
+    if not p.is_file():
+        raise error(f"{label} is missing")
+    if p.stat().st_size > max_bytes:
+        raise error(f"{label} is too large")
+    try:
+        return yaml.safe_load(p.read_text(encoding="utf-8"))
+    except (UnicodeDecodeError, yaml.YAMLError):
+        raise error(f"{label} is not valid YAML") from None
 
 
 def read_format_json(
