@@ -16,7 +16,7 @@ import pytest
 import torch
 from conftest import REPO
 from mlflow.tracking import MlflowClient
-from test_bad_input import hostile_pickle
+from test_bad_input import hostile_pickle, set_pyfunc_flavor
 
 from pongexp.archive.write import IMPORTED_FROM, ArchiveError, export_study, import_archive
 from pongexp.config import load_study
@@ -173,6 +173,39 @@ def test_import_into_an_empty_store_recreates_runs_and_models(source, tmp_path, 
     assert {r.info.run_id for r in runs_of(uri_a).values()} == {r.info.run_id for r in old.values()}
 
 
+@pytest.mark.parametrize("archived", ["today", "before python_function"])
+def test_imported_models_load_through_mlflow_pyfunc(
+    source, tmp_path, empty_store, monkeypatch, archived
+):
+    """An imported model is a python_function model that predicts what load_policy plays,
+    also one archived before that flavor (its MLmodel is written anew at import)."""
+    import mlflow.pyfunc
+    import yaml
+
+    _, _, archive = source
+    if archived != "today":
+        archive = shutil.copytree(archive, tmp_path / "old")
+        for mlmodel in archive.glob("runs/*/model/MLmodel"):
+            spec = yaml.safe_load(mlmodel.read_text())
+            spec["flavors"] = {"pongexp": spec["flavors"]["pongexp"]}
+            for key in ("signature", "saved_input_example_info"):
+                spec.pop(key, None)
+            mlmodel.write_text(yaml.safe_dump(spec))
+    uri = empty_store(tmp_path / "b")
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)  # for MLflow's own load_model
+    assert import_archive(archive, uri, progress=lambda s: None) == (2, 0)
+    obs = torch.randint(0, 256, (3, 4, 80, 64), dtype=torch.uint8)
+    for version in MlflowClient(uri, uri).search_model_versions():
+        model_uri = f"models:/{version.name}/{version.version}"
+        zeros = torch.zeros(1, 3, 256)
+        with torch.no_grad():
+            q, _, _ = load_policy(model_uri, uri).module(obs, zeros, zeros)
+        model = mlflow.pyfunc.load_model(model_uri)
+        got = model.predict({"obs": obs.numpy()})
+        assert got["action"].tolist() == q.argmax(1).tolist()
+        assert model.input_example["obs"].shape == (1, 4, 80, 64)
+
+
 def assert_same_tree(left: Path, right: Path) -> None:
     cmp = filecmp.dircmp(left, right)
     stack = [cmp]
@@ -327,6 +360,17 @@ def _metric_key(name: str):
     return metric_key_mlflow_refuses
 
 
+def foreign_loader(archive: Path, tmp: Path) -> str:
+    set_pyfunc_flavor(_run_dir(archive) / "model", {"loader_module": "evil_loader"})
+    return "names the loader module 'evil_loader'"
+
+
+def pickled_python_model(archive: Path, tmp: Path) -> str:
+    conf = {"loader_module": "mlflow.pyfunc.model", "python_model": "python_model.pkl"}
+    set_pyfunc_flavor(_run_dir(archive) / "model", conf)
+    return "carries a pickled python_model"
+
+
 def _param_key(name: str):
     def param_key_mlflow_refuses(archive: Path, tmp: Path) -> str:
         _edit_json(_run_dir(archive) / "run.json", lambda r: r["params"].update({name: "1"}))
@@ -398,6 +442,8 @@ def _actions(edit, needle: str):
         bad_metric_record,
         newer_format,
         pickled_weights,
+        foreign_loader,
+        pickled_python_model,
         killed_run,
         orphan_trial,
         # what MLflow or the report would refuse later: once a traceback after the store

@@ -91,12 +91,116 @@ def new_format_model(folder: Path, marker: Path) -> Path:
     return folder
 
 
-@pytest.mark.parametrize("make", [old_format_model, new_format_model])
+def policy_folder(folder: Path) -> Path:
+    """A sound policy folder of today's format (random weights; an MLmodel of the pongexp and
+    python_function flavors), as ``registry.save_model`` writes it."""
+    from mlflow.models import Model
+
+    from pongexp.agent.nets import QNetwork
+    from pongexp.tracking.registry import save_model
+
+    net = QNetwork((4, 80, 64), 6, "none")
+    save_model(str(folder), Model(), net, {"study": "evil", "game": "pong"})
+    return folder
+
+
+def set_pyfunc_flavor(folder: Path, conf: dict) -> None:
+    """Replace the python_function flavor of ``folder``'s MLmodel by ``conf``."""
+    import yaml
+
+    spec = yaml.safe_load((folder / "MLmodel").read_text())
+    spec["flavors"]["python_function"] = {"python_version": "3.11.7", **conf}
+    (folder / "MLmodel").write_text(yaml.safe_dump(spec))
+
+
+def live_in_mlflow(folder: Path, marker: Path) -> None:
+    """Prove that ``mlflow.pyfunc.load_model(folder)`` in a child process creates ``marker``
+    (then remove it), so a test that finds no marker has been given a live payload."""
+    code = f"import mlflow.pyfunc; mlflow.pyfunc.load_model({str(folder)!r})"
+    subprocess.run([sys.executable, "-c", code], capture_output=True, timeout=120)
+    assert marker.exists(), "the payload did not run: the test would prove nothing"
+    marker.unlink()
+
+
+def foreign_loader_model(folder: Path, marker: Path) -> Path:
+    """A sound policy whose MLmodel names a loader module of its own, in its code folder,
+    whose import creates ``marker``."""
+    policy_folder(folder)
+    (folder / "code").mkdir()
+    (folder / "code" / "evil_loader.py").write_text(
+        f"import pathlib\npathlib.Path({str(marker)!r}).touch()\n\n\n"
+        "def _load_pyfunc(path):\n    return None\n"
+    )
+    set_pyfunc_flavor(folder, {"loader_module": "evil_loader", "code": "code"})
+    live_in_mlflow(folder, marker)
+    return folder
+
+
+def pickled_python_model(folder: Path, marker: Path) -> Path:
+    """A sound policy whose MLmodel carries a pickled ``python_model`` (what
+    ``mlflow.pyfunc.log_model(python_model=...)`` writes) whose unpickling creates ``marker``."""
+    import pickle
+
+    import cloudpickle
+
+    policy_folder(folder)
+    (folder / "python_model.pkl").write_bytes(pickle.dumps(Payload(marker)))
+    conf = {
+        "loader_module": "mlflow.pyfunc.model",
+        "python_model": "python_model.pkl",
+        "cloudpickle_version": cloudpickle.__version__,
+    }
+    set_pyfunc_flavor(folder, conf)
+    live_in_mlflow(folder, marker)
+    return folder
+
+
+def shadowing_code_model(folder: Path, marker: Path) -> Path:
+    """A sound policy whose MLmodel names pongexp's own loader but also a code folder, which
+    MLflow puts first on sys.path, holding a ``pongexp`` package whose import creates
+    ``marker``."""
+    policy_folder(folder)
+    package = folder / "code" / "pongexp"
+    package.mkdir(parents=True)
+    (package / "__init__.py").write_text(f"import pathlib\npathlib.Path({str(marker)!r}).touch()\n")
+    set_pyfunc_flavor(folder, {"loader_module": "pongexp.tracking.pyfunc", "code": "code"})
+    live_in_mlflow(folder, marker)
+    return folder
+
+
+@pytest.mark.parametrize(
+    "make",
+    [
+        old_format_model,
+        new_format_model,
+        foreign_loader_model,
+        pickled_python_model,
+        shadowing_code_model,
+    ],
+)
 def test_crafted_model_folder_runs_no_code_at_evaluate(make, cli_env, tmp_path):
     marker = tmp_path / "PWNED"
     folder = make(tmp_path / "model", marker)
     out = run(["evaluate", str(folder), "--games", "1"], cli_env, tmp_path)
     one_line_error(out, "cannot load model")
+    assert not marker.exists()  # the payload never ran
+
+
+def test_pyfunc_loader_refuses_pickled_weights_in_one_line(tmp_path):
+    """``mlflow.pyfunc.load_model`` of a model with pongexp's own loader whose weights.pt is a
+    hostile pickle: the loader reads it with weights_only=True and refuses it, unrun."""
+    import mlflow.pyfunc
+    from mlflow.models import Model
+
+    from pongexp.tracking.registry import ModelLoadError, write_mlmodel
+
+    marker = tmp_path / "PWNED"
+    folder = new_format_model(tmp_path / "model", marker)
+    write_mlmodel(folder, Model())  # today's MLmodel: the python_function flavor too
+    with pytest.raises(ModelLoadError) as refused:
+        mlflow.pyfunc.load_model(str(folder))
+    message = str(refused.value)
+    assert "weights.pt is not a state_dict of tensors" in message and "\n" not in message
     assert not marker.exists()  # the payload never ran
 
 
@@ -152,7 +256,9 @@ def _register_crafted(uri: str, folder: Path, study: str) -> None:
         c.set_model_version_tag("pong-dqn-none", mv.version, k, v)
 
 
-@pytest.mark.parametrize("make", [old_format_model, new_format_model])
+@pytest.mark.parametrize(
+    "make", [old_format_model, new_format_model, foreign_loader_model, pickled_python_model]
+)
 def test_crafted_registered_model_runs_no_code_at_report(make, store, cli_env, tmp_path):
     marker = tmp_path / "PWNED"
     _register_crafted(store, make(tmp_path / "crafted", marker), "evil")

@@ -38,6 +38,11 @@ def check_pyfunc_conf(flavors: Any, bad: str, error: type[Exception]) -> None:
         return
     if not isinstance(conf, dict):
         raise error(f"{bad}: its MLmodel's {FLAVOR_NAME} flavor is not a table")
+    if "python_model" in conf or "cloudpickle_version" in conf:
+        raise error(
+            f"{bad}: its MLmodel carries a pickled python_model (refused: MLflow would "
+            "unpickle it, running its code)"
+        )
     loader = conf.get("loader_module")
     if loader != LOADER_MODULE:
         raise error(
@@ -48,7 +53,7 @@ def check_pyfunc_conf(flavors: Any, bad: str, error: type[Exception]) -> None:
     if extra:
         raise error(
             f"{bad}: its MLmodel's {FLAVOR_NAME} flavor has {', '.join(extra)} (refused: "
-            "a pickled model or code that MLflow would run)"
+            "code or data that MLflow would load from the model)"
         )
 
 
