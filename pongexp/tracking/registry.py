@@ -449,7 +449,20 @@ def load_policy(model_uri: str, tracking_uri: str | None = None) -> Policy:
             raise ModelLoadError(f"cannot load model {model_uri!r}: {e}") from None
     if run := RUN_ONLY.fullmatch(model_uri):
         return _checkpoint_policy(model_uri, run[1], uri)
-    source = _source(model_uri, uri)
+    return _policy_at(model_uri, _source(model_uri, uri), uri)
+
+
+def load_policy_folder(path: str) -> Policy:
+    """The policy in the local model folder ``path``, as ``load_policy`` loads it, leaving
+    MLflow's settings (logging, warnings) as they are: the pyfunc flavor's loader."""
+    if not _is_local(path):
+        raise ModelLoadError(f"cannot load model {path!r}: not a local model folder")
+    return _policy_at(path, path, "")
+
+
+def _policy_at(model_uri: str, source: str, uri: str) -> Policy:
+    """The policy whose files are at ``source`` (a folder, or artifacts on store ``uri``),
+    checked in this order: ``policy.json``, ``MLmodel``, then the weights."""
     with tempfile.TemporaryDirectory() as tmp:
         policy = _check_policy(model_uri, _fetch(model_uri, source, POLICY_FILE, tmp, uri))
         _check_mlmodel(model_uri, _fetch_mlmodel(model_uri, source, tmp, uri))
