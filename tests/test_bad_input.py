@@ -169,20 +169,20 @@ def shadowing_code_model(folder: Path, marker: Path) -> Path:
 
 
 @pytest.mark.parametrize(
-    "make",
+    "make, needle",
     [
-        old_format_model,
-        new_format_model,
-        foreign_loader_model,
-        pickled_python_model,
-        shadowing_code_model,
+        (old_format_model, "it has no policy.json"),
+        (new_format_model, "weights.pt is not a state_dict of tensors"),
+        (foreign_loader_model, "names the loader module 'evil_loader'"),
+        (pickled_python_model, "carries a pickled python_model"),
+        (shadowing_code_model, "python_function flavor has code"),
     ],
 )
-def test_crafted_model_folder_runs_no_code_at_evaluate(make, cli_env, tmp_path):
+def test_crafted_model_folder_runs_no_code_at_evaluate(make, needle, cli_env, tmp_path):
     marker = tmp_path / "PWNED"
     folder = make(tmp_path / "model", marker)
     out = run(["evaluate", str(folder), "--games", "1"], cli_env, tmp_path)
-    one_line_error(out, "cannot load model")
+    assert one_line_error(out, needle).startswith("error: cannot load model")
     assert not marker.exists()  # the payload never ran
 
 
