@@ -125,7 +125,9 @@ def test_mlflow_models_serve_answers_with_the_greedy_actions(registered, tmp_pat
         "MLFLOW_TRACKING_URI": uri,
         "PATH": f"{bin_dir}{os.pathsep}{os.environ.get('PATH', '')}",  # it runs uvicorn
     }
-    cmd = [str(bin_dir / "mlflow"), "models", "serve", "-m", models["lstm"]]
+    mlflow_cli = bin_dir / "mlflow"  # the console script beside this interpreter
+    cmd = [str(mlflow_cli)] if mlflow_cli.exists() else [sys.executable, "-m", "mlflow"]
+    cmd += ["models", "serve", "-m", models["lstm"]]
     cmd += ["--env-manager", "local", "-h", "127.0.0.1", "-p", str(port)]
     log = tmp_path / "serve.log"
     with log.open("w") as out:
