@@ -159,12 +159,16 @@ def test_a_gif_name_without_gif_is_one_line_before_any_game(cli_env, tmp_path):
 def test_a_gif_onto_a_full_disk_is_one_line_and_no_partial_file(small_disk):
     import numpy as np
 
+    from pongexp.agent.movie import Movie
     from pongexp.config import ConfigError
     from pongexp.report.games import save_gif
 
     small_disk.fill()
-    frames = [np.random.default_rng(i).integers(0, 255, (210, 160), np.uint8) for i in range(60)]
-    movie = small_disk.path / "movie.gif"
+    movie = Movie(step_ms=1000 / 15)
+    for i in range(60):
+        noise = np.random.default_rng(i).integers(0, 255, (210, 160, 3), np.uint8)
+        movie.add(noise, noise[:80, :64, 0])
+    gif = small_disk.path / "movie.gif"
     with pytest.raises(ConfigError, match=r"cannot be written: No space left") as e:
-        save_gif(frames, str(movie))
-    assert "\n" not in str(e.value) and not movie.exists()
+        save_gif(movie, str(gif))
+    assert "\n" not in str(e.value) and not gif.exists()

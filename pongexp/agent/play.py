@@ -9,6 +9,7 @@ import numpy as np
 import torch
 
 from pongexp.agent.env import Acting
+from pongexp.agent.movie import Movie
 from pongexp.agent.nets import HIDDEN
 
 # One torch thread for the batch-16 forward pass: on 2 cores it is a little faster than two on
@@ -46,13 +47,15 @@ def play(
     epsilon: float = 0.0,
     record: bool = False,
     actions: ActionStats | None = None,
-) -> tuple[np.ndarray, list[np.ndarray]]:
-    """Play ``games`` games; returns (rewards in game order, frames of game 0 if ``record``).
+) -> tuple[np.ndarray, Movie | None]:
+    """Play ``games`` games; returns (rewards in game order, game 0's ``Movie`` if ``record``).
 
     ``policy(obs[B,K,H,W] uint8, h, c) -> (q, h, c)`` is an ``ExportedPolicy`` (a registered
     model loads as one, ``registry.load_policy``). Game ``g`` is played by env ``g % num_envs``, so
     which games are kept does not depend on how long they last (no bias to short games).
     An ``ActionStats`` passed as ``actions`` is filled with the games' action statistics.
+    ``record`` films game 0 on the env's ``screen()`` twin (a ``PongScreen``), given the same
+    seed and actions: what the agent sees, the actions and the random streams are unchanged.
     """
     n = env.num_envs
     quota = np.array([len(range(e, games, n)) for e in range(n)])
@@ -68,12 +71,14 @@ def play(
     h = torch.zeros(1, n, HIDDEN)
     c = torch.zeros(1, n, HIDDEN)
     ret = np.zeros(n)
-    movie: list[np.ndarray] = []
+    screen = env.screen() if record else None
+    movie = None
+    if screen is not None:
+        movie = Movie(screen.step_ms)
+        movie.add(screen.reset(seed), frames[0])
     with torch.inference_mode():
         while any(len(r) < q for r, q in zip(results, quota, strict=True)):
             stack = acting.observe(frames)
-            if record and not results[0]:
-                movie.append(frames[0].copy())
             first, has_action = acting.first, acting.has_action
             h, c = acting.carry((h, c))
             q, h, c = policy(torch.from_numpy(stack), h, c)
@@ -89,6 +94,8 @@ def play(
             counts[np.flatnonzero(has_action), chosen[has_action]] += 1
             previous = chosen
             frames, rew, term, trunc = env.step(chosen)
+            if movie is not None and not results[0]:  # game 0 is still on
+                _film(screen, movie, int(chosen[0]), frames[0], float(rew[0]))
             ret += rew * has_action
             done = acting.advance(term, trunc)
             for e in np.flatnonzero(done):
@@ -97,6 +104,9 @@ def play(
                     played[e].append((int(steps[e]), int(changes[e]), counts[e].copy()))
                 ret[e] = 0.0
                 steps[e], changes[e], counts[e] = 0, 0, 0
+    if screen is not None:
+        screen.close()
+        movie.finish()
     ordered = [results[g % n][g // n] for g in range(games)]
     if actions is not None:
         games_played = [played[g % n][g // n] for g in range(games)]
@@ -104,6 +114,17 @@ def play(
         actions.changes = np.array([p[1] for p in games_played])
         actions.counts = np.array([p[2] for p in games_played])
     return np.array(ordered), movie
+
+
+def _film(screen, movie: Movie, action: int, view: np.ndarray, reward: float) -> None:
+    """Step game 0's screen twin with game 0's action; add its picture to ``movie``."""
+    picture, twin_reward = screen.step(action)
+    if twin_reward != reward:  # the twin left game 0's course: the film would not be the game
+        raise RuntimeError(
+            f"the filmed game left game 0 at step {movie.steps}: reward {twin_reward} "
+            f"against {reward}"
+        )
+    movie.add(picture, view, reward)
 
 
 def env_for(meta: dict, num_envs: int):

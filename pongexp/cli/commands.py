@@ -238,18 +238,21 @@ def evaluate(
     ],
     games: Annotated[int, typer.Option(min=1, max=MAX_GAMES, help="test games")] = 100,
     seed: Annotated[int, typer.Option(help="seed of the test games")] = 0,
-    gif: Annotated[str | None, typer.Option(help="write one game as an animated GIF")] = None,
+    gif: Annotated[
+        str | None,
+        typer.Option(help="write game 0 as an animated GIF of the screen and the agent's view"),
+    ] = None,
     tracking_uri: UriOpt = None,
 ) -> None:
     """Play greedy test games with one model and print the reward statistics."""
     check_game_seed(seed)
-    from pongexp.report.games import check_writable, evaluate_model, save_gif
+    from pongexp.report.games import check_writable, describe_movie, evaluate_model, save_gif
     from pongexp.stats import iqm
 
     if gif:
         check_writable(gif)  # before the games, not after them
     t0 = time.perf_counter()
-    rewards, frames, meta = evaluate_model(
+    rewards, movie, meta = evaluate_model(
         model_uri, games=games, seed=seed, tracking_uri=tracking_uri, record=bool(gif)
     )
     dt = time.perf_counter() - t0
@@ -264,7 +267,8 @@ def evaluate(
         f"IQM {iqm(rewards):+.2f}, min {rewards.min():+.0f}, max {rewards.max():+.0f}"
     )
     if gif:  # after the figures: a disk that fills up loses the movie, not the games
-        save_gif(frames, gif)
+        save_gif(movie, gif)
+        typer.echo(f"{gif}: game 0, {describe_movie(movie)}")
 
 
 @app.command()

@@ -3,7 +3,6 @@ and the MLflow run that holds its files."""
 
 from __future__ import annotations
 
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -12,6 +11,7 @@ import pandas as pd
 
 from pongexp import stats
 from pongexp.report.figures import plot_actions, plot_histograms, plot_runs, plot_training
+from pongexp.report.games import ShownGame
 from pongexp.report.models import ModelEntry, ReportError, find_models, test_rewards
 from pongexp.report.paper import beside_the_paper, paper_tests
 from pongexp.report.tables import (
@@ -45,7 +45,7 @@ class Report:
     actions: pd.DataFrame
     notes: list[str]
     figures: dict[str, bytes]
-    gifs: dict[str, bytes]
+    gifs: dict[str, ShownGame]
 
 
 def build(
@@ -107,17 +107,19 @@ def build(
     }
     movies = {}
     if gifs:
-        from pongexp.report.games import evaluate_model, save_gif
+        from pongexp.report.games import record_game
 
         for meth in samples:
-            m = next(x for x in models if x.method == meth)
-            _, frames, _ = evaluate_model(
-                f"models:/{m.name}/{m.version}", games=1, seed=seed, tracking_uri=uri, record=True
-            )
-            with tempfile.TemporaryDirectory() as tmp:
-                p = Path(tmp) / "g.gif"
-                save_gif(frames, str(p))
-                movies[f"game_{meth.replace('+', '_').lower()}.gif"] = p.read_bytes()
+            m = next(x for x in models if x.method == meth)  # its lowest seed's model
+            shown = record_game(client, m, games=games, seed=seed, uri=uri)
+            movies[f"game_{meth.replace('+', '_').lower()}.gif"] = shown
+            if shown.reward != m.rewards[0]:
+                notes.append(
+                    f"{shown.caption}; its test game 0 in the games above scored "
+                    f"{m.rewards[0]:+.0f}: they were played on another machine, whose float "
+                    "rounding can change a greedy action."
+                )
+            progress(f"{shown.caption}: GIF of {len(shown.gif) / 1e6:.2f} MB in {shown.artifact}")
     return Report(
         study=study,
         games=games,

@@ -12,6 +12,13 @@ import pandas as pd
 from pongexp.report.build import Report
 from pongexp.report.models import ReportError
 
+GAMES_TEXT = (
+    "Test game 0 of each method's lowest seed, in real time: the emulator's screen with the "
+    "score (its last frame shows the score before the last point: the game ends on the frame "
+    "that scores it) and, beside it, what the agent sees (the newest of its four frames). "
+    "Each GIF is kept on the model's training run in MLflow."
+)
+
 
 def markdown_table(df: pd.DataFrame) -> str:
     """``df`` as a Markdown table, numbers as the report formats them."""
@@ -194,7 +201,8 @@ def write(report: Report, out: Path) -> list[Path]:
     )
     rewards.to_csv(out / "test_rewards.csv", index=False)
     files += [out / "prob_improvement.csv", out / "test_rewards.csv"]
-    for name, data in {**report.figures, **report.gifs}.items():
+    gifs = {name: shown.gif for name, shown in report.gifs.items()}
+    for name, data in {**report.figures, **gifs}.items():
         (out / name).write_bytes(data)
         files.append(out / name)
     md = [f"# Report: study `{report.study}`", ""] + [f"> {n}" for n in report.notes]
@@ -220,13 +228,14 @@ def write(report: Report, out: Path) -> list[Path]:
                 f"{base64.b64encode(report.figures[fig]).decode()}'>"
             )
     if report.gifs:
-        md += ["", "## One test game per method", ""]
-        html.append("<h2>One test game per method</h2><div class='gifs'>")
-        for name, data in report.gifs.items():
-            md.append(f"![{name}]({name})")
+        md += ["", "## One test game per method", "", GAMES_TEXT, ""]
+        html.append(f"<h2>One test game per method</h2><p>{GAMES_TEXT}</p><div class='gifs'>")
+        for name, shown in report.gifs.items():
+            md += [f"![{shown.caption}]({name})", "", f"{shown.caption} ({name})", ""]
             html.append(
-                f"<figure><img src='data:image/gif;base64,{base64.b64encode(data).decode()}'>"
-                f"<figcaption>{name}</figcaption></figure>"
+                f"<figure><img class='game' alt='{shown.caption}' "
+                f"src='data:image/gif;base64,{base64.b64encode(shown.gif).decode()}'>"
+                f"<figcaption>{shown.caption}</figcaption></figure>"
             )
         html.append("</div>")
     (out / "report.md").write_text("\n".join(md) + "\n")
@@ -237,6 +246,7 @@ def write(report: Report, out: Path) -> list[Path]:
         "img{max-width:100%}.note{background:#fff6d5;padding:.5em}"
         ".wide{overflow-x:auto}.wide table{font-size:90%}"
         ".gifs{display:flex;gap:1em;flex-wrap:wrap}"
+        "img.game{width:592px;image-rendering:pixelated}"
     )
     (out / "report.html").write_text(
         f"<!doctype html><html><head><meta charset='utf-8'><title>pongexp report {report.study}"
