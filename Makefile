@@ -6,7 +6,12 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 TORCH_SPEC ?= torch==2.13.0
 STUDY ?= studies/paper.toml
-WORKERS ?= 1
+# local worker processes of grid and tune: one per core (nproc, its OMP_* limits aside), each
+# on 1 torch thread. Two 1-thread runs side by side make 1.45x (DQN) and 1.24x (LSTM) the
+# agent steps of one run on both cores (docs/measurements.md); grid and tune start no more
+# workers than cells or trials are left, so one cell left trains on every core.
+# WORKERS=1: one worker process on every core.
+WORKERS ?= $(shell env -u OMP_NUM_THREADS -u OMP_THREAD_LIMIT nproc 2>/dev/null || echo 1)
 # STOP_AFTER=MINUTES: grid and tune start no new cell or trial after that (running ones finish)
 STOP_AFTER ?=
 STOP := $(if $(STOP_AFTER),--stop-after $(STOP_AFTER))

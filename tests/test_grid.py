@@ -11,11 +11,17 @@ import time
 import optuna
 import pytest
 from backends import SERVER_CONNECTIONS, database, held_connections, mlflow_server, stores
-from conftest import pongexp_cmd
+from conftest import REPO, pongexp_cmd
 from mlflow.tracking import MlflowClient
 from optuna.trial import TrialState
 
-from pongexp.campaign.workqueue import CONNECTIONS_PER_PROCESS, StorageError, open_storage
+from pongexp.campaign.workqueue import (
+    CONNECTIONS_PER_PROCESS,
+    StorageError,
+    open_storage,
+    usable_cores,
+    worker_threads,
+)
 
 pytestmark = pytest.mark.slow
 
@@ -107,6 +113,10 @@ def test_two_workers_run_each_cell_exactly_once(backend, tmp_path):
     c, rs = runs(backend)
     assert len(rs) == 4 and all(r.info.status == "FINISHED" for r in rs)
     assert len({r.data.tags["pongexp.cell"] for r in rs}) == 4
+    # each of the 2 workers on half the cores: one torch thread each on 2 cores
+    threads = str(max(1, usable_cores() // 2))
+    assert {r.data.tags["pongexp.torch_threads"] for r in rs} == {threads}
+    assert f"starting 2 worker(s) of {threads} torch thread(s)\n" in out.stdout
     ts = trials(backend)
     assert len(ts) == 4 and all(t.state == TrialState.COMPLETE for t in ts)
     assert {t.user_attrs["run_id"] for t in ts} == {r.info.run_id for r in rs}
@@ -294,6 +304,26 @@ def test_bad_storage_url_is_one_line_and_writes_nothing(tmp_path):
     assert not (tmp_path / "mlflow.db").exists() and not (tmp_path / "mlartifacts").exists()
 
 
+@pytest.mark.parametrize(
+    ("args", "environ", "workers"),
+    [([], {}, None), ([], {"OMP_NUM_THREADS": "1"}, None), (["WORKERS=1"], {}, 1)],
+)
+def test_make_grid_starts_one_single_thread_worker_per_core(args, environ, workers):
+    cores = usable_cores()
+    out = subprocess.run(
+        ["make", "-n", "grid", "STUDY=studies/demo.toml", *args],
+        cwd=REPO,
+        env={**os.environ, **environ},
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert out.returncode == 0, out.stderr
+    line = out.stdout.strip().splitlines()[-1]
+    assert line.endswith(f"pongexp grid studies/demo.toml --workers {workers or cores}"), line
+    assert worker_threads(workers or cores)[0] == (cores if workers == 1 else 1)
+
+
 def test_stop_after_starts_no_cell_and_a_second_grid_finishes(tmp_path):
     study = write_study(tmp_path, algorithms='["dqn"]', memories='["none"]')
     with stores("local", tmp_path) as s:
@@ -306,11 +336,18 @@ def test_stop_after_starts_no_cell_and_a_second_grid_finishes(tmp_path):
 
         out = grid_for("0")
         assert out.returncode == 1, out.stderr
-        assert out.stdout.count("--stop-after reached") == 4  # each worker: serve, then its exit
+        # one cell, so one of the 2 workers asked for, on every core
+        cores = usable_cores()
+        started = f"starting 1 worker(s) of {cores} torch thread(s) (1 cell(s) waiting; 2 asked"
+        assert started in out.stdout, out.stdout
+        assert out.stdout.count("--stop-after reached") == 2  # the worker: serve, then its exit
         assert "1 cell(s) not done" in out.stdout
         assert [t.state for t in trials(s)] == [TrialState.WAITING]  # queued, never started
         assert runs(s)[1] == []
         out = grid_for("60")
         assert out.returncode == 0, out.stderr
         assert "all 1 cells are done" in out.stdout and "--stop-after reached" not in out.stdout
-        assert [r.info.status for r in runs(s)[1]] == ["FINISHED"]
+        ((run,),) = [runs(s)[1]]
+        assert run.info.status == "FINISHED" and run.data.tags["pongexp.torch_threads"] == str(
+            cores
+        )

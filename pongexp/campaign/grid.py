@@ -192,9 +192,14 @@ def launch(
     if count["done"] == total:
         print(f"{study.name}: all {total} cells are done; nothing to do")
         return 0
+    # no more workers than cells to take: a worker with none would still take its share of
+    # the cores' threads from those that train
+    asked, workers = workers, max(1, min(workers, count["waiting"]))
+    fewer = f" ({count['waiting']} cell(s) waiting; {asked} asked for)" if workers < asked else ""
+    threads, _ = workqueue.worker_threads(workers)
     print(
         f"{study.name}: {count['done']} of {total} cells done, {queued} queued now; "
-        f"starting {workers} worker(s)",
+        f"starting {workers} worker(s) of {threads} torch thread(s){fewer}",
         flush=True,
     )
     args = ["--study", study.name, "--storage", workqueue.resolve_storage(storage)]

@@ -180,10 +180,18 @@ def _require_schema(url: str, engine_kwargs: dict) -> None:
         raise StorageError(f"storage {url!r}: no Optuna tables yet (nothing queued yet)")
 
 
+def usable_cores() -> int:
+    """The cores this process may run on (``nproc``: its CPU affinity), at least 1."""
+    if hasattr(os, "sched_getaffinity"):
+        return max(1, len(os.sched_getaffinity(0)))
+    return os.cpu_count() or 1
+
+
 def worker_threads(workers: int) -> tuple[int, dict[str, str]]:
-    """Torch threads per local worker process (cores // workers, at least 1) and the
-    environment to start it with, so OpenMP does not oversubscribe the cores."""
-    threads = max(1, (os.cpu_count() or 1) // workers)
+    """Torch threads per local worker process (cores // workers, at least 1: one each for
+    one worker per core) and the environment to start it with, so OpenMP does not
+    oversubscribe the cores."""
+    threads = max(1, usable_cores() // workers)
     return threads, {**os.environ, "OMP_NUM_THREADS": str(threads)}
 
 

@@ -68,6 +68,7 @@ def tune(
     stores = open_stores(storage, tracking_uri, study.name)
     method_studies: dict[tuple[str, str], Any] = {}
     parents: dict[tuple[str, str], str] = {}
+    todo_all = 0
     for method in spec.methods:
         method_study, parents[method] = prepare_method(stores, study, spec, method, target)
         publish(method_study, study, target)  # what a worker on any machine needs
@@ -81,7 +82,11 @@ def tune(
             )
         counts = count_trials(method_study)
         todo = max(0, target - counts.finished)
+        todo_all += todo
         print(f"{label}: {counts.finished} of {target} trials finished; {todo} to run", flush=True)
+    # no more workers than trials to run: a worker with none would still take its share of
+    # the cores' threads from those that train
+    workers = max(1, min(workers, todo_all))
     status = 0
     try:
         if workers == 1:
