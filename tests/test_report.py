@@ -1,6 +1,7 @@
 """The report end to end on tiny registered models; evaluation reproducibility; bad input."""
 
 import json
+import os
 import shutil
 import subprocess
 from pathlib import Path
@@ -10,6 +11,7 @@ import pandas as pd
 import pytest
 import scipy.stats
 from conftest import REPO, headless_chromium, pongexp_cmd
+from test_movie import check_game_gif
 
 from pongexp.config import load_study
 from pongexp.report import build as rep
@@ -114,6 +116,20 @@ def test_report_files_tables_and_html(models, tmp_path):
     ):
         assert (out / name).stat().st_size > 0, name
     assert len(list(out.glob("game_*.gif"))) == 4
+    # the GIFs: test game 0 of each method's model on the real screen, the game its rewards hold
+    assert list(r.gifs) == [
+        "game_dqn.gif",
+        "game_dqn_lstm.gif",
+        "game_sarsa.gif",
+        "game_sarsa_lstm.gif",
+    ]
+    for name, shown in r.gifs.items():
+        m = next(x for x in r.models if x.method == shown.method)
+        assert shown.reward == m.rewards[0] and (out / name).read_bytes() == shown.gif
+        check_game_gif(shown.gif)
+        assert shown.artifact == f"runs:/{m.run_id}/eval/test_game-G4-S0.gif"
+    html = (out / "report.html").read_text()
+    assert html.count("data:image/gif;base64,") == 4 and r.gifs["game_dqn.gif"].caption in html
     md = (out / "report.md").read_text()
     assert "Table 4" in md and "Table 1" in md and "Every run, by agent step" in md
     assert "Each model's test games" in md and "between seeds" in md
@@ -135,9 +151,17 @@ def test_report_files_tables_and_html(models, tmp_path):
     assert client.get_run(run_id).info.experiment_id != study_exp
     assert "report" not in {x.info.run_name for x in client.search_runs([study_exp])}
     assert {"report.md", "table4.csv"} <= {a.path for a in client.list_artifacts(run_id)}
-    # a second build reads the cached test games instead of replaying them
-    again = rep.build("rep", games=4, tracking_uri=uri, gifs=False, progress=lambda s: None)
+    # a second build reads the cached test games instead of replaying them; its GIFs take the
+    # place of the first one's on each model's run (one per run, MLflow shows it there)
+    again = rep.build("rep", games=4, tracking_uri=uri, progress=lambda s: None)
     assert all(m.eval_seconds is None for m in again.models)
+    for m in again.models:
+        gifs = [a.path for a in client.list_artifacts(m.run_id, "eval") if a.path.endswith(".gif")]
+        assert gifs == (["eval/test_game-G4-S0.gif"] if m.seed == 0 else [])
+    for name, shown in again.gifs.items():
+        run_id = shown.artifact.split("/")[1]
+        kept = Path(client.download_artifacts(run_id, "eval/test_game-G4-S0.gif", str(tmp_path)))
+        assert kept.read_bytes() == shown.gif == r.gifs[name].gif  # the same game again
     assert all(
         np.array_equal(a.rewards, b.rewards) for a, b in zip(r.models, again.models, strict=True)
     )
@@ -176,6 +200,25 @@ def test_evaluation_is_reproducible(models):
     a, _, meta = evaluate_model("models:/pong-dqn-none/1", games=3, seed=7, tracking_uri=uri)
     b, _, _ = evaluate_model("models:/pong-dqn-none/1", games=3, seed=7, tracking_uri=uri)
     assert meta["memory"] == "none" and len(a) == 3 and np.array_equal(a, b)
+
+
+def test_evaluate_writes_a_gif_of_the_real_screen(models, tmp_path):
+    _, uri = models
+    env = {**os.environ, "MLFLOW_TRACKING_URI": uri, "OMP_NUM_THREADS": "1"}
+    out = subprocess.run(
+        [*pongexp_cmd(), "evaluate", "models:/pong-sarsa-lstm/1", "--games", "2", "--gif", "g.gif"],
+        env=env,
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert out.returncode == 0, out.stderr
+    check_game_gif((tmp_path / "g.gif").read_bytes())
+    games, filmed = out.stdout.strip().splitlines()[-2:]
+    low, high = (float(games.split(f"{k} ")[1].split(",")[0]) for k in ("min", "max"))
+    reward = float(filmed.split("(")[1].split(")")[0])
+    assert filmed.startswith("g.gif: game 0, ") and low <= reward <= high, out.stdout
 
 
 def test_cli_errors_for_missing_models(models, tmp_path):
