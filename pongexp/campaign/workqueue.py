@@ -181,10 +181,8 @@ def _require_schema(url: str, engine_kwargs: dict) -> None:
 
 
 def usable_cores() -> int:
-    """The cores this process may run on (``nproc``: its CPU affinity), at least 1."""
-    if hasattr(os, "sched_getaffinity"):
-        return max(1, len(os.sched_getaffinity(0)))
-    return os.cpu_count() or 1
+    """The cores this process may run on (its CPU affinity, as ``nproc`` counts them)."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
 
 def worker_threads(workers: int) -> tuple[int, dict[str, str]]:
