@@ -246,7 +246,7 @@ def write(report: Report, out: Path) -> list[Path]:
         "img{max-width:100%}.note{background:#fff6d5;padding:.5em}"
         ".wide{overflow-x:auto}.wide table{font-size:90%}"
         ".gifs{display:flex;gap:1em;flex-wrap:wrap}"
-        "img.game{width:592px;image-rendering:pixelated}"
+        "img.game{width:444px;image-rendering:pixelated}"  # 1.5x: two to a row
     )
     (out / "report.html").write_text(
         f"<!doctype html><html><head><meta charset='utf-8'><title>pongexp report {report.study}"
