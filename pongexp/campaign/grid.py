@@ -193,6 +193,7 @@ def launch(
     for cell in study.cells():  # local workers run every cell on this machine
         check_cell(cell)
     cell_queue, queued, recovered = prepare(study, storage, tracking_uri)
+    _, count = status_table(cell_queue)
     own = {cell.cell_key for cell in study.cells()}
     total = len(own)
     if recovered:
@@ -201,9 +202,14 @@ def launch(
     if done == total:
         print(f"{study.name}: all {total} cells are done; nothing to do")
         return 0
+    # no more workers than cells to take: a worker with none would still take its share of
+    # the cores' threads from those that train
+    asked, workers = workers, max(1, min(workers, count["waiting"]))
+    fewer = f" ({count['waiting']} cell(s) waiting; {asked} asked for)" if workers < asked else ""
+    threads, _ = workqueue.worker_threads(workers)
     print(
         f"{study.name}: {done} of {total} cells done, {queued} queued now; "
-        f"starting {workers} worker(s)",
+        f"starting {workers} worker(s) of {threads} torch thread(s){fewer}",
         flush=True,
     )
     args = ["--study", study.name, "--storage", workqueue.resolve_storage(storage)]
