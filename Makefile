@@ -48,10 +48,10 @@ demo: setup
 	$(BIN)/pongexp grid studies/demo.toml --workers 2
 	$(BIN)/pongexp report studies/demo.toml --games 16
 
-# like grid: the trials (and their parent run) of earlier machines come in from ARCHIVE first
+# like grid: the trials (their runs, their parent run and their Optuna records) of earlier
+# machines come in from ARCHIVE first, and each trial that ends is exported into it
 tune: setup
-	@if [ -f "$(ARCHIVE)/manifest.json" ]; then $(BIN)/pongexp import "$(ARCHIVE)"; fi
-	$(BIN)/pongexp tune $(STUDY) --workers $(WORKERS) $(STOP)
+	$(BIN)/pongexp tune $(STUDY) --workers $(WORKERS) $(STOP) --archive "$(ARCHIVE)"
 
 # the tuning study's figures and tables -> results/NAME (read only from STORAGE)
 tune-report: setup

@@ -509,6 +509,10 @@ def test_a_trial_without_a_value_fails_with_the_reason(store, tmp_path, capsys):
         ('objective = "best_reward"', "", "tune.objective"),
         ('objective = "eval_curve"', "", "tune.objective"),  # no eval_every in [run]
         ("seeds_per_trial = 0", "", "tune.seeds_per_trial"),
+        ("seeds = [100, 100]", "", "tune.seeds"),
+        ("seeds = []", "", "tune.seeds"),
+        ("seeds = [-1]", "", "tune.seeds"),
+        ("seeds = [100, 101]\nseeds_per_trial = 3", "", "tune.seeds"),
         ('pruner = "sometimes"', "", "tune.pruner"),
         ("trails = 3", "", "tune.trails"),
         ('methods = [["dqn", "gru"]]', "", "tune.methods"),

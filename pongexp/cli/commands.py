@@ -111,6 +111,9 @@ def worker(
         int, typer.Option(help="--tune: seeds this worker's sampler apart from the others'")
     ] = 0,
     stop_after: StopAfterOpt = None,
+    archive: Annotated[
+        str | None, typer.Option(help="--tune: export the runs and trials here as trials end")
+    ] = None,
 ) -> None:
     """Join a grid or a tuning study from any machine: take queued cells or trials until none
     is left."""
@@ -123,7 +126,7 @@ def worker(
     if tune:
         from pongexp.tune.run import serve_tuning
 
-        ran = serve_tuning(study, storage, tracking_uri, threads, worker_index, deadline)
+        ran = serve_tuning(study, storage, tracking_uri, threads, worker_index, deadline, archive)
         typer.echo(f"tune worker {os.getpid()}: ran {ran} trial(s)")
         return
     from pongexp.campaign.grid import load_queue, run_worker
@@ -157,6 +160,10 @@ def tune(
         str | None, typer.Option(help="write the best parameters to this study file")
     ] = None,
     stop_after: StopAfterOpt = None,
+    archive: Annotated[
+        str | None,
+        typer.Option(help="import this archive's runs and trials first; export them as trials end"),
+    ] = None,
 ) -> None:
     """Tune lr and the ε schedule with Optuna (crash-safe: run it again to continue)."""
     from pongexp.preflight import check_cell
@@ -165,7 +172,9 @@ def tune(
     check_cell(spec.run_config())  # the trials run on this machine
     from pongexp.tune.run import tune as run_tune
 
-    raise typer.Exit(run_tune(spec, trials, workers, storage, tracking_uri, export, stop_after))
+    raise typer.Exit(
+        run_tune(spec, trials, workers, storage, tracking_uri, export, stop_after, archive)
+    )
 
 
 @app.command("tune-report")

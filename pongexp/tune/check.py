@@ -79,7 +79,7 @@ def plan_check(
     algorithm, memory = _method(spec, method)
     run = study.run_config()
     base_seed = run.seed
-    used = set(range(base_seed, base_seed + spec.seeds_per_trial))
+    used = set(spec.trial_seeds(base_seed))
     if used & set(seeds):
         raise ConfigError(
             f"--seeds: {sorted(used & set(seeds))} trained the tuning trials; pick fresh seeds"

@@ -76,6 +76,11 @@ class TuneSpec:
     max_failures: int = field(default=0, metadata=_at_least(0))  # 0: as many as `trials`
     enqueue: tuple[tuple[tuple[str, Any], ...], ...] = ()
     seeds_per_trial: int = field(default=1, metadata=_at_least(1))
+    seeds: tuple[int, ...] = ()  # the trials' seeds; () : [run] seed, seed + 1, ...
+
+    def trial_seeds(self, seed: int) -> list[int]:
+        """The seeds every trial trains: ``seeds``, else ``seed`` ([run]) and the next ones."""
+        return list(self.seeds) or list(range(seed, seed + self.seeds_per_trial))
 
 
 # the integer keys of [tune] and their lowest value
@@ -89,6 +94,7 @@ _KEYS = {
     "total_steps",
     "space",
     "enqueue",
+    "seeds",
 }
 
 
@@ -123,6 +129,16 @@ def _parse_methods(study: StudyConfig, raw: Any) -> tuple[tuple[str, str], ...]:
             raise ConfigError(f"tune.methods: {algo}-{mem} is listed twice")
         out.append((algo, mem))
     return tuple(out)
+
+
+def _parse_seeds(raw: Any) -> tuple[int, ...]:
+    if not isinstance(raw, list) or not raw or not all(is_int(x) and x >= 0 for x in raw):
+        raise ConfigError(
+            f"tune.seeds: expected a list of seeds >= 0 such as [100, 101], got {raw!r}"
+        )
+    if len(set(raw)) != len(raw):
+        raise ConfigError(f"tune.seeds: {raw!r} names a seed twice")
+    return tuple(raw)
 
 
 def _parse_dim(study: StudyConfig, name: str, raw: Any) -> ParamSpace:
@@ -204,6 +220,14 @@ def parse_tune_table(study: StudyConfig) -> TuneSpec:
             if raw[key] not in choices:
                 raise ConfigError(f"tune.{key}: {raw[key]!r} is not one of {', '.join(choices)}")
             kw[key] = raw[key]
+    if "seeds" in raw:
+        kw["seeds"] = _parse_seeds(raw["seeds"])
+        if "seeds_per_trial" in raw and raw["seeds_per_trial"] != len(kw["seeds"]):
+            raise ConfigError(
+                f"tune.seeds: {len(kw['seeds'])} seeds, but seeds_per_trial = "
+                f"{raw['seeds_per_trial']}; give one of them"
+            )
+        kw["seeds_per_trial"] = len(kw["seeds"])
     methods = _parse_methods(study, raw.get("methods"))
     budget = []
     for key in ("episodes", "total_steps"):

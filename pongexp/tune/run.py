@@ -11,6 +11,7 @@ or on other machines; ``--export`` writes the best parameters as a study file
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Any
 
@@ -20,16 +21,18 @@ from pongexp.config import ConfigError, StudyConfig
 from pongexp.runtime import interrupted_status
 from pongexp.tune.config import TuneSpec, parse_tune_table
 from pongexp.tune.export import export_best
+from pongexp.tune.keep import resume_from
 from pongexp.tune.parent import log_parent
 from pongexp.tune.study import (
     best_trial,
     count_trials,
     format_params,
+    optuna_study_name,
     publish,
     published_study,
     running_line,
 )
-from pongexp.tune.trial import prepare_method, run_tune_worker
+from pongexp.tune.trial import keep_archive, prepare_method, run_tune_worker
 
 
 def _check_export(study: StudyConfig, export: str | None) -> None:
@@ -50,10 +53,13 @@ def tune(
     tracking_uri: str | None = None,
     export: str | None = None,
     stop_after: float | None = None,
+    archive: str | None = None,
 ) -> int:
     """Tune every method of ``study`` until each has ``trials`` finished trials (default: the
     [tune] table's ``trials``), print a summary, and write the best parameters to ``export``.
-    No trial starts after ``stop_after`` minutes; those running then finish.
+    No trial starts after ``stop_after`` minutes; those running then finish. ``archive``:
+    import the runs and trials it holds first, and export them into it as each trial ends
+    (``tune.keep``), so another machine goes on from there.
 
     Crash-safe: run it again to finish what is left. Returns the exit status: 0 when every
     method reached its trial count (and the export, if asked, was written)."""
@@ -66,6 +72,14 @@ def tune(
     deadline = deadline_after(stop_after)
     target = trials or spec.trials
     stores = open_stores(storage, tracking_uri, study.name)
+    if archive:
+        names = [optuna_study_name(study.name, *m) for m in spec.methods]
+        imported, runs = resume_from(archive, stores.storage, names, stores.tracking_uri)
+        if imported or runs:
+            print(
+                f"{archive}: imported {runs} run(s), "
+                f"the trials of {', '.join(imported) or 'no study'}"
+            )
     method_studies: dict[tuple[str, str], Any] = {}
     parents: dict[tuple[str, str], str] = {}
     for method in spec.methods:
@@ -82,19 +96,28 @@ def tune(
         counts = count_trials(method_study)
         todo = max(0, target - counts.finished)
         print(f"{label}: {counts.finished} of {target} trials finished; {todo} to run", flush=True)
+    if workers * spec.seeds_per_trial > (os.cpu_count() or 1):
+        print(
+            f"note: {workers} worker(s) x {spec.seeds_per_trial} seeds per trial train "
+            f"{workers * spec.seeds_per_trial} runs at once on {os.cpu_count()} cores"
+        )
     status = 0
     try:
         if workers == 1:
-            run_tune_worker(study, stores, target, deadline=deadline)
+            run_tune_worker(study, stores, target, deadline=deadline, archive=archive)
         else:
             args = ["--study", study.name, "--tune", "--storage", stores.storage_url]
             args += ["--tracking-uri", stores.tracking_uri, *minutes_left(deadline)]
+            args += ["--archive", archive] if archive else []
             procs = spawn(workers, args, lambda i: ["--worker-index", str(i)])
             status = watch(procs, lambda: _progress(method_studies, target))
             # Each worker logs its method's parent after each trial, from counts that another
             # worker's last trial can make stale; with every local worker gone they are final.
             for method, parent_id in parents.items():
                 log_parent(stores.client, parent_id, method_studies[method], target)
+            if archive:
+                prepared = {m: (method_studies[m], parents[m]) for m in spec.methods}
+                keep_archive(study, stores, prepared, archive)
     except KeyboardInterrupt as e:
         print("tuning interrupted: run the same command again to continue", flush=True)
         return interrupted_status(e)
@@ -108,14 +131,15 @@ def serve_tuning(
     threads: int = 0,
     worker_index: int = 0,
     deadline: float | None = None,
+    archive: str | None = None,
 ) -> int:
     """``pongexp worker --tune``: run trials of the study that ``pongexp tune`` queued under
     the name ``study`` until each method has its trials (none starts after ``deadline``);
     returns how many this worker ran. ``worker_index`` seeds this worker's sampler apart from
-    the others'."""
+    the others'; ``archive``: as ``tune``'s, written after each trial this worker ends."""
     config, target = published_study(storage, study)
     stores = open_stores(storage, tracking_uri, config.name)
-    return run_tune_worker(config, stores, target, threads, worker_index, deadline)
+    return run_tune_worker(config, stores, target, threads, worker_index, deadline, archive)
 
 
 def _progress(method_studies: dict, target: int) -> str:

@@ -4,7 +4,9 @@ A trial is a short training run (the ``[tune]`` budget) with sampled values, tra
 MLflow run nested under its method's parent run (tags ``pongexp.trial``,
 ``pongexp.optuna_study``). The training loop reports the objective every ``report_every``
 episodes; a pruned trial is PRUNED in Optuna and KILLED in MLflow (``pongexp.pruned``); a
-diverged one (NaN loss) or one without a value is FAIL, the reason in its ``error``.
+diverged one (NaN loss) or one without a value is FAIL, the reason in its ``error``. A trial
+of ``seeds_per_trial`` > 1 trains its seeds at once, one child process each, and is pruned on
+the mean of their curves (``tune.seeds``).
 
 Crash safety: ``trials`` counts finished (COMPLETE + PRUNED) trials, so a worker runs only what
 is missing; a trial whose worker died on this host, or that was interrupted, is re-queued with
@@ -14,6 +16,7 @@ the same params and resumes the same MLflow run (same cell key) from its checkpo
 from __future__ import annotations
 
 import dataclasses
+import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -61,12 +64,20 @@ def trial_config(
 
 class TrialTracker(RunTracker):
     """The run of one seed of a trial, nested under the method's parent run; a resumed run is
-    re-pointed at the trial that resumes it. Named ``trial-NNN`` (``trial-NNN-sK`` for the
-    K-th seed when a trial has several)."""
+    re-pointed at the trial that resumes it (its tags, its name ``trial-NNN``, or
+    ``trial-NNN-sSEED`` when a trial has several seeds). ``on_run(run_id)`` is told the run's
+    id once it is known (the trial's ``run_id``)."""
 
-    def __init__(self, cfg: RunConfig, uri: str, trial, tags: dict[str, Any], name: str):
+    def __init__(
+        self,
+        cfg: RunConfig,
+        uri: str,
+        tags: dict[str, Any],
+        name: str,
+        on_run: Callable[[str], None] | None = None,
+    ):
         super().__init__(cfg, uri, extra_tags=tags)
-        self.trial, self.name = trial, name
+        self.name, self.on_run = name, on_run
 
     def find(self) -> str:
         status = super().find()
@@ -82,8 +93,8 @@ class TrialTracker(RunTracker):
         if self.status != "new":  # a re-queued trial continues the run of an earlier one
             self.set_tags(self.extra_tags)
         self.client.update_run(self.run_id, name=self.name)
-        if not self.extra_tags.get(f"{TAG}trial_seed_index"):  # the trial's first seed
-            self.trial.set_user_attr("run_id", self.run_id)
+        if self.on_run is not None:
+            self.on_run(self.run_id)
 
 
 class Reporter:
@@ -192,11 +203,11 @@ def _value_of_finished_run(trainer, tracker: RunTracker, spec: TuneSpec) -> floa
     return evaluate_net(trainer.net, trainer.cfg, spec.eval_games, spec.eval_seed)
 
 
-def _train_seed(
-    trial, spec: TuneSpec, cfg: RunConfig, tracker: TrialTracker, reporter: Reporter | None
-):
+def _train_seed(trial, spec: TuneSpec, cfg: RunConfig, tracker: TrialTracker, reporter):
     """Train one seed of ``trial`` (resumed, or taken as it is if it had finished) and return
-    (its objective value, its TrainResult); ``reporter`` None: no pruning in this seed."""
+    (its objective value, its TrainResult). ``trial`` is what progress and the failure reason
+    are written on (the Optuna trial, or a child's link to its worker); ``reporter`` has the
+    pruning hooks (``Reporter``, or a child's ``tune.seeds`` reporter) and ``pruned_at``."""
     import optuna
 
     from pongexp.runner import Runner
@@ -205,17 +216,15 @@ def _train_seed(
 
     def on_episode(index: int, rewards: list[float]) -> None:
         progress(index, rewards)
-        if reporter:
-            reporter.on_episode(index, rewards)
+        reporter.on_episode(index, rewards)
 
-    on_eval = reporter.on_eval if reporter else None
     runner = Runner(
         cfg,
         tracker,
         on_resume=progress.write,
         progress=False,
         on_episode=on_episode,
-        on_eval=on_eval,
+        on_eval=reporter.on_eval,
     )
     trainer = runner.trainer
     progress.watch(trainer)
@@ -294,26 +303,33 @@ def _objective(
 
 
 def _run_seeds(trial, spec: TuneSpec, cfg: RunConfig, tracking_uri: str, tags: dict) -> float:
-    """Train the ``seeds_per_trial`` runs of ``trial``; returns the mean of their values."""
-    reporter = Reporter(trial, spec, cfg.eval_every)
-    values, run_ids, steps, episodes = [], [], 0, 0
-    for index in range(spec.seeds_per_trial):  # seeds cfg.seed, cfg.seed + 1, ...
-        seed_cfg = cfg.replace(seed=cfg.seed + index) if index else cfg
-        run_name = f"trial-{trial.number:03d}"
-        if spec.seeds_per_trial > 1:
-            run_name += f"-s{seed_cfg.seed}"
-        seed_tags = {**tags, f"{TAG}trial_seed_index": index}
-        tracker = TrialTracker(seed_cfg, tracking_uri, trial, seed_tags, run_name)
-        # only the first seed reports: every trial is judged on the same seed's curve
-        value, result = _train_seed(trial, spec, seed_cfg, tracker, reporter if not index else None)
-        values.append(value)
-        run_ids.append(result.run_id)
-        steps, episodes = steps + result.steps, episodes + result.episodes
-    if spec.seeds_per_trial > 1:  # run_id (the first seed's) is TrialTracker's to write
-        trial.set_user_attr("run_ids", run_ids)
-        trial.set_user_attr("seed_values", values)
-    trial.set_user_attr("episodes", episodes)
-    trial.set_user_attr("steps", steps)
+    """Train the runs of ``trial``: one in this process, or its seeds (``spec.trial_seeds``)
+    at once, one child process each (``tune.seeds``), on this worker's threads shared out;
+    returns the mean of their values."""
+    seeds = spec.trial_seeds(cfg.seed)
+    if len(seeds) == 1:
+        cfg = cfg.replace(seed=seeds[0])
+        name = f"trial-{trial.number:03d}"
+        on_run = lambda run_id: trial.set_user_attr("run_id", run_id)  # noqa: E731
+        tracker = TrialTracker(cfg, tracking_uri, tags, name, on_run)
+        reporter = Reporter(trial, spec, cfg.eval_every)
+        value, result = _train_seed(trial, spec, cfg, tracker, reporter)
+        trial.set_user_attr("episodes", result.episodes)
+        trial.set_user_attr("steps", result.steps)
+        return value
+    from pongexp.tune.seeds import train_seeds_at_once
+
+    threads = max(1, (cfg.torch_threads or os.cpu_count() or 1) // spec.seeds_per_trial)
+    cfgs = [cfg.replace(seed=seed, torch_threads=threads) for seed in seeds]
+    names = [f"trial-{trial.number:03d}-s{c.seed}" for c in cfgs]
+    seed_tags = [{**tags, f"{TAG}trial_seed_index": index} for index in range(len(cfgs))]
+    results = train_seeds_at_once(trial, spec, cfgs, tracking_uri, seed_tags, names)
+    values = [r.value for r in results]
+    trial.set_user_attr("seeds", seeds)
+    trial.set_user_attr("run_ids", [r.run_id for r in results])
+    trial.set_user_attr("seed_values", values)
+    trial.set_user_attr("episodes", sum(r.episodes for r in results))
+    trial.set_user_attr("steps", sum(r.steps for r in results))
     return sum(values) / len(values)
 
 
@@ -339,9 +355,11 @@ def run_tune_worker(
     threads: int = 0,
     worker_index: int = 0,
     deadline: float | None = None,
+    archive: str | None = None,
 ) -> int:
     """Run trials of each method of ``study`` in turn until it has ``target`` finished ones;
-    none starts after ``deadline`` (``campaign.serve``).
+    none starts after ``deadline`` (``campaign.serve``). ``archive``: after each trial that
+    ends, the study's runs and Optuna trials are exported there (``tune.keep``).
 
     Any number of these may run at once, on this machine (journal storage) or on many
     (PostgreSQL). Returns the number of trials this worker ran."""
@@ -349,9 +367,10 @@ def run_tune_worker(
 
     spec = parse_tune_table(study)
     max_failures = spec.max_failures or target
+    prepared = {m: prepare_method(stores, study, spec, m, target) for m in spec.methods}
     ran = 0
     for method in spec.methods:
-        method_study, parent_id = prepare_method(stores, study, spec, method, target)
+        method_study, parent_id = prepared[method]
         objective = _objective(study, spec, method, stores, parent_id, threads, target)
         label = "-".join(method)
 
@@ -359,6 +378,8 @@ def run_tune_worker(
             log_parent(stores.client, parent_id, s, target)
             if not trial.user_attrs.get("surplus"):
                 print(f"{label}: {trial_line(trial)}", flush=True)
+                if archive:
+                    keep_archive(study, stores, prepared, archive)
 
         def more(method_study=method_study, label=label) -> bool:
             optuna.storages.fail_stale_trials(method_study)  # RDB: dead workers' trials re-queued
@@ -385,3 +406,18 @@ def run_tune_worker(
         ).taken
         log_parent(stores.client, parent_id, method_study, target)
     return ran
+
+
+def keep_archive(study: StudyConfig, stores: Stores, prepared: dict, archive: str) -> None:
+    """Export the study's runs and Optuna trials into ``archive`` (``tune.keep``); a failure
+    is one line and tuning goes on (the stores still hold everything)."""
+    from pongexp.archive.read import ArchiveError
+    from pongexp.tune.keep import keep
+
+    studies = {optuna_study_name(study.name, *m): s for m, (s, _) in prepared.items()}
+    try:
+        count = keep(study.name, studies, archive, stores.tracking_uri)
+    except (ArchiveError, OSError) as e:
+        print(f"archive {archive}: not written ({e})", flush=True)
+        return
+    print(f"archive {archive}: {count} run(s) and the trials kept", flush=True)
