@@ -106,3 +106,53 @@ def test_tune_report_of_an_untuned_study_is_one_line(tmp_path):
         f"error: no Optuna study 'knobs:tune:dqn-none' in storage 'journal:{journal}' "
         "(run `pongexp tune` on it first)"
     ]
+
+
+def test_tune_report_of_two_seeds_per_trial_shows_each_seed_and_their_mean(tmp_path):
+    """Trials as a two-seed worker records them (``MeanReporter``, ``seeds``, ``seed_values``,
+    ``seed_curves``): trials.csv has each seed's value, seed-curves.png each seed's curve and
+    the mean, and importances still come from the trials' (mean) values."""
+    from pongexp.config import load_study
+    from pongexp.tune.report import seed_curves, write_tune_report
+    from pongexp.tune.seeds import MeanReporter
+
+    study_file = tmp_path / "knobs.toml"
+    study_file.write_text(
+        STUDY.replace(
+            'objective = "eval_curve"', "seeds = [100, 101]\n" + 'objective = "eval_curve"'
+        )
+    )
+    url = f"journal:{tmp_path / 'optuna.journal'}"
+    study = optuna.create_study(
+        study_name=optuna_study_name("knobs", "dqn", "none"),
+        storage=open_storage(url),
+        direction="maximize",
+        sampler=optuna.samplers.RandomSampler(seed=0),
+    )
+
+    def two_seeds(trial: optuna.Trial) -> float:
+        lr = trial.suggest_float("lr", 1e-5, 1e-2, log=True)  # objective's peak, unreported
+        trial.suggest_float("eps_end", 0.0, 0.1)
+        value = -((math.log10(lr) + 3.0) ** 2)
+        curves = {100: {1: value - 1.0, 2: value - 0.5}, 101: {1: value + 1.0, 2: value + 0.5}}
+        reporter = MeanReporter(trial, 2, "step")
+        for i, seed in enumerate(curves):
+            reporter.add(i, curves[seed])
+        trial.set_user_attr("seeds", [100, 101])
+        trial.set_user_attr("seed_values", [value - 0.5, value + 0.5])
+        trial.set_user_attr("seed_curves", {str(s): sorted(c.items()) for s, c in curves.items()})
+        return value
+
+    study.optimize(two_seeds, n_trials=6)
+    out = tmp_path / "report"
+    write_tune_report(load_study(study_file), out, url)
+    table = pd.read_csv(out / "dqn-none-trials.csv")
+    assert table.value_s100.tolist() == pytest.approx([t.value - 0.5 for t in study.trials])
+    assert table.value_s101.tolist() == pytest.approx([t.value + 0.5 for t in study.trials])
+    assert (table.value_s100 + table.value_s101).tolist() == pytest.approx(
+        [2 * t.value for t in study.trials]
+    )
+    assert sorted(seed_curves(study)[0]) == ["100", "101"]
+    for name in ("seed-curves", "importances", "history"):
+        assert (out / f"dqn-none-{name}.png").read_bytes()[:4] == b"\x89PNG"
+    assert "2 seed(s) per trial (100, 101)" in (out / "tune.md").read_text()

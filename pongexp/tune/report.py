@@ -5,7 +5,10 @@ For each method of the study file's ``[tune]`` table it reads the Optuna study
 
     trials.csv         every trial: number, state, value, parameters, last reported value
     history.png        the optimization history (value by trial, best so far)
-    curves.png         each trial's intermediate values (the curve pruning judged)
+    curves.png         each trial's intermediate values (the curve pruning judged: with
+                       several seeds per trial, the mean of theirs)
+    seed-curves.png    several seeds per trial: each trial's curve per seed, thin, and
+                       their mean, thick (one colour per trial)
     slices.png         value against each parameter
     importances.png    fANOVA parameter importances (seeded; the numbers of importances.csv)
 
@@ -37,9 +40,12 @@ from pongexp.tune.study import (
 
 def trials_table(method_study) -> pd.DataFrame:
     """One row per trial: number, state, value, each parameter, the last intermediate value
-    and the step it was reported at, and the run time in seconds."""
+    and the step it was reported at, the run time in seconds, and with several seeds per
+    trial each seed's value (``value_s{seed}``)."""
     rows = []
     for t in method_study.get_trials(deepcopy=False):
+        seeds, values = t.user_attrs.get("seeds", []), t.user_attrs.get("seed_values", [])
+        per_seed = dict(zip(seeds, values, strict=False))
         last_step = max(t.intermediate_values, default=None)
         seconds = None
         if t.datetime_start and t.datetime_complete:
@@ -53,9 +59,49 @@ def trials_table(method_study) -> pd.DataFrame:
                 "last_step": last_step,
                 "last_intermediate": t.intermediate_values.get(last_step),
                 "seconds": seconds,
+                **{f"value_s{seed}": v for seed, v in per_seed.items()},
             }
         )
     return pd.DataFrame(rows)
+
+
+def seed_curves(method_study) -> dict[int, dict[str, list[tuple[int, float]]]]:
+    """Per trial with several seeds, each seed's curve (its objective so far, by step: the
+    values whose mean was reported); {} for a study of one seed per trial."""
+    out = {}
+    for t in method_study.get_trials(deepcopy=False):
+        curves = t.user_attrs.get("seed_curves")
+        if isinstance(curves, dict) and len(curves) > 1:
+            out[t.number] = {
+                str(seed): [(int(step), float(v)) for step, v in points]
+                for seed, points in curves.items()
+            }
+    return out
+
+
+def _seed_curves_figure(curves: dict, path: Path) -> Path:
+    """Each trial's curve per seed (thin) and their mean where every seed reached (thick)."""
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots()
+    cmap = plt.get_cmap("viridis")
+    last = max(curves) or 1
+    for number, by_seed in curves.items():
+        colour = cmap(number / last)
+        for points in by_seed.values():
+            ax.plot(*zip(*points, strict=True), color=colour, lw=0.7, alpha=0.6)
+        common = sorted(set.intersection(*({s for s, _ in p} for p in by_seed.values())))
+        if common:
+            maps = [dict(p) for p in by_seed.values()]
+            mean = [sum(m[s] for m in maps) / len(maps) for s in common]
+            ax.plot(common, mean, color=colour, lw=2.0, label=f"trial {number}")
+    ax.set_xlabel("step")
+    ax.set_ylabel("objective so far")
+    ax.set_title("each seed (thin) and their mean (thick), by trial")
+    ax.grid(alpha=0.3)
+    if len(curves) <= 12:
+        ax.legend(fontsize=7)
+    return _save(ax, path)
 
 
 def finished_trials(table: pd.DataFrame) -> pd.DataFrame:
@@ -175,6 +221,9 @@ def _figures(method_study, prefix: Path, weights: dict[str, float]) -> list[Path
     trials = method_study.get_trials(deepcopy=False)
     if any(t.intermediate_values for t in trials):
         out.append(_save(ovm.plot_intermediate_values(method_study), Path(f"{prefix}curves.png")))
+    curves = seed_curves(method_study)
+    if any(any(points for points in c.values()) for c in curves.values()):
+        out.append(_seed_curves_figure(curves, Path(f"{prefix}seed-curves.png")))
     if sum(t.state.name == "COMPLETE" for t in trials) >= 2:
         out.append(_slices(method_study, Path(f"{prefix}slices.png")))
     if weights:
@@ -195,7 +244,8 @@ def write_tune_report(study: StudyConfig, out: Path, storage: str | None = None)
     files: list[Path] = []
     page = [f"# Tuning study `{study.name}`", ""]
     page.append(
-        f"Objective `{spec.objective}` (maximized), {spec.seeds_per_trial} seed(s) per trial, "
+        f"Objective `{spec.objective}` (maximized), {spec.seeds_per_trial} seed(s) per trial"
+        f"{' (' + ', '.join(map(str, spec.seeds)) + ')' if spec.seeds else ''}, "
         f"budget {', '.join(f'{k} = {v:,}' for k, v in spec.budget) or 'the [run] values'}, "
         f"pruner `{spec.pruner}`; storage `{resolve_storage(storage)}`."
     )
