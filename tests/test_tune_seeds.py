@@ -3,16 +3,44 @@ archive as they end and resumed from it on fresh stores (real Optuna, MLflow and
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import optuna
 import pytest
 from mlflow.tracking import MlflowClient
 from optuna.trial import TrialState
 from test_tune import NAME, trials_of, write_study
 
+from pongexp.archive.read import ArchiveError
+from pongexp.config import load_study
+from pongexp.tune.config import parse_tune_table
 from pongexp.tune.run import tune
 from pongexp.tune.seeds import MeanReporter
+from pongexp.tune.trial import trial_config
 
 SEEDS = "seeds_per_trial = 2\n"
+STUDIES = Path(__file__).resolve().parents[1] / "studies"
+
+
+def test_the_dqn_tuning_study_tunes_the_fast_profile_on_two_seeds_of_its_own():
+    tuning, fast = load_study(STUDIES / "tune-dqn.toml"), load_study(STUDIES / "fast.toml")
+    spec = parse_tune_table(tuning)
+    assert tuning.base == fast.base  # the fast profile in fp32, what the export runs
+    assert spec.trial_seeds(tuning.run_config().seed) == [100, 101]
+    assert not {100, 101} & set(fast.axes["seed"])
+    assert spec.methods == (("dqn", "none"),) and spec.trials >= 16
+    assert [p.name for p in spec.space] == [
+        "lr",
+        "eps_end",
+        "eps_decay_steps",
+        "target_update",
+        "n_step",
+    ]
+    first = dict(spec.enqueue[0])  # the study's own values, tried first
+    assert first == {k: fast.base[k] for k in first} and len(first) == len(spec.space)
+    assert spec.sampler_startup_trials == 6 and spec.objective == "eval_curve"
+    cfg = trial_config(tuning, spec, ("dqn", "none"), first)
+    assert cfg.total_steps == 300_000 and cfg.precision == "fp32" and not cfg.register_model
 
 
 def _judged_study():
@@ -102,3 +130,18 @@ def test_seeds_train_at_once_are_pruned_together_and_resume_from_the_archive(
     (parent,) = [r for r in c.search_runs([exp]) if "pongexp.tune_study" in r.data.tags]
     assert parent.info.status == "FINISHED"  # one parent: the imported one, joined
     assert {r.data.tags["mlflow.parentRunId"] for r in trial_runs} == {parent.info.run_id}
+
+
+def test_a_damaged_archive_journal_is_one_line_and_trains_nothing(store, tmp_path):
+    study = write_study(tmp_path, SEEDS)
+    archive = tmp_path / "arc"
+    archive.mkdir()
+    (archive / "optuna.journal").write_text('{"op_code": 0, "worker_id": "x", "study_na\n[]\n')
+    storage = f"journal:{tmp_path / 'optuna.journal'}"
+    with pytest.raises(ArchiveError) as e:
+        tune(study, 1, 1, storage, store, None, archive=str(archive))
+    assert str(e.value).startswith(f"archive '{archive / 'optuna.journal'}' is not an Optuna")
+    assert "\n" not in str(e.value)
+    assert not MlflowClient(store, store).search_runs(
+        [MlflowClient(store, store).get_experiment_by_name("tiny").experiment_id]
+    )

@@ -112,6 +112,7 @@ def resume_from(
     imported). A folder without an archive imports nothing."""
     import optuna
 
+    from pongexp.archive.read import ArchiveError
     from pongexp.archive.write import import_archive
 
     folder = Path(folder)
@@ -127,12 +128,20 @@ def resume_from(
     with tempfile.TemporaryDirectory() as tmp:  # the archive's folder is read, never written
         copy = Path(tmp) / JOURNAL
         shutil.copyfile(journal, copy)
-        source = workqueue.open_storage(f"journal:{copy}", read_only=True)
-        archived = {
-            s.study_name for s in optuna.get_all_study_summaries(source, include_best_trial=False)
-        }
-        for name in wanted:
-            if name in archived:
-                _copy_trials(optuna.load_study(study_name=name, storage=source), storage, name)
-                imported.append(name)
+        try:  # untrusted: JSON records only, checked by Optuna as it replays them
+            source = workqueue.open_storage(f"journal:{copy}", read_only=True)
+            summaries = optuna.get_all_study_summaries(source, include_best_trial=False)
+            archived = {
+                s.study_name: optuna.load_study(study_name=s.study_name, storage=source)
+                for s in summaries
+                if s.study_name in wanted
+            }
+        except Exception as e:  # noqa: BLE001 - any damage is one line naming the file
+            why = (str(e).splitlines() or [""])[0].replace(str(copy), str(journal))
+            raise ArchiveError(
+                f"archive {str(journal)!r} is not an Optuna journal ({type(e).__name__}: {why})"
+            ) from None
+        for name, method_study in archived.items():  # while its copy is there to read
+            _copy_trials(method_study, storage, name)
+            imported.append(name)
     return imported, runs
