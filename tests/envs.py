@@ -120,3 +120,18 @@ def bookkeeping_config(study: str, episodes: int, checkpoint_every: int = 1):
             register_model=False,
         )
     )
+
+
+def registered_cue_runs(uri: str, study: str, cells: list[tuple[str, str, int]], episodes=3):
+    """A finished, registered bookkeeping run (``bookkeeping_config`` on ``CueEnv(1)``) of
+    each (algorithm, memory, seed) of ``cells`` in study ``study`` of store ``uri``: the
+    tags, metrics and model versions training leaves, in seconds."""
+    from pongexp.runner import Runner
+    from pongexp.tracking.run import RunTracker
+
+    for algorithm, memory, seed in cells:
+        cfg = bookkeeping_config(study, episodes).replace(
+            num_envs=1, algorithm=algorithm, memory=memory, seed=seed, register_model=True
+        )
+        res = Runner(cfg, RunTracker(cfg, uri), env=CueEnv(1), progress=False).run()
+        assert res.status == "finished" and res.model_version is not None

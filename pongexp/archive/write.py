@@ -48,6 +48,7 @@ from pongexp.archive.read import (
     read_archive,
     read_manifest,
 )
+from pongexp.tracking.run import BY_STEP, by_agent_step, method_tag
 from pongexp.tracking.store import TAG, experiment_id, init_store, mlflow_client, quoted
 
 __all__ = ["ArchiveError", "IMPORTED_FROM", "export_study", "import_archive", "read_archive"]
@@ -282,7 +283,8 @@ def _register(client, exp_id: str, run_id: str, run: ArchivedRun) -> str:
     )
     client.log_outputs(run_id, [LoggedModelOutput(logged.model_id, step=0)])
     client.log_model_artifacts(logged.model_id, str(run.folder / "model"))
-    tags = {**run.model_tags, f"{TAG}run_id": run_id, IMPORTED_FROM: run.source_run_id}
+    tags = {**run.model_tags, **method_tag(run.model_tags)}
+    tags |= {f"{TAG}run_id": run_id, IMPORTED_FROM: run.source_run_id}
     return register_version(client, run.model_name, logged, run_id, tags)
 
 
@@ -294,7 +296,7 @@ def _import_run(
     its model version)."""
     from mlflow.entities import Metric, Param
 
-    tags = {**run.tags, IMPORTED_FROM: run.source_run_id}
+    tags = {**run.tags, **method_tag(run.tags), IMPORTED_FROM: run.source_run_id}
     if PARENT_RUN in tags:
         tags[PARENT_RUN] = parents[tags[PARENT_RUN]]
     new = client.create_run(exp_id, start_time=run.start_time, tags=tags, run_name=run.run_name)
@@ -305,8 +307,7 @@ def _import_run(
             client.log_batch(run_id, params=params[i : i + 100])
         metrics = [
             Metric(key, float(value), timestamp, step)
-            for key, rows in run.metrics.items()
-            for step, timestamp, value in rows
+            for key, value, step, timestamp in _with_agent_steps(run.metrics)
         ]
         for i in range(0, len(metrics), 1000):
             client.log_batch(run_id, metrics=metrics[i : i + 1000])
@@ -319,6 +320,20 @@ def _import_run(
         _discard(client, run_id)
         raise
     return run_id, version
+
+
+def _with_agent_steps(metrics: dict[str, list[list]]) -> list[tuple[str, float, int, int]]:
+    """An archived run's metrics as (key, value, step, timestamp) records, with the episode
+    metrics by agent step (``run.by_agent_step``) added for a run written before they were
+    logged."""
+    records = [
+        (key, value, step, timestamp)
+        for key, rows in metrics.items()
+        for step, timestamp, value in rows
+    ]
+    if any(f"{key}_by_step" in metrics for key in BY_STEP):
+        return records
+    return [r for group in by_agent_step(records) for r in group]
 
 
 def import_archive(

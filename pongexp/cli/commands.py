@@ -340,21 +340,25 @@ def ui(
     port: Annotated[int, typer.Option(help="port of the UI on 127.0.0.1")] = 5000,
     tracking_uri: UriOpt = None,
 ) -> None:
-    """Serve the MLflow UI on the store, opening on the study's training runs (its URL is
-    printed); with a tracking server, print that server's page of them."""
-    from pongexp.tracking.store import init_store, mlflow_client, runs_page
+    """Serve the MLflow UI on the store (without MLflow's job runner), opening on the study's
+    training runs; the URLs of them and of its methods compared are printed. With a tracking
+    server, print that server's pages of them."""
+    from pongexp.tracking.store import init_store, methods_page, mlflow_client, runs_page
 
     if not 0 < port < 65536:
         raise ConfigError(f"--port {port}: not a TCP port (1-65535)")
     name = study_name(study)
     uri = init_store(tracking_uri)
     server = uri.startswith(("http://", "https://"))
-    page = runs_page(mlflow_client(uri), name, uri, uri if server else f"http://127.0.0.1:{port}")
-    typer.echo(f"study {name!r} in the MLflow UI: {page}")
+    client, ui = mlflow_client(uri), uri if server else f"http://127.0.0.1:{port}"
+    typer.echo(f"study {name!r} in the MLflow UI: {runs_page(client, name, uri, ui)}")
+    typer.echo(f"its methods compared: {methods_page(client, name, uri, ui)}")
     if server:
         return
     cmd = [sys.executable, "-m", "mlflow", "ui", "--backend-store-uri", uri]
-    serve_until_stopped([*cmd, "--host", "127.0.0.1", "--port", str(port)])
+    # no job runner (huey_consumer processes, for GenAI jobs the study never runs)
+    env = {**os.environ, "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"}
+    serve_until_stopped([*cmd, "--host", "127.0.0.1", "--port", str(port)], env=env)
 
 
 @app.command()

@@ -14,12 +14,15 @@ import typer
 from pongexp.runtime import interrupted_status, stop_signals
 
 
-def serve_until_stopped(cmd: list[str], grace_s: float = 15.0) -> None:
-    """Run the server ``cmd`` in a process group of its own until it exits or this process
-    gets Ctrl-C or SIGTERM; then the whole group (the server's workers and job runners too)
-    is stopped, so nothing keeps holding its port."""
+def serve_until_stopped(
+    cmd: list[str], grace_s: float = 15.0, env: dict[str, str] | None = None
+) -> None:
+    """Run the server ``cmd`` (in environment ``env``, default this one's) in a process group
+    of its own until it exits or this process gets Ctrl-C or SIGTERM; then the whole group
+    (the server's workers and any job runner too) is stopped, so nothing keeps holding its
+    port."""
     sys.stdout.flush()
-    proc = subprocess.Popen(cmd, start_new_session=True)
+    proc = subprocess.Popen(cmd, start_new_session=True, env=env)
     code = 0
     try:
         with stop_signals():

@@ -12,7 +12,16 @@ Every error is a ``ConfigError`` whose message is one line naming the key.
 study files; import from ``pongexp.config``.
 """
 
-from pongexp.config.run import FIELDS, MAX_REPLAY, MAX_SEED, ConfigError, RunConfig
+from pongexp.config.run import (
+    FIELDS,
+    LABELS,
+    MAX_REPLAY,
+    MAX_SEED,
+    METHODS,
+    ConfigError,
+    RunConfig,
+    method_label,
+)
 from pongexp.config.study import MAX_CELLS, StudyConfig, load_study
 from pongexp.config.values import (
     STUDY_NAME,
@@ -28,9 +37,11 @@ from pongexp.config.values import (
 
 __all__ = [
     "FIELDS",
+    "LABELS",
     "MAX_CELLS",
     "MAX_REPLAY",
     "MAX_SEED",
+    "METHODS",
     "STUDY_NAME",
     "ConfigError",
     "RunConfig",
@@ -42,6 +53,7 @@ __all__ = [
     "is_real",
     "load_study",
     "make_config",
+    "method_label",
     "parse_override",
     "seed_of_tag",
 ]

@@ -365,3 +365,18 @@ class RunConfig:
 
 
 FIELDS = {f.name: f for f in fields(RunConfig)}
+
+
+def method_label(algorithm: str, memory: str) -> str:
+    """A method's name (``DQN``, ``SARSA+LSTM``, ...): the tag ``pongexp.method`` of its runs
+    and models, and its name in the report's tables and figures."""
+    return algorithm.upper() + ("" if memory == "none" else f"+{memory.upper()}")
+
+
+# every method the config allows (algorithm × memory), in the order of its choices
+METHODS = [
+    (algorithm, memory)
+    for algorithm in FIELDS["algorithm"].metadata["choices"]
+    for memory in FIELDS["memory"].metadata["choices"]
+]
+LABELS = {method: method_label(*method) for method in METHODS}

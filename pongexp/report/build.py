@@ -14,6 +14,7 @@ from pongexp import stats
 from pongexp.report.figures import plot_actions, plot_histograms, plot_runs, plot_training
 from pongexp.report.models import ModelEntry, ReportError, find_models, test_rewards
 from pongexp.report.paper import beside_the_paper, paper_tests
+from pongexp.report.scores import write_scores
 from pongexp.report.tables import (
     action_table,
     confidence_table,
@@ -59,7 +60,8 @@ def build(
     gifs: bool = True,
     progress=print,
 ) -> Report:
-    """Gather models, play (or reuse) test games and compute every table and figure."""
+    """Gather models, play (or reuse) test games, write each model's test score onto its run
+    and model version (``scores``) and compute every table and figure."""
     uri = init_store(tracking_uri)
     check_writable(uri)  # the games' cache and the report's run go there: before any game
     client = mlflow_client(uri)
@@ -75,6 +77,7 @@ def build(
             f"[{i}/{len(models)}] {m.method} seed {m.seed} (v{m.version}): "
             f"{len(m.rewards)} games {how}, mean {m.rewards.mean():+.2f}"
         )
+    progress(write_scores(client, models, games=games, seed=seed))
     samples = {
         meth: np.concatenate([m.rewards for m in models if m.method == meth])
         for meth in dict.fromkeys(m.method for m in models)

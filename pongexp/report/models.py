@@ -18,21 +18,7 @@ from typing import Any
 import numpy as np
 
 from pongexp.agent.play import ActionStats
-from pongexp.config import FIELDS, seed_of_tag
-
-
-def method_label(algorithm: str, memory: str) -> str:
-    """A method's name in tables and figures: ``DQN``, ``SARSA+LSTM``, ..."""
-    return algorithm.upper() + ("" if memory == "none" else f"+{memory.upper()}")
-
-
-# every method the config allows (algorithm × memory), in the order of its choices
-METHODS = [
-    (algorithm, memory)
-    for algorithm in FIELDS["algorithm"].metadata["choices"]
-    for memory in FIELDS["memory"].metadata["choices"]
-]
-LABELS = {method: method_label(*method) for method in METHODS}
+from pongexp.config import LABELS, METHODS, seed_of_tag
 
 
 class ReportError(RuntimeError):

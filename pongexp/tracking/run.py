@@ -8,9 +8,10 @@ import time
 from pathlib import Path
 from typing import Any
 
-from pongexp.config import RunConfig
+from pongexp.config import LABELS, RunConfig
 from pongexp.tracking import cell_lock
 from pongexp.tracking.store import (
+    METHOD_TAG,
     TAG,
     TrackingError,
     check_writable,
@@ -29,11 +30,40 @@ def cell_tags(cfg: RunConfig) -> dict[str, str]:
     """The tags naming a cell, on its run and on its registered model version."""
     return {
         f"{TAG}study": cfg.study,
+        METHOD_TAG: LABELS[(cfg.algorithm, cfg.memory)],
         f"{TAG}algorithm": cfg.algorithm,
         f"{TAG}memory": cfg.memory,
         f"{TAG}seed": str(cfg.seed),
         f"{TAG}cell": cfg.cell_key,
     }
+
+
+def method_tag(tags: dict[str, str]) -> dict[str, str]:
+    """``{pongexp.method: LABEL}`` for the tags of a cell's run or model that name a method
+    (algorithm and memory) but not its label (written before runs carried it); else ``{}``."""
+    method = (tags.get(f"{TAG}algorithm"), tags.get(f"{TAG}memory"))
+    if METHOD_TAG in tags or method not in LABELS:
+        return {}
+    return {METHOD_TAG: LABELS[method]}
+
+
+# episode metrics (step: episode index) logged again by agent step, as ``KEY_by_step``
+BY_STEP = ("episode_reward", "episode_length", "episode_wall_seconds")
+
+
+def by_agent_step(records: list[tuple[str, float, int, int]]) -> list[list[tuple]]:
+    """``records`` (key, value, step, timestamp_ms) in groups, each record followed by its
+    twin by agent step: an episode metric of ``BY_STEP`` at episode index i is also
+    ``KEY_by_step`` at the agent steps done then (the ``episode_steps`` record of episode i in
+    ``records``), so that every training curve can be drawn against agent steps."""
+    steps = {s: int(v) for k, v, s, _ in records if k == "episode_steps"}
+    out = []
+    for key, value, step, ts in records:
+        group = [(key, value, step, ts)]
+        if key in BY_STEP and step in steps:
+            group.append((f"{key}_by_step", value, steps[step], ts))
+        out.append(group)
+    return out
 
 
 def find_run(client, exp_id: str, cell_key: str):
@@ -165,16 +195,22 @@ class RunTracker:
 
     @store_write
     def log_records(self, records: list[tuple[str, float, int, int]]) -> None:
-        """Log (key, value, step, timestamp_ms) records in batches; a record whose step is not
-        past what the run already holds for that key is skipped, so re-logging after a crash
-        never duplicates a step."""
+        """Log (key, value, step, timestamp_ms) records in batches, each episode metric with
+        its twin by agent step (``by_agent_step``) in the same batch; a record whose step is
+        not past what the run already holds for that key is skipped with its twin, so
+        re-logging after a crash never duplicates a step nor loses a twin."""
         from mlflow.entities import Metric, RunTag
 
-        fresh = [r for r in records if r[2] > self._logged_until(r[0])]
-        metrics = [Metric(k, float(v), int(ts), int(s)) for k, v, s, ts in fresh]
+        groups = [g for g in by_agent_step(records) if g[0][2] > self._logged_until(g[0][0])]
+        fresh = [g[0] for g in groups]
         heartbeat = [RunTag(cell_lock.HEARTBEAT_TAG, _now())]  # the holder is alive
-        for i in range(0, max(len(metrics), 1), 1000):
-            self.client.log_batch(self.run_id, metrics=metrics[i : i + 1000], tags=heartbeat)
+        batches: list[list] = [[]]
+        for group in groups:
+            if len(batches[-1]) + len(group) > 1000:  # MLflow's most metrics in one batch
+                batches.append([])
+            batches[-1] += [Metric(k, float(v), int(ts), int(s)) for k, v, s, ts in group]
+        for metrics in batches:
+            self.client.log_batch(self.run_id, metrics=metrics, tags=heartbeat)
         for k, _, s, _ in fresh:
             self._last_step[k] = max(self._last_step.get(k, -1), s)
 

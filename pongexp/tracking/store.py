@@ -10,6 +10,7 @@ registry ``registry``'s; all stand on this module, which imports none of them.
 from __future__ import annotations
 
 import contextlib
+import json
 import logging
 import os
 import warnings
@@ -21,6 +22,11 @@ from pongexp.tracking import cell_lock
 
 DEFAULT_TRACKING_URI = "sqlite:///mlflow.db"
 TAG = "pongexp."
+METHOD_TAG = f"{TAG}method"  # a cell's method (``config.LABELS``) on its run and model
+# a model's test score, which the report writes onto its run (the metrics and the tags) and its
+# model version (all four as tags)
+TEST_METRICS = ("test_reward_mean", "test_reward_iqm")
+TEST_GAMES_TAG, TEST_SEED_TAG = f"{TAG}test_games", f"{TAG}test_seed"
 
 
 class TrackingError(RuntimeError):
@@ -276,6 +282,38 @@ def runs_page(client, study: str, uri: str, ui: str) -> str:
     (GenAI unless told), not by the experiment's kind tag; the address tells it."""
     exp = experiment_id(client, study, uri)
     return f"{ui.rstrip('/')}/#/experiments/{exp}/runs?workflowType=machine_learning"
+
+
+# the MLflow UI's view comparing the study's methods, kept as the experiment tag of a view the
+# UI's "Share" button makes (``mlflow.sharedViewState.KEY``; its page: ``viewStateShareKey``):
+# runs grouped by method (each group one method's seeds, its charts their mean), sorted by the
+# test score the report writes, every run shown on the charts (the UI's default: the first 10)
+METHODS_VIEW_KEY = "pongexp-methods"
+METHODS_VIEW = {
+    "orderByKey": f"metrics.`{TEST_METRICS[0]}`",
+    "orderByAsc": False,
+    "selectedColumns": [
+        *(f"metrics.`{key}`" for key in (*TEST_METRICS, "total_steps")),
+        *(f"tags.`{key}`" for key in (METHOD_TAG, f"{TAG}seed", TEST_GAMES_TAG)),
+    ],
+    "groupBy": {
+        "aggregateFunction": "average",
+        "groupByKeys": [{"mode": "tag", "groupByData": METHOD_TAG}],
+    },
+    "runsHiddenMode": "SHOW_ALL",
+}
+
+
+def methods_page(client, study: str, uri: str, ui: str) -> str:
+    """The address of the study's methods compared in the MLflow UI at ``ui``: its runs
+    page (``runs_page``) in chart mode with ``METHODS_VIEW``, written onto the experiment
+    where it is not there yet."""
+    exp = experiment_id(client, study, uri)
+    key, view = f"mlflow.sharedViewState.{METHODS_VIEW_KEY}", json.dumps(METHODS_VIEW)
+    if client.get_experiment(exp).tags.get(key) != view:
+        client.set_experiment_tag(exp, key, view)
+    page = runs_page(client, study, uri, ui)
+    return f"{page}&compareRunsMode=CHART&viewStateShareKey={METHODS_VIEW_KEY}"
 
 
 def report_experiment(study: str) -> str:
