@@ -67,6 +67,14 @@ def test_report_files_tables_and_html(models, tmp_path):
         assert rates and row.steps_per_s == pytest.approx(np.median(rates)) and row.steps_per_s > 0
         assert row.hours_at_median_rate == pytest.approx(row.steps / row.steps_per_s / 3600)
     assert all(len(m.rewards) == 4 for m in r.models)
+    for m in r.models:  # each model's test score on its run and model version
+        run = client.get_run(m.run_id).data
+        assert run.metrics["test_reward_mean"] == pytest.approx(m.rewards.mean())
+        assert (run.tags["pongexp.method"], run.tags["pongexp.test_games"]) == (m.method, "4")
+        version = client.get_model_version(m.name, m.version)
+        assert float(version.tags["pongexp.test_reward_iqm"]) == pytest.approx(
+            scipy.stats.trim_mean(m.rewards, 0.25)
+        )
     assert len(r.ci) == 4 and (r.ci["mean_ci_low"] <= r.ci["mean"]).all()
     assert r.ci[["mean_seed_ci_low", "iqm_seed_ci_high"]].isna().all(axis=None)  # one seed each
     assert any("per-seed" in n for n in r.notes)  # one seed: said, not silently skipped

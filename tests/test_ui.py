@@ -1,18 +1,30 @@
-"""`pongexp ui` opens the MLflow UI on the study's training runs, rendered in headless Chromium."""
+"""`pongexp ui` opens the MLflow UI on the study's training runs and on its methods compared,
+rendered in headless Chromium, without MLflow's job runner."""
 
 import os
 import re
+import shutil
 import signal
 import socket
 import subprocess
 import sys
 import time
 import urllib.request
+from pathlib import Path
 
+import numpy as np
+import pytest
 from backends import free_port
 from conftest import ctrl_c_as_from_a_terminal, headless_chromium
+from envs import registered_cue_runs
 
+from pongexp.report.models import find_models
+from pongexp.report.scores import write_scores
 from pongexp.tracking.store import EXPERIMENT_KIND, experiment_id, mlflow_client
+
+# where the methods test leaves its screenshot besides its own folder (docs/ for the one the
+# docs show: PONGEXP_SCREENSHOTS=docs)
+SCREENSHOTS = os.environ.get("PONGEXP_SCREENSHOTS")
 
 
 def _rendered_dom(url: str, profile) -> str:
@@ -58,6 +70,99 @@ def test_ui_opens_on_the_study_runs_not_on_genai_pages_and_sigterm_frees_its_por
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
+
+
+@pytest.mark.slow
+def test_ui_compares_the_methods_grouped_by_method_sorted_by_test_score_with_no_job_runner(
+    tmp_path, empty_store
+):
+    headless_chromium(tmp_path / "chrome")  # skips where Chromium is missing
+    uri = empty_store(tmp_path)
+    cells = [("dqn", "lstm", 0), ("dqn", "lstm", 1), ("sarsa", "none", 0), ("sarsa", "none", 1)]
+    registered_cue_runs(uri, "uistudy", cells)
+    client = mlflow_client(uri)
+    models = find_models(client, "uistudy")
+    for m, score in zip(models, (4.0, 9.0, -7.0, 1.0), strict=True):
+        m.rewards = np.full(3, score)
+    write_scores(client, models, games=3, seed=0)
+    port = free_port()
+    proc = _start_ui(uri, port, stdout=subprocess.PIPE, text=True, env=_unbuffered())
+    try:
+        proc.stdout.readline()  # the runs page
+        methods = re.search(r"http://\S+", proc.stdout.readline()).group(0)
+        assert "viewStateShareKey=" in methods and "compareRunsMode=CHART" in methods
+        _wait_until_it_answers(port, proc)
+        jobs = [
+            cmd for cmd in _descendants(proc.pid) if "mlflow.server.jobs" in cmd or "huey" in cmd
+        ]
+        assert not jobs, jobs  # MLflow's job runner and its huey_consumer processes
+        table = _rendered(methods.replace("CHART", "TABLE"), tmp_path, "Group: SARSA")
+        assert "Group by: pongexp.method" in table and "Sort: test_reward_mean" in table
+        assert "Group: DQN+LSTM" in table and "Group: SARSA" in table
+        assert "test_reward_mean" in table and "test_reward_iqm" in table  # the columns
+        names = re.findall(r"(?:dqn-lstm|sarsa-none)-s[01]", table)
+        assert names[:4] == ["dqn-lstm-s1", "dqn-lstm-s0", "sarsa-none-s1", "sarsa-none-s0"]
+        charts = _rendered(methods, tmp_path, "DQN+LSTM (episode_reward_by_step)")
+        for key in ("episode_reward_by_step", "episode_length_by_step"):  # a line per method
+            assert f"DQN+LSTM ({key})" in charts and f"SARSA ({key})" in charts, key
+        # the bars of test_reward_mean: each method's mean over its seeds
+        assert re.search(r"test_reward_mean (6\.50 -3\.00|-3\.00 6\.50) ", charts), charts
+        png = tmp_path / "ui-methods.png"
+        _screenshot(methods, png)
+        if SCREENSHOTS:
+            shutil.copyfile(png, Path(SCREENSHOTS) / png.name)
+        _stopped_by(proc, port, signal.SIGTERM)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+
+
+def _unbuffered() -> dict[str, str]:
+    return {**os.environ, "PYTHONUNBUFFERED": "1"}
+
+
+def _descendants(pid: int) -> list[str]:
+    """The command lines of every process below ``pid`` (read from /proc)."""
+    children: dict[int, list[int]] = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:  # ended meanwhile
+            continue
+        children.setdefault(int(fields[1]), []).append(int(stat.parent.name))
+    out, todo = [], list(children.get(pid, []))
+    while todo:
+        p = todo.pop()
+        todo += children.get(p, [])
+        try:
+            out.append(
+                (Path("/proc") / str(p) / "cmdline").read_bytes().replace(b"\0", b" ").decode()
+            )
+        except OSError:
+            continue
+    return out
+
+
+def _rendered(url: str, tmp_path, wanted: str) -> str:
+    """The page's text as headless Chromium renders it, tried again while ``wanted`` is not
+    in it yet (a busy machine may render before the runs arrive)."""
+    for attempt in range(3):
+        dom = _rendered_dom(url, tmp_path / f"chrome-{wanted[:5]}{attempt}")
+        text = re.sub(r"\s+", " ", re.sub(r"<[^>]+>", " ", dom)).replace("&amp;", "&")
+        if wanted in text:
+            break
+    return text
+
+
+def _screenshot(url: str, png: Path) -> None:
+    """A screenshot of the page that is not blank."""
+    cmd = [*headless_chromium(png.parent / "chrome-shot"), "--window-size=1600,1000"]
+    cmd += ["--virtual-time-budget=20000", "--hide-scrollbars", f"--screenshot={png}", url]
+    subprocess.run(cmd, capture_output=True, timeout=180, check=False)
+    from PIL import Image
+
+    img = np.asarray(Image.open(png).convert("L"), dtype=float)
+    assert img.std() > 10 and (img < 128).mean() > 0.01  # the table and the charts drawn
 
 
 def test_ui_stopped_by_ctrl_c_leaves_no_server_on_its_port(tmp_path, empty_store):

@@ -284,12 +284,35 @@ def runs_page(client, study: str, uri: str, ui: str) -> str:
     return f"{ui.rstrip('/')}/#/experiments/{exp}/runs?workflowType=machine_learning"
 
 
+def _chart(key: str, kind: str = "LINE") -> dict[str, Any]:
+    """A chart of metric ``key`` in the MLflow UI's view state: a line by step, or a bar of
+    the latest value (``BAR``), over every run shown."""
+    chart = {"uuid": f"pongexp-{key}", "type": kind, "metricKey": key, "deleted": False}
+    chart |= {"metricSectionId": "pongexp", "isGenerated": False, "runsCountToCompare": 1000}
+    if kind == "LINE":
+        chart |= {"selectedMetricKeys": [key], "xAxisKey": "step", "useGlobalXaxisKey": False}
+        chart |= {"scaleType": "linear", "xAxisScaleType": "linear", "yAxisKey": "metric"}
+        chart |= {"lineSmoothness": 0, "useGlobalLineSmoothing": True, "range": {}}
+    return chart
+
+
 # the MLflow UI's view comparing the study's methods, kept as the experiment tag of a view the
 # UI's "Share" button makes (``mlflow.sharedViewState.KEY``; its page: ``viewStateShareKey``):
-# runs grouped by method (each group one method's seeds, its charts their mean), sorted by the
-# test score the report writes, every run shown on the charts (the UI's default: the first 10)
+# runs grouped by method (each group one method's seeds, its curves their mean), sorted by the
+# test score the report writes, every run shown on the charts (the UI's default: the first 10),
+# the charts the curves by agent step and the test score
 METHODS_VIEW_KEY = "pongexp-methods"
 METHODS_VIEW = {
+    "compareRunCharts": [
+        _chart("episode_reward_by_step"),
+        _chart("eval_reward_mean"),
+        _chart(TEST_METRICS[0], "BAR"),
+        _chart("episode_length_by_step"),
+        _chart("loss"),
+    ],
+    "compareRunSections": [
+        {"uuid": "pongexp", "name": "Methods compared", "display": True, "isReordered": False}
+    ],
     "orderByKey": f"metrics.`{TEST_METRICS[0]}`",
     "orderByAsc": False,
     "selectedColumns": [
