@@ -55,8 +55,13 @@ def by_agent_step(records: list[tuple[str, float, int, int]]) -> list[list[tuple
     """``records`` (key, value, step, timestamp_ms) in groups, each record followed by its
     twin by agent step: an episode metric of ``BY_STEP`` at episode index i is also
     ``KEY_by_step`` at the agent steps done then (the ``episode_steps`` record of episode i in
-    ``records``), so that every training curve can be drawn against agent steps."""
-    steps = {s: int(v) for k, v, s, _ in records if k == "episode_steps"}
+    ``records``; one that is not a step, in a damaged archive, gives no twin), so that every
+    training curve can be drawn against agent steps."""
+    steps = {
+        s: int(v)
+        for k, v, s, _ in records
+        if k == "episode_steps" and 0 <= v < 2**63 and float(v).is_integer()
+    }
     out = []
     for key, value, step, ts in records:
         group = [(key, value, step, ts)]

@@ -13,8 +13,8 @@ import json
 import time
 
 from pongexp.archive.read import BEST_RUN
-from pongexp.config import is_real
-from pongexp.tracking.store import TAG, log_tags, quoted
+from pongexp.config import LABELS, is_real
+from pongexp.tracking.store import METHOD_TAG, TAG, log_tags, quoted
 from pongexp.tune.config import TuneSpec
 from pongexp.tune.study import TrialCounts, best_trial, count_trials
 
@@ -37,6 +37,7 @@ def parent_run(client, exp_id: str, name: str, method: tuple[str, str], spec: Tu
         tags = {
             f"{TAG}tune_study": name,
             f"{TAG}study": name.split(":tune:")[0],
+            METHOD_TAG: LABELS[method],
             f"{TAG}algorithm": algorithm,
             f"{TAG}memory": memory,
             "mlflow.runName": run_name,
