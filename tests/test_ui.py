@@ -13,7 +13,6 @@ import urllib.request
 from pathlib import Path
 
 import numpy as np
-import pytest
 from backends import free_port
 from conftest import ctrl_c_as_from_a_terminal, headless_chromium
 from envs import registered_cue_runs
@@ -35,17 +34,20 @@ def _rendered_dom(url: str, profile) -> str:
     return out.stdout
 
 
-def test_ui_opens_on_the_study_runs_not_on_genai_pages_and_sigterm_frees_its_port(
+def test_ui_opens_on_the_runs_and_the_methods_compared_with_no_job_runner_and_sigterm_ends_it(
     tmp_path, empty_store
 ):
     headless_chromium(tmp_path / "chrome")  # skips where Chromium is missing
     uri = empty_store(tmp_path)
+    cells = [("dqn", "lstm", 0), ("dqn", "lstm", 1), ("sarsa", "none", 0), ("sarsa", "none", 1)]
+    registered_cue_runs(uri, "uistudy", cells)
     client = mlflow_client(uri)
     exp = experiment_id(client, "uistudy", uri)
     assert client.get_experiment(exp).tags[EXPERIMENT_KIND[0]] == EXPERIMENT_KIND[1]
-    run = client.create_run(exp, run_name="dqn-none-s7", tags={"pongexp.cell": "c"})
-    client.log_metric(run.info.run_id, "episode_reward", -20.0, step=0)
-    client.set_terminated(run.info.run_id)
+    models = find_models(client, "uistudy")
+    for m, score in zip(models, (4.0, 9.0, -7.0, 1.0), strict=True):
+        m.rewards = np.full(3, score)
+    write_scores(client, models, games=3, seed=0)
     port = free_port()
     proc = _start_ui(
         uri,
@@ -56,42 +58,14 @@ def test_ui_opens_on_the_study_runs_not_on_genai_pages_and_sigterm_frees_its_por
         preexec_fn=ctrl_c_as_from_a_terminal,
     )
     try:
-        line = proc.stdout.readline()
-        page = re.search(r"http://\S+", line).group(0)
+        page = re.search(r"http://\S+", proc.stdout.readline()).group(0)
         assert page.startswith(f"http://127.0.0.1:{port}/#/experiments/{exp}/runs")
-        _wait_until_it_answers(port, proc)
-        for attempt in range(3):  # a busy machine may render before the runs arrive
-            dom = _rendered_dom(page, tmp_path / f"chrome{attempt}")
-            if "dqn-none-s7" in dom:
-                break
-        assert "dqn-none-s7" in dom  # the runs table
-        assert "first trace" not in dom  # not the GenAI start page ("Send your first trace")
-        _stopped_by(proc, port, signal.SIGTERM)
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-
-
-@pytest.mark.slow
-def test_ui_compares_the_methods_grouped_by_method_sorted_by_test_score_with_no_job_runner(
-    tmp_path, empty_store
-):
-    headless_chromium(tmp_path / "chrome")  # skips where Chromium is missing
-    uri = empty_store(tmp_path)
-    cells = [("dqn", "lstm", 0), ("dqn", "lstm", 1), ("sarsa", "none", 0), ("sarsa", "none", 1)]
-    registered_cue_runs(uri, "uistudy", cells)
-    client = mlflow_client(uri)
-    models = find_models(client, "uistudy")
-    for m, score in zip(models, (4.0, 9.0, -7.0, 1.0), strict=True):
-        m.rewards = np.full(3, score)
-    write_scores(client, models, games=3, seed=0)
-    port = free_port()
-    proc = _start_ui(uri, port, stdout=subprocess.PIPE, text=True, env=_unbuffered())
-    try:
-        proc.stdout.readline()  # the runs page
         methods = re.search(r"http://\S+", proc.stdout.readline()).group(0)
         assert "viewStateShareKey=" in methods and "compareRunsMode=CHART" in methods
         _wait_until_it_answers(port, proc)
+        runs = _rendered(page, tmp_path, "dqn-lstm-s0")
+        assert "dqn-lstm-s0" in runs  # the runs table
+        assert "first trace" not in runs  # not the GenAI start page ("Send your first trace")
         jobs = [
             cmd for cmd in _descendants(proc.pid) if "mlflow.server.jobs" in cmd or "huey" in cmd
         ]
@@ -113,12 +87,18 @@ def test_ui_compares_the_methods_grouped_by_method_sorted_by_test_score_with_no_
             shutil.copyfile(png, Path(SCREENSHOTS) / png.name)
         _stopped_by(proc, port, signal.SIGTERM)
     finally:
-        if proc.poll() is None:
+        _end(proc)
+
+
+def _end(proc) -> None:
+    """End `pongexp ui` where a failed test left it running: SIGTERM first, so that it stops
+    its server's process group (SIGKILL alone would leave the server holding its port)."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(60)
+        except subprocess.TimeoutExpired:
             os.killpg(proc.pid, signal.SIGKILL)
-
-
-def _unbuffered() -> dict[str, str]:
-    return {**os.environ, "PYTHONUNBUFFERED": "1"}
 
 
 def _descendants(pid: int) -> list[str]:
@@ -175,8 +155,7 @@ def test_ui_stopped_by_ctrl_c_leaves_no_server_on_its_port(tmp_path, empty_store
         _wait_until_it_answers(port, proc)
         _stopped_by(proc, port, signal.SIGINT)
     finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
+        _end(proc)
 
 
 def _stopped_by(proc, port: int, sig: int) -> None:
