@@ -10,6 +10,7 @@ registry ``registry``'s; all stand on this module, which imports none of them.
 from __future__ import annotations
 
 import contextlib
+import json
 import logging
 import os
 import warnings
@@ -21,6 +22,11 @@ from pongexp.tracking import cell_lock
 
 DEFAULT_TRACKING_URI = "sqlite:///mlflow.db"
 TAG = "pongexp."
+METHOD_TAG = f"{TAG}method"  # a cell's method (``config.LABELS``) on its run and model
+# a model's test score, which the report writes onto its run (the metrics and the tags) and its
+# model version (all four as tags)
+TEST_METRICS = ("test_reward_mean", "test_reward_iqm")
+TEST_GAMES_TAG, TEST_SEED_TAG = f"{TAG}test_games", f"{TAG}test_seed"
 
 
 class TrackingError(RuntimeError):
@@ -276,6 +282,61 @@ def runs_page(client, study: str, uri: str, ui: str) -> str:
     (GenAI unless told), not by the experiment's kind tag; the address tells it."""
     exp = experiment_id(client, study, uri)
     return f"{ui.rstrip('/')}/#/experiments/{exp}/runs?workflowType=machine_learning"
+
+
+def _chart(key: str, kind: str = "LINE") -> dict[str, Any]:
+    """A chart of metric ``key`` in the MLflow UI's view state: a line by step, or a bar of
+    the latest value (``BAR``), over every run shown."""
+    chart = {"uuid": f"pongexp-{key}", "type": kind, "metricKey": key, "deleted": False}
+    chart |= {"metricSectionId": "pongexp", "isGenerated": False, "runsCountToCompare": 1000}
+    if kind == "LINE":
+        chart |= {"selectedMetricKeys": [key], "xAxisKey": "step", "useGlobalXaxisKey": False}
+        chart |= {"scaleType": "linear", "xAxisScaleType": "linear", "yAxisKey": "metric"}
+        chart |= {"lineSmoothness": 0, "useGlobalLineSmoothing": True, "range": {}}
+    return chart
+
+
+# the MLflow UI's view comparing the study's methods, kept as the experiment tag of a view the
+# UI's "Share" button makes (``mlflow.sharedViewState.KEY``; its page: ``viewStateShareKey``):
+# runs grouped by method (each group one method's seeds, its curves their mean), sorted by the
+# test score the report writes, every run shown on the charts (the UI's default: the first 10),
+# the charts the curves by agent step and the test score
+METHODS_VIEW_KEY = "pongexp-methods"
+METHODS_VIEW = {
+    "compareRunCharts": [
+        _chart("episode_reward_by_step"),
+        _chart("eval_reward_mean"),
+        _chart(TEST_METRICS[0], "BAR"),
+        _chart("episode_length_by_step"),
+        _chart("loss"),
+    ],
+    "compareRunSections": [
+        {"uuid": "pongexp", "name": "Methods compared", "display": True, "isReordered": False}
+    ],
+    "orderByKey": f"metrics.`{TEST_METRICS[0]}`",
+    "orderByAsc": False,
+    "selectedColumns": [
+        *(f"metrics.`{key}`" for key in (*TEST_METRICS, "total_steps")),
+        *(f"tags.`{key}`" for key in (METHOD_TAG, f"{TAG}seed", TEST_GAMES_TAG)),
+    ],
+    "groupBy": {
+        "aggregateFunction": "average",
+        "groupByKeys": [{"mode": "tag", "groupByData": METHOD_TAG}],
+    },
+    "runsHiddenMode": "SHOW_ALL",
+}
+
+
+def methods_page(client, study: str, uri: str, ui: str) -> str:
+    """The address of the study's methods compared in the MLflow UI at ``ui``: its runs
+    page (``runs_page``) in chart mode with ``METHODS_VIEW``, written onto the experiment
+    where it is not there yet."""
+    exp = experiment_id(client, study, uri)
+    key, view = f"mlflow.sharedViewState.{METHODS_VIEW_KEY}", json.dumps(METHODS_VIEW)
+    if client.get_experiment(exp).tags.get(key) != view:
+        client.set_experiment_tag(exp, key, view)
+    page = runs_page(client, study, uri, ui)
+    return f"{page}&compareRunsMode=CHART&viewStateShareKey={METHODS_VIEW_KEY}"
 
 
 def report_experiment(study: str) -> str:
