@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 from typing import Any
 
-from pongexp.config import ConfigError, check_study_name, is_count, is_int, seed_of_tag
+from pongexp.config import ConfigError, check_study_name, is_count, is_int, is_real, seed_of_tag
 from pongexp.tracking.store import TAG
 from pongexp.tracking.untrusted import check_test_games, read_format_json, read_json
 
@@ -211,6 +211,11 @@ def _read_run(root: Path, name: str, study: str) -> ArchivedRun:
             ):
                 raise ArchiveError(
                     f"{label}: metric {key!r} has a record that is not [step, timestamp, value]"
+                )
+            if not is_real(row[2]):  # NaN, an infinity, an int no float holds
+                raise ArchiveError(
+                    f"{label}: metric {key!r} at step {row[0]} holds a value that is not a "
+                    "finite number (NaN, an infinity, or beyond a float's range)"
                 )
     evals = run.get("artifacts", [])
     if (

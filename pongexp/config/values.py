@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 import re
+import sys
 import tomllib
 from typing import Any
 
@@ -22,8 +23,13 @@ def is_count(x: Any) -> bool:
 
 
 def is_real(x: Any) -> bool:
-    """Whether ``x`` is a finite int or float (not a bool, NaN or an infinity)."""
-    return isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
+    """Whether ``x`` is a finite int or float that a float can hold (not a bool, NaN, an
+    infinity, or an int beyond a float's range, which ``float(x)`` would refuse)."""
+    if isinstance(x, bool) or not isinstance(x, int | float):
+        return False
+    if isinstance(x, int):
+        return -sys.float_info.max <= x <= sys.float_info.max
+    return math.isfinite(x)
 
 
 def seed_of_tag(text: Any) -> int | None:
