@@ -6,7 +6,11 @@ The table of docs/bad-input.md names the test of each case."""
 from __future__ import annotations
 
 import json
+import os
 import shutil
+import signal
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -78,3 +82,69 @@ def test_a_metric_no_float_holds_is_refused_before_the_store_is_written(value, a
         import_archive(bad, uri, progress=lambda s: None)
     assert "\n" not in str(refused.value) and last.name in str(refused.value)
     assert not (tmp_path / "b" / "mlflow.db").exists()  # checked before the store is opened
+
+
+# --- import: a killed import leaves no run that train adopts ---------------------------------
+KILLED_AT_METRICS = """
+import os, signal, sys
+from mlflow.tracking import MlflowClient
+log_batch = MlflowClient.log_batch
+def at_metrics(self, run_id, metrics=(), *args, **kwargs):
+    if metrics:  # the first run's metrics: the run exists, half written
+        os.kill(os.getpid(), signal.{sig})
+    return log_batch(self, run_id, metrics, *args, **kwargs)
+MlflowClient.log_batch = at_metrics
+from pongexp.cli import app
+sys.argv = ["pongexp", "import", sys.argv[1], "--tracking-uri", sys.argv[2]]
+app()
+"""
+
+
+def _import_signalled(sig: str, archive: Path, uri: str) -> subprocess.CompletedProcess:
+    """``pongexp import ARCHIVE`` in a child process that gets ``sig`` while it writes the
+    metrics of the archive's first run."""
+    code = KILLED_AT_METRICS.format(sig=sig)
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    return subprocess.run(
+        [sys.executable, "-c", code, str(archive), uri],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env=env,
+    )
+
+
+@pytest.mark.slow
+def test_a_run_half_imported_by_a_killed_import_is_not_adopted_by_train(
+    archive, tmp_path, empty_store
+):
+    # once: train found the RUNNING half-import and trained from episode 0 inside it
+    uri = empty_store(tmp_path / "b")
+    out = _import_signalled("SIGKILL", archive, uri)
+    assert out.returncode == -signal.SIGKILL, out.stderr[-2000:]
+    (half,) = _runs_of(uri)
+    assert half.info.status == "RUNNING"
+    res = _cue_train(_cue_cfg(0), uri)
+    assert res.status == "finished" and res.run_id != half.info.run_id
+    client = MlflowClient(uri, uri)
+    assert client.get_run(half.info.run_id).data.params == half.data.params  # left as it was
+    imported, skipped = import_archive(archive, uri, progress=lambda s: None)
+    assert (imported, skipped) == (1, 1)  # seed 0 trained here meanwhile, seed 1 imported
+    runs = _runs_of(uri)
+    assert client.get_run(half.info.run_id).info.lifecycle_stage == "deleted"
+    assert sorted(r.info.status for r in runs if r.info.lifecycle_stage == "active") == [
+        "FINISHED",
+        "FINISHED",
+    ]
+
+
+@pytest.mark.slow
+def test_sigterm_during_import_is_one_line_and_the_next_import_redoes_it(archive, tmp_path):
+    # once: SIGTERM ended the import without a word and left a RUNNING half-imported run
+    uri = new_store(tmp_path / "b")
+    out = _import_signalled("SIGTERM", archive, uri)
+    assert out.returncode == 128 + signal.SIGTERM, out.stderr[-2000:]
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("import interrupted"), out.stderr[-2000:]
+    assert [r.info.status for r in _runs_of(uri) if r.info.lifecycle_stage == "active"] == []
+    assert import_archive(archive, uri, progress=lambda s: None) == (2, 0)

@@ -48,6 +48,8 @@ from pongexp.archive.read import (
     read_archive,
     read_manifest,
 )
+from pongexp.runtime import stop_signals
+from pongexp.tracking.run import IMPORTING
 from pongexp.tracking.store import TAG, experiment_id, init_store, mlflow_client, quoted
 
 __all__ = ["ArchiveError", "IMPORTED_FROM", "export_study", "import_archive", "read_archive"]
@@ -250,9 +252,10 @@ def _already_here(client, exp_id: str, run: ArchivedRun) -> tuple[str, str] | No
     study = run.tags.get(f"{TAG}tune_study")
     flt = f"tags.`{IMPORTED_FROM}` = '{run.source_run_id}'"
     for found in client.search_runs([exp_id], flt):
-        # an import ends by setting the archived status; a parent's status moves on (tuning
-        # continues in this store), so an import of it is never discarded
-        if study is not None or found.info.status == run.status:
+        # an import ends by removing its IMPORTING tag; a parent's status moves on (tuning
+        # continues in this store), so a complete import of it is never discarded
+        complete = IMPORTING not in found.data.tags
+        if complete and (study is not None or found.info.status == run.status):
             return f"already imported as run {found.info.run_id}", found.info.run_id
         _discard(client, found.info.run_id)
     if study is not None:
@@ -289,12 +292,12 @@ def _register(client, exp_id: str, run_id: str, run: ArchivedRun) -> str:
 def _import_run(
     client, exp_id: str, run: ArchivedRun, parents: dict[str, str]
 ) -> tuple[str, str | None]:
-    """Recreate ``run`` (its status last, so a crash leaves it unfinished and discarded on the
-    next import), nested under ``parents[its parent's source id]``; returns (its new run id,
-    its model version)."""
+    """Recreate ``run``, tagged ``IMPORTING`` until it is complete (a kill leaves a run that
+    no ``train`` adopts and the next import discards), nested under ``parents[its parent's
+    source id]``; returns (its new run id, its model version)."""
     from mlflow.entities import Metric, Param
 
-    tags = {**run.tags, IMPORTED_FROM: run.source_run_id}
+    tags = {**run.tags, IMPORTED_FROM: run.source_run_id, IMPORTING: "true"}
     if PARENT_RUN in tags:
         tags[PARENT_RUN] = parents[tags[PARENT_RUN]]
     new = client.create_run(exp_id, start_time=run.start_time, tags=tags, run_name=run.run_name)
@@ -315,6 +318,7 @@ def _import_run(
         version = _register(client, exp_id, run_id, run) if run.model_name else None
         if run.status != "RUNNING":
             client.set_terminated(run_id, status=run.status, end_time=run.end_time)
+        client.delete_tag(run_id, IMPORTING)
     except BaseException:
         _discard(client, run_id)
         raise
@@ -336,8 +340,17 @@ def import_archive(
     if created:
         for key, value in manifest.get("experiment_tags", {}).items():
             client.set_experiment_tag(exp_id, key, value)
-    imported = 0
     here: dict[str, str] = {}  # source run id -> the run that stands for it in this store
+    with stop_signals():  # SIGTERM as Ctrl-C: the run being imported is discarded
+        imported = _import_runs(client, exp_id, runs, here, progress)
+    return imported, len(runs) - imported
+
+
+def _import_runs(
+    client, exp_id: str, runs: list[ArchivedRun], here: dict[str, str], progress: Callable
+) -> int:
+    """Import each of ``runs`` not yet in the store (parents first); returns how many."""
+    imported = 0
     new_parents: list[ArchivedRun] = []
     parents_first = sorted(runs, key=lambda r: r.kind != "parent")
     for i, run in enumerate(parents_first, 1):
@@ -358,4 +371,4 @@ def import_archive(
         best = run.tags.get(BEST_RUN)
         if best in here:
             client.set_tag(here[run.source_run_id], BEST_RUN, here[best])
-    return imported, len(runs) - imported
+    return imported

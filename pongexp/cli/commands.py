@@ -328,8 +328,17 @@ def import_(
 ) -> None:
     """Import an archive's runs and models into this store (runs already here are skipped)."""
     from pongexp.archive.write import import_archive
+    from pongexp.runtime import interrupted_status
 
-    imported, skipped = import_archive(archive, tracking_uri, progress=typer.echo)
+    try:
+        imported, skipped = import_archive(archive, tracking_uri, progress=typer.echo)
+    except KeyboardInterrupt as e:  # Ctrl-C or SIGTERM: the run being imported was discarded
+        typer.echo(
+            "import interrupted: the runs imported so far are kept; run the same command "
+            "again to import the rest",
+            err=True,
+        )
+        raise typer.Exit(interrupted_status(e)) from None
     typer.echo(f"imported {imported} run(s), skipped {skipped} already in this store")
 
 

@@ -36,16 +36,22 @@ def cell_tags(cfg: RunConfig) -> dict[str, str]:
     }
 
 
+# on a run while ``pongexp import`` writes it, removed once the run is complete: a run that
+# still has it is a half-import (the import was killed), no cell's run, redone by the next import
+IMPORTING = f"{TAG}importing"
+
+
 def find_run(client, exp_id: str, cell_key: str):
     """The run of ``cell_key`` in the experiment: its FINISHED run if it has one (a cell is
     done once: an archive imported beside an interrupted run of the same cell brings one),
-    else its newest; None if it has none."""
+    else its newest; None if it has none. A half-imported run (``IMPORTING``) is none."""
     runs = client.search_runs(
         [exp_id],
         filter_string=f"tags.`{TAG}cell` = '{quoted(cell_key)}'",
         max_results=50,
         order_by=["attributes.start_time DESC"],
     )
+    runs = [r for r in runs if IMPORTING not in r.data.tags]
     finished = [r for r in runs if r.info.status == "FINISHED"]
     return (finished or runs or [None])[0]
 
