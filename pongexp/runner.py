@@ -91,6 +91,8 @@ class Runner:
         state = None
         if status == "resume":
             state = checkpoint.load(self.tracker.client, self.tracker.run_id, self.cfg.config_hash)
+            if state is None:  # only a run that never checkpointed starts from episode 0
+                checkpoint.check_never_checkpointed(self.tracker.client, self.tracker.run_id)
         self.tracker.start()
         result.run_id = self.tracker.run_id
         self._tag_compute()

@@ -361,11 +361,23 @@ def test_store_error_while_reading_the_pointer_fails_instead_of_restarting(inter
     assert _episodes_logged(c, run_id) == [0, 1, 2, 3]
 
 
-def test_only_a_run_without_checkpoint_starts_from_episode_0(interrupted_run):
-    cfg, c, run_id, folder = interrupted_run
-    for f in folder.iterdir():  # the interrupted run loses its checkpoints entirely
-        f.unlink()
-    res = _train(cfg, c.tracking_uri)
+def test_only_a_run_without_checkpoint_starts_from_episode_0(store):
+    from envs import CueEnv
+    from mlflow.tracking import MlflowClient
+
+    from pongexp.runner import Runner
+    from pongexp.tracking.run import RunTracker
+
+    def interrupt(i, rewards):
+        raise KeyboardInterrupt  # the first episode ends: interrupted before any checkpoint
+
+    cfg = _cue_cfg()
+    tracker = RunTracker(cfg, store)
+    with pytest.raises(KeyboardInterrupt):
+        Runner(cfg, tracker, env=CueEnv(2), progress=False, on_episode=interrupt).run()
+    run_id, c = tracker.run_id, MlflowClient(store, store)
+    assert c.get_run(run_id).info.status == "KILLED"
+    res = _train(cfg, store)
     assert res.run_id == run_id and res.resumed_from is None and res.episodes == 4
     assert c.get_run(run_id).info.status == "FINISHED"
 

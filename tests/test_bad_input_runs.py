@@ -148,3 +148,37 @@ def test_sigterm_during_import_is_one_line_and_the_next_import_redoes_it(archive
     assert len(lines) == 1 and lines[0].startswith("import interrupted"), out.stderr[-2000:]
     assert [r.info.status for r in _runs_of(uri) if r.info.lifecycle_stage == "active"] == []
     assert import_archive(archive, uri, progress=lambda s: None) == (2, 0)
+
+
+# --- resume: a run whose checkpoints are gone does not restart inside itself ------------------
+def _killed_run(uri: str, episodes_done: int = 2):
+    """A run of 4 episodes that Ctrl-C stopped after ``episodes_done`` (each checkpointed):
+    (config, client, run id, its checkpoints folder)."""
+    cfg = _cue_cfg(episodes=4)
+
+    def interrupt(i, rewards):
+        if i == episodes_done:  # this episode ends, interrupted before its checkpoint
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        _cue_train(cfg, uri, on_episode=interrupt)
+    client = MlflowClient(uri, uri)
+    (run,) = _runs_of(uri)
+    assert run.info.status == "KILLED"
+    folder = Path(run.info.artifact_uri.removeprefix("file://")) / "checkpoints"
+    return cfg, client, run.info.run_id, folder
+
+
+def test_a_killed_run_whose_checkpoints_were_deleted_is_refused_not_restarted(store):
+    # once: it trained again from episode 0 inside the same run, beside its logged episodes
+    from pongexp.tracking.checkpoint import CheckpointError
+
+    cfg, client, run_id, folder = _killed_run(store)
+    logged = sorted(m.step for m in client.get_metric_history(run_id, "episode_reward"))
+    assert logged == [0, 1] and (folder / "latest.json").exists()
+    shutil.rmtree(folder)
+    with pytest.raises(CheckpointError, match=f"run {run_id} logged 2 episode") as err:
+        _cue_train(cfg, store)
+    assert "\n" not in str(err.value) and "mlflow runs delete" in str(err.value)
+    assert client.get_run(run_id).info.status == "KILLED"
+    assert sorted(m.step for m in client.get_metric_history(run_id, "episode_reward")) == logged

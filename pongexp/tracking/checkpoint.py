@@ -28,6 +28,7 @@ FOLDER = "checkpoints"
 POINTER = "latest.json"
 CKPT_FILE = re.compile(r"ckpt-[0-9]{1,12}\.pt")
 MAX_POINTER_BYTES = 64 * 1024
+EPISODE_METRIC = "episode_reward"  # one record per episode, logged with its checkpoint
 # the training state a checkpoint holds (the agent's state_dict and the run's pending
 # metrics), each part's type
 TRAINING_STATE = {
@@ -174,6 +175,22 @@ def _store_error(run_id: str, what: str, e: Exception) -> TrackingError:
         f"cannot read {what} of run {run_id}: {first_line(e)}; the run and its checkpoints "
         "are left as they were (run the command again once the store answers)"
     )
+
+
+def check_never_checkpointed(client, run_id: str) -> None:
+    """Raise CheckpointError if run ``run_id``, which holds no checkpoint, logged episodes: a
+    run logs its episodes with the checkpoint that covers them, so its checkpoints were
+    deleted, and a restart from episode 0 inside it would mix two trainings in one run."""
+    try:
+        logged = client.get_metric_history(run_id, EPISODE_METRIC)
+    except Exception as e:  # noqa: BLE001 - the store did not answer
+        raise _store_error(run_id, f"metric {EPISODE_METRIC}", e) from None
+    if logged:
+        raise CheckpointError(
+            f"run {run_id} logged {len(logged)} episode(s) but has no {FOLDER}/{POINTER} (its "
+            "checkpoints were deleted), so it cannot resume; delete the run (MLflow UI, or "
+            f"mlflow runs delete --run-id {run_id}) to train its cell again from episode 0"
+        )
 
 
 def load(client, run_id: str, config_hash: str | None = None) -> dict | None:
