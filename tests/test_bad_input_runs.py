@@ -14,7 +14,9 @@ import sys
 from pathlib import Path
 
 import pytest
+from conftest import run_pongexp as run
 from mlflow.tracking import MlflowClient
+from test_bad_input import one_line_error
 
 from pongexp.archive.write import ArchiveError, export_study, import_archive
 
@@ -182,3 +184,19 @@ def test_a_killed_run_whose_checkpoints_were_deleted_is_refused_not_restarted(st
     assert "\n" not in str(err.value) and "mlflow runs delete" in str(err.value)
     assert client.get_run(run_id).info.status == "KILLED"
     assert sorted(m.step for m in client.get_metric_history(run_id, "episode_reward")) == logged
+
+
+# --- a queue that would be lost ---------------------------------------------------------------
+@pytest.mark.parametrize("storage", ["sqlite://", "sqlite:///:memory:"])
+@pytest.mark.parametrize("command", ["grid", "tune"])
+def test_an_in_memory_optuna_storage_is_refused(command, storage, cli_env, tmp_path):
+    # once: grid queued its cells where no worker saw them and said "run the command again"
+    # for ever; tune tuned into a storage lost at exit
+    study = tmp_path / "mem.toml"
+    study.write_text(
+        '[study]\nname = "mem"\n[run]\nepisodes = 1\n[grid]\nseed = [0]\n'
+        "[tune]\ntrials = 1\n[tune.space]\nlr = { low = 1e-5, high = 1e-3 }\n"
+    )
+    out = run([command, str(study), "--storage", storage], cli_env, tmp_path, timeout=120)
+    one_line_error(out, "is an in-memory database")
+    assert not (tmp_path / "mlartifacts").exists()  # refused before any training

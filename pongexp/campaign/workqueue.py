@@ -73,6 +73,11 @@ def open_storage(url: str | None = None, read_only: bool = False):
             return JournalStorage(JournalFileBackend(str(path), lock_obj=lock))
         if "://" not in url:
             raise StorageError(f"storage {url!r}: use journal:PATH or postgresql://...")
+        if in_memory_sqlite(url):  # each process would have a queue of its own, lost at exit
+            raise StorageError(
+                f"storage {url!r} is an in-memory database: the queue and its trials would be "
+                "lost at exit, and no worker would see them; use journal:PATH or sqlite:///PATH"
+            )
         kwargs: dict = {"skip_table_creation": True} if read_only else {}
         if not url.startswith("sqlite") and not read_only:
             kwargs = dict(
@@ -95,6 +100,16 @@ def open_storage(url: str | None = None, read_only: bool = False):
     except Exception as e:  # noqa: BLE001 - any failure here means "storage unusable"
         first = (str(e).strip().splitlines() or [type(e).__name__])[0]
         raise StorageError(f"storage {url!r} is not reachable: {first[:200]}") from None
+
+
+def in_memory_sqlite(url: str) -> bool:
+    """Whether ``url`` is an in-memory SQLite database: ``sqlite://``, ``sqlite:///:memory:``
+    (with any driver, ``sqlite+pysqlite://``), or ``mode=memory``."""
+    scheme, _, rest = url.partition("://")
+    if scheme.split("+", 1)[0] != "sqlite":
+        return False
+    path = rest.removeprefix("/").split("?", 1)[0]
+    return path in ("", ":memory:") or "mode=memory" in rest
 
 
 class RepairingLock:
