@@ -200,3 +200,30 @@ def test_an_in_memory_optuna_storage_is_refused(command, storage, cli_env, tmp_p
     out = run([command, str(study), "--storage", storage], cli_env, tmp_path, timeout=120)
     one_line_error(out, "is an in-memory database")
     assert not (tmp_path / "mlartifacts").exists()  # refused before any training
+
+
+# --- a setting silently dropped ---------------------------------------------------------------
+def test_a_study_in_the_grid_table_is_refused(cli_env, tmp_path):
+    # once: every cell ran in the file's [study] name, the [grid] study axis ignored
+    study = tmp_path / "s.toml"
+    study.write_text('[study]\nname = "s"\n[grid]\nstudy = ["other"]\nseed = [0]\n')
+    out = run(["grid", str(study), "--storage", f"journal:{tmp_path / 'q.log'}"], cli_env, tmp_path)
+    one_line_error(out, "grid.study: a run's study is the file's [study] name")
+    assert not (tmp_path / "q.log").exists()
+
+
+@pytest.mark.parametrize(
+    "args, needle",
+    [
+        (["--memory", "none", "--set", "memory=lstm"], "--set memory: also given as --memory"),
+        (["--seed", "1", "--set", "seed=2"], "--set seed: also given as --seed"),
+        (["--set", "lr=0.001", "--set", "lr=0.002"], "--set lr: given twice"),
+    ],
+    ids=["memory", "seed", "set-twice"],
+)
+def test_a_field_given_twice_on_the_command_line_is_refused(args, needle, cli_env, tmp_path):
+    # once: train --memory none --set memory=lstm trained memory none without a word
+    demo = str(Path(__file__).resolve().parents[1] / "studies" / "demo.toml")
+    out = run(["train", "--study", demo, "-q", *args], cli_env, tmp_path)
+    one_line_error(out, needle)
+    assert not (tmp_path / "mlartifacts").exists()

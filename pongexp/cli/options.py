@@ -30,8 +30,20 @@ def check_game_seed(seed: int) -> None:
 
 
 def overrides(sets: list[str] | None, **named: Any) -> dict[str, Any]:
-    out = dict(parse_override(s) for s in sets or [])
-    out.update({k: v for k, v in named.items() if v is not None})
+    """The fields ``--set key=value`` and the named options (``--memory``, ...) fix; a field
+    given twice is refused (one of the two would be dropped without a word)."""
+    out: dict[str, Any] = {}
+    for text in sets or []:
+        key, value = parse_override(text)
+        if key in out:
+            raise ConfigError(f"--set {key}: given twice; give it once")
+        out[key] = value
+    for key, value in named.items():
+        if value is None:
+            continue
+        if key in out:
+            raise ConfigError(f"--set {key}: also given as --{key}; give it once")
+        out[key] = value
     return out
 
 

@@ -84,6 +84,8 @@ def load_study(path: str | Path) -> StudyConfig:
     for key, values in data.get("grid", {}).items():
         if key not in FIELDS:
             raise ConfigError(f"grid: unknown config key {key!r}")
+        if key == "study":  # make_config would set every cell's study to the file's name
+            raise ConfigError("grid.study: a run's study is the file's [study] name")
         if key in base:
             raise ConfigError(f"grid.{key}: also set in [run]; give it in one of them")
         if not isinstance(values, list):
