@@ -227,3 +227,51 @@ def test_a_field_given_twice_on_the_command_line_is_refused(args, needle, cli_en
     out = run(["train", "--study", demo, "-q", *args], cli_env, tmp_path)
     one_line_error(out, needle)
     assert not (tmp_path / "mlartifacts").exists()
+
+
+# --- values that pass their checks but crash ALE or torch once the run is created ------------
+@pytest.mark.parametrize(
+    "setting, needle",
+    [
+        ("max_episode_frames=2147483648", "max_episode_frames: 2147483648 is out of range"),
+        ("noop_max=2147483648", "noop_max: 2147483648 is out of range"),
+        ("noop_max=27000", "noop_max: 27000 no-ops of 4 frames fill an episode"),
+        ("torch_threads=9223372036854775808", "torch_threads: 9223372036854775808 is out of"),
+    ],
+    ids=["frames", "noops", "noops-fill-the-episode", "threads"],
+)
+def test_a_value_beyond_what_ale_or_torch_takes_is_one_line_before_any_work(
+    setting, needle, cli_env, tmp_path
+):
+    # once: a traceback from ALE or torch after the store, experiment and run were created
+    demo = str(Path(__file__).resolve().parents[1] / "studies" / "demo.toml")
+    out = run(["train", "--study", demo, "-q", "--set", setting], cli_env, tmp_path)
+    one_line_error(out, needle)
+    assert not (tmp_path / "mlartifacts").exists()
+
+
+def test_a_model_whose_env_settings_no_env_takes_is_one_line_before_any_game(cli_env, tmp_path):
+    # once: imported fine, then evaluate and report crashed in ALE
+    import hashlib
+
+    import torch
+
+    from pongexp.agent.nets import QNetwork
+
+    folder = tmp_path / "model"
+    folder.mkdir()
+    torch.save(QNetwork((4, 80, 64), 6, "none").state_dict(), folder / "weights.pt")
+    policy = {
+        "format": "pongexp-policy",
+        "format_version": 1,
+        "memory": "none",
+        "obs_shape": [4, 80, 64],
+        "n_actions": 6,
+        "weights": "weights.pt",
+        "weights_sha256": hashlib.sha256((folder / "weights.pt").read_bytes()).hexdigest(),
+        "meta": {"study": "other", "game": "pong", "max_episode_frames": 2**31},
+    }
+    (folder / "policy.json").write_text(json.dumps(policy))
+    (folder / "MLmodel").write_text("flavors:\n  pongexp:\n    format: pongexp-policy\n")
+    out = run(["evaluate", str(folder), "--games", "1"], cli_env, tmp_path, timeout=120)
+    one_line_error(out, "policy.json meta max_episode_frames: 2147483648 is out of range")

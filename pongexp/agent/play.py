@@ -106,14 +106,22 @@ def play(
     return np.array(ordered), movie
 
 
+# the env settings a registered model's metadata records (``registry.policy_meta``)
+ENV_KEYS = ("game", "frame_skip", "repeat_action_probability", "max_episode_frames")
+
+
+def env_config(meta: dict):
+    """The config of the env a model's metadata names, checked as any config (ConfigError)."""
+    from pongexp.config import make_config
+
+    return make_config({k: meta[k] for k in ENV_KEYS if k in meta})
+
+
 def env_for(meta: dict, num_envs: int):
     """A Pong vector env with the settings a registered model was trained with."""
     from pongexp.agent.env import PongVecEnv
-    from pongexp.config import make_config
 
-    keys = ("game", "frame_skip", "repeat_action_probability", "max_episode_frames")
-    cfg = make_config({k: meta[k] for k in keys if k in meta})
-    return PongVecEnv(cfg, num_envs)
+    return PongVecEnv(env_config(meta), num_envs)
 
 
 @contextlib.contextmanager

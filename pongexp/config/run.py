@@ -38,6 +38,8 @@ def _range(
 
 MAX_SEED = 20_000  # ALE seeds are int32: the trainer seeds game i with seed * 100_003 + ...
 MAX_REPLAY = 50_000_000  # ~256 GB of frames at 80x64
+MAX_ALE_INT = 2**31 - 1  # ALE takes its settings (frames per episode, no-ops) as C ints
+MAX_THREADS = 1024  # torch takes a C int, then starts that many threads at its first matmul
 
 
 @dataclass(frozen=True)
@@ -101,13 +103,20 @@ class RunConfig:
     max_episode_frames: int = field(
         default=108_000,
         metadata=_range(
-            1, doc="an episode is cut (truncated) after this many emulator frames", unit="frames"
+            1,
+            MAX_ALE_INT,
+            doc="an episode is cut (truncated) after this many emulator frames",
+            unit="frames",
         ),
     )
     noop_max: int = field(
         default=0,
         metadata=_range(
-            0, doc="up to this many no-op actions at each episode start (0: none)", unit="actions"
+            0,
+            MAX_ALE_INT,
+            doc="up to this many no-op actions at each episode start (0: none), fewer than "
+            "max_episode_frames / frame_skip",
+            unit="actions",
         ),
     )
     frame_stack: int = field(
@@ -267,6 +276,7 @@ class RunConfig:
         default=0,
         metadata=_range(
             0,
+            MAX_THREADS,
             doc="torch threads (0: torch's default; a grid's worker: cores / workers)",
             unit="threads",
         ),

@@ -103,6 +103,11 @@ def make_config(values: dict[str, Any]) -> RunConfig:
     cfg = RunConfig(**clean)
     check_study_name(cfg.study)
     _check_runnable(cfg)
+    if cfg.noop_max * cfg.frame_skip >= cfg.max_episode_frames:
+        raise ConfigError(
+            f"noop_max: {cfg.noop_max} no-ops of {cfg.frame_skip} frames fill an episode of "
+            f"max_episode_frames {cfg.max_episode_frames} (the agent would never act)"
+        )
     if cfg.eps_end > cfg.eps_start:
         raise ConfigError(f"eps_end: {cfg.eps_end} is above eps_start {cfg.eps_start}")
     if cfg.register == "best" and not cfg.eval_every:

@@ -30,7 +30,8 @@ from typing import Any
 import torch
 
 from pongexp.agent.nets import ExportedPolicy, QNetwork
-from pongexp.config import is_int
+from pongexp.agent.play import env_config
+from pongexp.config import ConfigError, is_int
 from pongexp.tracking.store import (
     TrackingError,
     first_line,
@@ -280,6 +281,10 @@ def _check_policy(model_uri: str, path: Path) -> dict[str, Any]:
         raise ModelLoadError(f"{bad}: {POLICY_FILE} has no valid weights_sha256")
     if not isinstance(policy.get("meta", {}), dict):
         raise ModelLoadError(f"{bad}: {POLICY_FILE} meta is not a table")
+    try:  # the env it is played on, with the bounds of a run's config
+        env_config(policy.get("meta", {}))
+    except ConfigError as e:
+        raise ModelLoadError(f"{bad}: {POLICY_FILE} meta {e}") from None
     return policy
 
 
@@ -338,7 +343,7 @@ def _checkpoint_policy(model_uri: str, run_id: str, uri: str) -> Policy:
     """The online net of run ``run_id``'s latest checkpoint (a stopped or unfinished run), its
     metadata from the run's params plus ``checkpoint_steps`` and ``checkpoint_episodes``."""
     from pongexp.agent.env import PongVecEnv
-    from pongexp.config import ConfigError, config_from_params
+    from pongexp.config import config_from_params
     from pongexp.tracking import checkpoint
 
     bad = f"cannot load model {model_uri!r}"
