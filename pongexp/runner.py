@@ -93,16 +93,29 @@ class Runner:
             state = checkpoint.load(self.tracker.client, self.tracker.run_id, self.cfg.config_hash)
             if state is None:  # only a run that never checkpointed starts from episode 0
                 checkpoint.check_never_checkpointed(self.tracker.client, self.tracker.run_id)
+            else:
+                self._restore(state)
         self.tracker.start()
         result.run_id = self.tracker.run_id
         self._tag_compute()
         if state is not None:
-            self.pending = [list(r) for r in state.pop("pending")]
-            self.trainer.load_state_dict(state)
             result.resumed_from = self.trainer.episodes
             if self.on_resume is not None:
                 self.on_resume(self.trainer.episodes, list(self.trainer.rewards))
         return True
+
+    def _restore(self, state: dict) -> None:
+        """Load ``state`` into the trainer before the run is touched: a checkpoint whose nets,
+        optimiser or replay do not fit this run's (a missing key, another shape) is a one-line
+        CheckpointError, and the run keeps its status."""
+        try:
+            self.trainer.load_state_dict(state)
+        except (RuntimeError, ValueError, KeyError, TypeError, IndexError) as e:
+            raise checkpoint.CheckpointError(
+                f"checkpoint of run {self.tracker.run_id} does not fit this run: "
+                f"{' '.join(str(e).split())[:300] or type(e).__name__}"
+            ) from None
+        self.pending = [list(r) for r in state["pending"]]
 
     def _tag_compute(self) -> None:
         """Tag how this run computes: its torch thread count (``pongexp.torch_threads``),

@@ -275,3 +275,49 @@ def test_a_model_whose_env_settings_no_env_takes_is_one_line_before_any_game(cli
     (folder / "MLmodel").write_text("flavors:\n  pongexp:\n    format: pongexp-policy\n")
     out = run(["evaluate", str(folder), "--games", "1"], cli_env, tmp_path, timeout=120)
     one_line_error(out, "policy.json meta max_episode_frames: 2147483648 is out of range")
+
+
+# --- a checkpoint with the right pointer and checksum, and the wrong content ------------------
+def _net_key_removed(data):
+    del data["net"][next(iter(data["net"]))]
+
+
+def _replay_reshaped(data):
+    import torch
+
+    data["replay"]["frames"] = torch.zeros(3, 5, dtype=torch.uint8)
+
+
+CONTENTS = {
+    "a string counter": (lambda d: d["counters"].update(steps="10"), "counters.steps '10'"),
+    "replay of the wrong shape": (_replay_reshaped, "does not fit this run: replay frames"),
+    "a net without a key": (_net_key_removed, "does not fit this run: .*Missing key"),
+    "string rewards": (lambda d: d.update(rewards=["a", "b"]), "rewards holds a value"),
+    "a bad metric record": (lambda d: d.update(pending=[["loss", "x", 0, 0]]), "pending holds"),
+}
+
+
+@pytest.mark.parametrize("case", list(CONTENTS))
+def test_a_checkpoint_of_the_wrong_content_is_one_line_and_the_run_stays_killed(case, store):
+    # once: a traceback from the trainer, and the run flipped from KILLED to FAILED
+    import hashlib
+
+    import torch
+
+    from pongexp.tracking.checkpoint import CheckpointError
+
+    cfg, client, run_id, folder = _killed_run(store)
+    pointer = json.loads((folder / "latest.json").read_text())
+    ckpt = folder / pointer["file"]
+    data = torch.load(ckpt, weights_only=True)
+    spoil, needle = CONTENTS[case]
+    spoil(data)
+    torch.save(data, ckpt)
+    pointer["sha256"] = hashlib.sha256(ckpt.read_bytes()).hexdigest()
+    (folder / "latest.json").write_text(json.dumps(pointer))
+    logged = sorted(m.step for m in client.get_metric_history(run_id, "episode_reward"))
+    with pytest.raises(CheckpointError, match=needle) as err:
+        _cue_train(cfg, store)
+    assert "\n" not in str(err.value)
+    assert client.get_run(run_id).info.status == "KILLED"
+    assert sorted(m.step for m in client.get_metric_history(run_id, "episode_reward")) == logged

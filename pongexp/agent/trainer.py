@@ -171,6 +171,10 @@ class Trainer:
         self.buffer.load_state_dict(state["replay"])
         self.rewards = [float(r) for r in state["rewards"]]
         self.best = dict(state.get("best") or {})
+        if self.best:  # the snapshot a finished run registers: it must fit, known now
+            QNetwork(self.net.obs_shape, self.net.n_actions, self.cfg.memory).load_state_dict(
+                self.best["net"]
+            )
         self.evals = [(int(s), float(v)) for s, v in state.get("evals") or []]
 
     def wall(self) -> float:

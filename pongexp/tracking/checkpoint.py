@@ -19,7 +19,7 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from pongexp.config import is_count
+from pongexp.config import is_count, is_real
 from pongexp.tracking.store import TrackingError, first_line
 from pongexp.tracking.untrusted import read_json
 
@@ -88,7 +88,61 @@ def check_training_state(data: dict, name: str = "") -> dict:
         for sub in subkeys:
             if sub not in data[key]:
                 raise CheckpointError(f"checkpoint {name!r} has no {key}.{sub} (incomplete)")
+    _check_values(data, name)
     return data
+
+
+def _is_number(x: Any) -> bool:
+    return isinstance(x, int | float) and not isinstance(x, bool)
+
+
+# what each value of the training state holds, beyond its part's type: a checkpoint with
+# the right pointer and checksum is still untrusted (written by another tool, or crafted)
+COUNTERS = {
+    "steps": (is_count, "count"),
+    "episodes": (is_count, "count"),
+    "updates": (is_count, "count"),
+    "next_sync": (is_count, "count"),
+    "wall_seconds": (lambda x: is_real(x) and x >= 0, "number of seconds"),
+    "update_credit": (is_real, "finite number"),
+}
+
+
+def _check_values(data: dict, name: str) -> None:
+    """Raise a one-line CheckpointError unless the counters are numbers, the rewards finite
+    numbers, the pending metrics ``[key, value, step, timestamp]`` records and the evaluations
+    ``[step, reward]`` pairs (the nets, optimiser and replay are checked as they are loaded
+    into the trainer, against its own shapes)."""
+    bad = f"checkpoint {name!r}:"
+    for key, (ok, what) in COUNTERS.items():
+        value = data["counters"][key]
+        if not ok(value):
+            raise CheckpointError(f"{bad} counters.{key} {str(value)[:40]!r} is not a {what}")
+    if not all(is_real(r) for r in data["rewards"]):
+        raise CheckpointError(f"{bad} rewards holds a value that is not a finite number")
+    for record in data["pending"]:
+        if not (
+            isinstance(record, list | tuple)
+            and len(record) == 4
+            and isinstance(record[0], str)
+            and _is_number(record[1])
+            and all(is_count(x) for x in record[2:])
+        ):
+            raise CheckpointError(f"{bad} pending holds a record that is not a metric record")
+    for record in data.get("evals", []):
+        if not (isinstance(record, list | tuple) and len(record) == 2) or not (
+            is_count(record[0]) and _is_number(record[1])
+        ):
+            raise CheckpointError(f"{bad} evals holds a record that is not [step, reward]")
+    best = data.get("best") or {}
+    if best and not (
+        isinstance(best.get("net"), dict)
+        and is_count(best.get("steps"))
+        and _is_number(best.get("reward"))
+    ):
+        raise CheckpointError(f"{bad} best is not a snapshot {{net, steps, reward}}")
+    if not isinstance(data["rng"]["numpy"], str):
+        raise CheckpointError(f"{bad} rng.numpy is not a generator state")
 
 
 # --- save ------------------------------------------------------------------------------------
