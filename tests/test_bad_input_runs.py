@@ -32,12 +32,12 @@ def _cue_train(cfg, uri: str, **kw):
     return Runner(cfg, RunTracker(cfg, uri), env=CueEnv(2), progress=False, **kw).run()
 
 
-def _cue_cfg(seed: int = 0, episodes: int = 2):
+def _cue_cfg(seed: int = 0, episodes: int = 2, register_model: bool = False):
     from dataclasses import replace
 
     from envs import bookkeeping_config
 
-    return replace(bookkeeping_config(STUDY, episodes), seed=seed)
+    return replace(bookkeeping_config(STUDY, episodes), seed=seed, register_model=register_model)
 
 
 def new_store(folder: Path) -> str:
@@ -48,11 +48,12 @@ def new_store(folder: Path) -> str:
 
 @pytest.fixture(scope="module")
 def archive(tmp_path_factory, empty_store) -> Path:
-    """An archive of two finished runs (seeds 0 and 1) of study ``runs`` on CueEnv."""
+    """An archive of two finished runs (seeds 0 and 1) of study ``runs`` on CueEnv, each
+    with its registered model."""
     root = tmp_path_factory.mktemp("source")
     uri = empty_store(root / "store")
     for seed in (0, 1):
-        assert _cue_train(_cue_cfg(seed), uri).status == "finished"
+        assert _cue_train(_cue_cfg(seed, register_model=True), uri).status == "finished"
     assert export_study(STUDY, root / "archive", uri, progress=lambda s: None) == 2
     return root / "archive"
 
@@ -321,3 +322,49 @@ def test_a_checkpoint_of_the_wrong_content_is_one_line_and_the_run_stays_killed(
     assert "\n" not in str(err.value)
     assert client.get_run(run_id).info.status == "KILLED"
     assert sorted(m.step for m in client.get_metric_history(run_id, "episode_reward")) == logged
+
+
+# --- import onto a store that cannot take it --------------------------------------------------
+def _store_copy_on(disk, empty_store, tmp_path) -> str:
+    """A new store on ``disk``, copied there (a store this process opened would keep the disk
+    from being remounted read-only)."""
+    template = empty_store(tmp_path / "template")
+    shutil.copyfile(template.removeprefix("sqlite:///"), disk.path / "mlflow.db")
+    return f"sqlite:///{disk.path / 'mlflow.db'}"
+
+
+def _files_under(folder: Path) -> list[str]:
+    return sorted(str(p.relative_to(folder)) for p in folder.rglob("*") if p.is_file())
+
+
+def test_import_onto_a_read_only_store_is_one_line(archive, small_disk, empty_store, tmp_path):
+    # once: MLflow's traceback, 390 lines
+    uri = _store_copy_on(small_disk, empty_store, tmp_path)
+    before = _files_under(small_disk.path)
+    small_disk.remount(ro=True)
+    try:
+        out = run(["import", str(archive), "--tracking-uri", uri], dict(os.environ), tmp_path)
+    finally:
+        small_disk.remount(ro=False)
+    one_line_error(out, "cannot be written: a read-only file system")
+    assert _files_under(small_disk.path) == before
+
+
+def test_import_onto_a_full_disk_is_one_line_and_leaves_no_half_run(
+    archive, small_disk, empty_store, tmp_path
+):
+    # once: MLflow's traceback (554 lines), a RUNNING half-imported run, a truncated weights.pt
+    uri = _store_copy_on(small_disk, empty_store, tmp_path)
+    small_disk.fill(leave=320 << 10)  # room for the database's rows, not for a model's weights
+    out = run(["import", str(archive), "--tracking-uri", uri], dict(os.environ), tmp_path)
+    line = one_line_error(out, "cannot be written")
+    assert "No space left on device; 0 of 2 run(s) were imported" in line, line
+    client = MlflowClient(uri, uri)
+    assert [r for r in _runs_of(uri) if r.info.lifecycle_stage == "active"] == []
+    assert not [f for f in _files_under(small_disk.path) if f.endswith("weights.pt")]
+    (small_disk.path / "filler").unlink()
+    assert import_archive(archive, uri, progress=lambda s: None) == (2, 0)
+    for run_ in _runs_of(uri):
+        if run_.info.lifecycle_stage == "active":
+            assert run_.info.status == "FINISHED" and "pongexp.importing" not in run_.data.tags
+    assert len(client.search_model_versions("name = 'pong-dqn-none'")) == 2

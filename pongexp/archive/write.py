@@ -50,7 +50,16 @@ from pongexp.archive.read import (
 )
 from pongexp.runtime import stop_signals
 from pongexp.tracking.run import IMPORTING
-from pongexp.tracking.store import TAG, experiment_id, init_store, mlflow_client, quoted
+from pongexp.tracking.store import (
+    TAG,
+    TrackingError,
+    check_writable,
+    experiment_id,
+    first_line,
+    init_store,
+    mlflow_client,
+    quoted,
+)
 
 __all__ = ["ArchiveError", "IMPORTED_FROM", "export_study", "import_archive", "read_archive"]
 
@@ -232,9 +241,20 @@ def _write_whole(path: Path, text: str) -> None:
 
 # --- import ------------------------------------------------------------------------------------
 def _discard(client, run_id: str) -> None:
-    """Remove a half-imported run and any model version made from it."""
+    """Remove a half-imported run: its files and its logged models' files first (on a full
+    disk they free the room the rest needs), its model versions and logged models, the run."""
+    from mlflow.store.artifact.artifact_repository_registry import get_artifact_repository
+
+    run = client.get_run(run_id)
+    exp_id = run.info.experiment_id
+    models = client.search_logged_models([exp_id], filter_string=f"source_run_id = '{run_id}'")
+    for root in [run.info.artifact_uri, *(m.artifact_location for m in models)]:
+        with contextlib.suppress(Exception):  # noqa: BLE001 - best effort, the run goes anyway
+            get_artifact_repository(root).delete_artifacts()
     for version in client.search_model_versions(f"run_id = '{run_id}'"):
         client.delete_model_version(version.name, version.version)
+    for model in models:
+        client.delete_logged_model(model.model_id)
     client.delete_run(run_id)
 
 
@@ -320,7 +340,8 @@ def _import_run(
             client.set_terminated(run_id, status=run.status, end_time=run.end_time)
         client.delete_tag(run_id, IMPORTING)
     except BaseException:
-        _discard(client, run_id)
+        with contextlib.suppress(Exception):  # else still IMPORTING: the next import discards it
+            _discard(client, run_id)
         raise
     return run_id, version
 
@@ -334,23 +355,40 @@ def import_archive(
     manifest, runs = read_archive(archive)
     study = manifest["study"]
     uri = init_store(tracking_uri)
+    check_writable(uri)  # a read-only or full store: one line before anything is written
     client = mlflow_client(uri)
-    created = client.get_experiment_by_name(study) is None
-    exp_id = experiment_id(client, study, uri)
-    if created:
-        for key, value in manifest.get("experiment_tags", {}).items():
-            client.set_experiment_tag(exp_id, key, value)
-    here: dict[str, str] = {}  # source run id -> the run that stands for it in this store
-    with stop_signals():  # SIGTERM as Ctrl-C: the run being imported is discarded
-        imported = _import_runs(client, exp_id, runs, here, progress)
-    return imported, len(runs) - imported
+    done: list[str] = []  # the runs imported so far
+    try:
+        created = client.get_experiment_by_name(study) is None
+        exp_id = experiment_id(client, study, uri)
+        if created:
+            for key, value in manifest.get("experiment_tags", {}).items():
+                client.set_experiment_tag(exp_id, key, value)
+        here: dict[str, str] = {}  # source run id -> the run that stands for it in this store
+        with stop_signals():  # SIGTERM as Ctrl-C: the run being imported is discarded
+            _import_runs(client, exp_id, runs, here, progress, done)
+    except (ArchiveError, TrackingError):
+        raise
+    except Exception as e:  # noqa: BLE001 - a write the store refused (a full disk)
+        why = getattr(e, "strerror", None) or first_line(e)
+        raise ArchiveError(
+            f"tracking store {uri!r} cannot be written: {why}; {len(done)} of "
+            f"{len(runs)} run(s) were imported, the run being written was removed (run the "
+            "same command again once the store can be written)"
+        ) from None
+    return len(done), len(runs) - len(done)
 
 
 def _import_runs(
-    client, exp_id: str, runs: list[ArchivedRun], here: dict[str, str], progress: Callable
-) -> int:
-    """Import each of ``runs`` not yet in the store (parents first); returns how many."""
-    imported = 0
+    client,
+    exp_id: str,
+    runs: list[ArchivedRun],
+    here: dict[str, str],
+    progress: Callable,
+    done: list[str],
+) -> None:
+    """Import each of ``runs`` not yet in the store (parents first), each added to ``done``
+    once it is complete."""
     new_parents: list[ArchivedRun] = []
     parents_first = sorted(runs, key=lambda r: r.kind != "parent")
     for i, run in enumerate(parents_first, 1):
@@ -366,9 +404,8 @@ def _import_runs(
             new_parents.append(run)
         model = f", model {run.model_name} v{version}" if version else ""
         progress(f"{head}: imported as run {run_id}{model}")
-        imported += 1
+        done.append(run_id)
     for run in new_parents:  # an imported parent names its best trial by its id here
         best = run.tags.get(BEST_RUN)
         if best in here:
             client.set_tag(here[run.source_run_id], BEST_RUN, here[best])
-    return imported
