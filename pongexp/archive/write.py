@@ -83,11 +83,15 @@ def _dump_metrics(metrics: dict[str, list[list]]) -> str:
 
 def archived_runs(client, exp_id: str) -> list:
     """The experiment's runs an archive holds (``archive.read.archive_kind``): FINISHED
-    training runs, pruned tuning trials and tuning parents."""
+    training runs, pruned tuning trials and tuning parents (none half-imported)."""
     runs, token = [], None
     while True:
         page = client.search_runs([exp_id], "", max_results=1000, page_token=token)
-        runs += [r for r in page if archive_kind(r.info.status, r.data.tags)]
+        runs += [
+            r
+            for r in page
+            if archive_kind(r.info.status, r.data.tags) and IMPORTING not in r.data.tags
+        ]
         token = page.token
         if not token:
             return sorted(runs, key=lambda r: r.info.run_name)
@@ -281,7 +285,8 @@ def _already_here(client, exp_id: str, run: ArchivedRun) -> tuple[str, str] | No
     if study is not None:
         flt = f"tags.`{TAG}tune_study` = '{quoted(study)}'"
         for found in client.search_runs([exp_id], flt, order_by=["attributes.start_time"]):
-            return f"its tuning study's parent is run {found.info.run_id}", found.info.run_id
+            if IMPORTING not in found.data.tags:
+                return f"its tuning study's parent is run {found.info.run_id}", found.info.run_id
         return None
     if run.status != "FINISHED":
         return None  # a pruned trial: its cell may have finished in another trial

@@ -14,6 +14,7 @@ import time
 
 from pongexp.archive.read import BEST_RUN
 from pongexp.config import is_real
+from pongexp.tracking.run import IMPORTING
 from pongexp.tracking.store import TAG, log_tags, quoted
 from pongexp.tune.config import TuneSpec
 from pongexp.tune.study import TrialCounts, best_trial, count_trials
@@ -28,6 +29,7 @@ def parent_run(client, exp_id: str, name: str, method: tuple[str, str], spec: Tu
         runs = client.search_runs(
             [exp_id], filter_string=f"tags.`{TAG}tune_study` = '{quoted(name)}'", max_results=50
         )
+        runs = [r for r in runs if IMPORTING not in r.data.tags]  # a half-import is none
         return sorted(runs, key=lambda r: (r.info.start_time, r.info.run_id))
 
     runs = find()
