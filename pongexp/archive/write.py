@@ -378,8 +378,8 @@ def import_archive(
         why = getattr(e, "strerror", None) or first_line(e)
         raise ArchiveError(
             f"tracking store {uri!r} cannot be written: {why}; {len(done)} of "
-            f"{len(runs)} run(s) were imported, the run being written was removed (run the "
-            "same command again once the store can be written)"
+            f"{len(runs)} run(s) were imported, the run being written was discarded (else the "
+            "next import discards it); run the same command again once the store can be written"
         ) from None
     return len(done), len(runs) - len(done)
 
