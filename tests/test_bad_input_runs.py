@@ -21,6 +21,8 @@ from test_bad_input import one_line_error
 from pongexp.archive.write import ArchiveError, export_study, import_archive
 
 STUDY = "runs"
+# the tests of the module's archive run on one worker, which builds it once (--dist loadgroup)
+ON_THE_ARCHIVE_WORKER = pytest.mark.xdist_group("bad-input-runs-archive")
 
 
 def _cue_train(cfg, uri: str, **kw):
@@ -65,6 +67,7 @@ def _runs_of(uri: str) -> list:
 
 
 # --- import: the whole archive checked before anything is written ----------------------------
+@ON_THE_ARCHIVE_WORKER
 @pytest.mark.parametrize(
     "value", ["NaN", "Infinity", "-Infinity", "1" + "0" * 400], ids=["nan", "inf", "-inf", "big"]
 )
@@ -118,6 +121,7 @@ def _import_signalled(sig: str, archive: Path, uri: str) -> subprocess.Completed
 
 
 @pytest.mark.slow
+@ON_THE_ARCHIVE_WORKER
 def test_a_run_half_imported_by_a_killed_import_is_not_adopted_by_train(
     archive, tmp_path, empty_store
 ):
@@ -142,6 +146,7 @@ def test_a_run_half_imported_by_a_killed_import_is_not_adopted_by_train(
 
 
 @pytest.mark.slow
+@ON_THE_ARCHIVE_WORKER
 def test_sigterm_during_import_is_one_line_and_the_next_import_redoes_it(archive, tmp_path):
     # once: SIGTERM ended the import without a word and left a RUNNING half-imported run
     uri = new_store(tmp_path / "b")
@@ -337,6 +342,8 @@ def _files_under(folder: Path) -> list[str]:
     return sorted(str(p.relative_to(folder)) for p in folder.rglob("*") if p.is_file())
 
 
+@pytest.mark.slow
+@ON_THE_ARCHIVE_WORKER
 def test_import_onto_a_read_only_store_is_one_line(archive, small_disk, empty_store, tmp_path):
     # once: MLflow's traceback, 390 lines
     uri = _store_copy_on(small_disk, empty_store, tmp_path)
@@ -350,6 +357,8 @@ def test_import_onto_a_read_only_store_is_one_line(archive, small_disk, empty_st
     assert _files_under(small_disk.path) == before
 
 
+@pytest.mark.slow
+@ON_THE_ARCHIVE_WORKER
 def test_import_onto_a_full_disk_is_one_line_and_leaves_no_half_run(
     archive, small_disk, empty_store, tmp_path
 ):
