@@ -48,8 +48,18 @@ from pongexp.archive.read import (
     read_archive,
     read_manifest,
 )
-from pongexp.tracking.run import BY_STEP, by_agent_step, method_tag
-from pongexp.tracking.store import TAG, experiment_id, init_store, mlflow_client, quoted
+from pongexp.runtime import stop_signals
+from pongexp.tracking.run import BY_STEP, IMPORTING, by_agent_step, method_tag
+from pongexp.tracking.store import (
+    TAG,
+    TrackingError,
+    check_writable,
+    experiment_id,
+    first_line,
+    init_store,
+    mlflow_client,
+    quoted,
+)
 
 __all__ = ["ArchiveError", "IMPORTED_FROM", "export_study", "import_archive", "read_archive"]
 
@@ -73,11 +83,15 @@ def _dump_metrics(metrics: dict[str, list[list]]) -> str:
 
 def archived_runs(client, exp_id: str) -> list:
     """The experiment's runs an archive holds (``archive.read.archive_kind``): FINISHED
-    training runs, pruned tuning trials and tuning parents."""
+    training runs, pruned tuning trials and tuning parents (none half-imported)."""
     runs, token = [], None
     while True:
         page = client.search_runs([exp_id], "", max_results=1000, page_token=token)
-        runs += [r for r in page if archive_kind(r.info.status, r.data.tags)]
+        runs += [
+            r
+            for r in page
+            if archive_kind(r.info.status, r.data.tags) and IMPORTING not in r.data.tags
+        ]
         token = page.token
         if not token:
             return sorted(runs, key=lambda r: r.info.run_name)
@@ -231,9 +245,20 @@ def _write_whole(path: Path, text: str) -> None:
 
 # --- import ------------------------------------------------------------------------------------
 def _discard(client, run_id: str) -> None:
-    """Remove a half-imported run and any model version made from it."""
+    """Remove a half-imported run: its files and its logged models' files first (on a full
+    disk they free the room the rest needs), its model versions and logged models, the run."""
+    from mlflow.store.artifact.artifact_repository_registry import get_artifact_repository
+
+    run = client.get_run(run_id)
+    exp_id = run.info.experiment_id
+    models = client.search_logged_models([exp_id], filter_string=f"source_run_id = '{run_id}'")
+    for root in [run.info.artifact_uri, *(m.artifact_location for m in models)]:
+        with contextlib.suppress(Exception):  # noqa: BLE001 - best effort, the run goes anyway
+            get_artifact_repository(root).delete_artifacts()
     for version in client.search_model_versions(f"run_id = '{run_id}'"):
         client.delete_model_version(version.name, version.version)
+    for model in models:
+        client.delete_logged_model(model.model_id)
     client.delete_run(run_id)
 
 
@@ -251,15 +276,17 @@ def _already_here(client, exp_id: str, run: ArchivedRun) -> tuple[str, str] | No
     study = run.tags.get(f"{TAG}tune_study")
     flt = f"tags.`{IMPORTED_FROM}` = '{run.source_run_id}'"
     for found in client.search_runs([exp_id], flt):
-        # an import ends by setting the archived status; a parent's status moves on (tuning
-        # continues in this store), so an import of it is never discarded
-        if study is not None or found.info.status == run.status:
+        # an import ends by removing its IMPORTING tag; a parent's status moves on (tuning
+        # continues in this store), so a complete import of it is never discarded
+        complete = IMPORTING not in found.data.tags
+        if complete and (study is not None or found.info.status == run.status):
             return f"already imported as run {found.info.run_id}", found.info.run_id
         _discard(client, found.info.run_id)
     if study is not None:
         flt = f"tags.`{TAG}tune_study` = '{quoted(study)}'"
         for found in client.search_runs([exp_id], flt, order_by=["attributes.start_time"]):
-            return f"its tuning study's parent is run {found.info.run_id}", found.info.run_id
+            if IMPORTING not in found.data.tags:
+                return f"its tuning study's parent is run {found.info.run_id}", found.info.run_id
         return None
     if run.status != "FINISHED":
         return None  # a pruned trial: its cell may have finished in another trial
@@ -299,12 +326,13 @@ def _register(client, exp_id: str, run_id: str, run: ArchivedRun) -> str:
 def _import_run(
     client, exp_id: str, run: ArchivedRun, parents: dict[str, str]
 ) -> tuple[str, str | None]:
-    """Recreate ``run`` (its status last, so a crash leaves it unfinished and discarded on the
-    next import), nested under ``parents[its parent's source id]``; returns (its new run id,
-    its model version)."""
+    """Recreate ``run``, tagged ``IMPORTING`` until it is complete (a kill leaves a run that
+    no ``train`` adopts and the next import discards), nested under ``parents[its parent's
+    source id]``; returns (its new run id, its model version)."""
     from mlflow.entities import Metric, Param
 
     tags = {**run.tags, **method_tag(run.tags), IMPORTED_FROM: run.source_run_id}
+    tags[IMPORTING] = "true"
     if PARENT_RUN in tags:
         tags[PARENT_RUN] = parents[tags[PARENT_RUN]]
     new = client.create_run(exp_id, start_time=run.start_time, tags=tags, run_name=run.run_name)
@@ -324,8 +352,10 @@ def _import_run(
         version = _register(client, exp_id, run_id, run) if run.model_name else None
         if run.status != "RUNNING":
             client.set_terminated(run_id, status=run.status, end_time=run.end_time)
+        client.delete_tag(run_id, IMPORTING)
     except BaseException:
-        _discard(client, run_id)
+        with contextlib.suppress(Exception):  # else still IMPORTING: the next import discards it
+            _discard(client, run_id)
         raise
     return run_id, version
 
@@ -353,14 +383,40 @@ def import_archive(
     manifest, runs = read_archive(archive)
     study = manifest["study"]
     uri = init_store(tracking_uri)
+    check_writable(uri)  # a read-only or full store: one line before anything is written
     client = mlflow_client(uri)
-    created = client.get_experiment_by_name(study) is None
-    exp_id = experiment_id(client, study, uri)
-    if created:
-        for key, value in manifest.get("experiment_tags", {}).items():
-            client.set_experiment_tag(exp_id, key, value)
-    imported = 0
-    here: dict[str, str] = {}  # source run id -> the run that stands for it in this store
+    done: list[str] = []  # the runs imported so far
+    try:
+        created = client.get_experiment_by_name(study) is None
+        exp_id = experiment_id(client, study, uri)
+        if created:
+            for key, value in manifest.get("experiment_tags", {}).items():
+                client.set_experiment_tag(exp_id, key, value)
+        here: dict[str, str] = {}  # source run id -> the run that stands for it in this store
+        with stop_signals():  # SIGTERM as Ctrl-C: the run being imported is discarded
+            _import_runs(client, exp_id, runs, here, progress, done)
+    except (ArchiveError, TrackingError):
+        raise
+    except Exception as e:  # noqa: BLE001 - a write the store refused (a full disk)
+        why = getattr(e, "strerror", None) or first_line(e)
+        raise ArchiveError(
+            f"tracking store {uri!r} cannot be written: {why}; {len(done)} of "
+            f"{len(runs)} run(s) were imported, the run being written was discarded (else the "
+            "next import discards it); run the same command again once the store can be written"
+        ) from None
+    return len(done), len(runs) - len(done)
+
+
+def _import_runs(
+    client,
+    exp_id: str,
+    runs: list[ArchivedRun],
+    here: dict[str, str],
+    progress: Callable,
+    done: list[str],
+) -> None:
+    """Import each of ``runs`` not yet in the store (parents first), each added to ``done``
+    once it is complete."""
     new_parents: list[ArchivedRun] = []
     parents_first = sorted(runs, key=lambda r: r.kind != "parent")
     for i, run in enumerate(parents_first, 1):
@@ -376,9 +432,8 @@ def import_archive(
             new_parents.append(run)
         model = f", model {run.model_name} v{version}" if version else ""
         progress(f"{head}: imported as run {run_id}{model}")
-        imported += 1
+        done.append(run_id)
     for run in new_parents:  # an imported parent names its best trial by its id here
         best = run.tags.get(BEST_RUN)
         if best in here:
             client.set_tag(here[run.source_run_id], BEST_RUN, here[best])
-    return imported, len(runs) - imported
