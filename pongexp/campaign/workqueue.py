@@ -70,7 +70,7 @@ def open_storage(url: str | None = None, read_only: bool = False):
                     f"storage {url!r}: {str(path)!r} does not exist (nothing queued yet)"
                 )
             lock = RepairingLock(JournalFileSymlinkLock(str(path)), path)
-            return JournalStorage(JournalFileBackend(str(path), lock_obj=lock))
+            return JournalStorage(checked_journal(JournalFileBackend)(str(path), lock_obj=lock))
         if "://" not in url:
             raise StorageError(f"storage {url!r}: use journal:PATH or postgresql://...")
         kwargs: dict = {"skip_table_creation": True} if read_only else {}
@@ -114,6 +114,32 @@ class RepairingLock:
 
     def release(self) -> None:
         self.lock.release()
+
+
+def checked_journal(backend: type) -> type:
+    """``backend`` (Optuna's journal file) whose records are checked as they are read: a line
+    that is not a JSON record of Optuna's raises StorageError naming its line number, not
+    "Expecting value: line 1 column 1" for the whole queue. (A cut last line is dropped by
+    ``RepairingLock``; a damaged line before others cannot be: the records after it build on
+    the ones before.)"""
+
+    class CheckedJournalFile(backend):
+        def read_logs(self, log_number_from: int):
+            line = log_number_from + 1  # Optuna yields the records from there, one a line
+            try:
+                for log in super().read_logs(log_number_from):
+                    if not (isinstance(log, dict) and "op_code" in log):
+                        raise ValueError("not a record")
+                    yield log
+                    line += 1
+            except ValueError:  # json.JSONDecodeError too
+                raise StorageError(
+                    f"storage 'journal:{self._file_path}': line {line} is not a record Optuna "
+                    "wrote, and no cell of the queue can be read past it; restore a copy of "
+                    "the file, or delete that line if nothing but it was damaged"
+                ) from None
+
+    return CheckedJournalFile
 
 
 def drop_cut_record(path: Path) -> int:
