@@ -7,9 +7,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import pytest
 from conftest import REPO
 from conftest import run_pongexp as run
-from test_bad_input import one_line_error
+from test_bad_input import _train, interrupted_run, one_line_error, tree  # noqa: F401
 
 DEMO = str(REPO / "studies" / "demo.toml")
 
@@ -36,3 +37,38 @@ def test_a_damaged_journal_line_before_others_is_named_with_what_to_do(cli_env, 
         line = one_line_error(run(args, cli_env, tmp_path), "line 2 is not a record")
         assert "restore a copy" in line and "not reachable" not in line
         assert journal.read_bytes() == damaged  # left as it was
+
+
+# --- deeply nested JSON -------------------------------------------------------------------------
+DEEP = "[" * 5000  # 5 KB: under every size limit, over Python's recursion limit
+
+
+def test_deeply_nested_json_is_one_line_at_evaluate_and_import(cli_env, tmp_path):
+    model = tmp_path / "model"
+    model.mkdir()
+    (model / "policy.json").write_text(DEEP)
+    (model / "MLmodel").write_text("flavors:\n  pongexp:\n    format: pongexp-policy\n")
+    out = run(["evaluate", str(model), "--games", "1"], cli_env, tmp_path)
+    one_line_error(out, "policy.json is nested too deeply")
+    archive = tmp_path / "archive"
+    archive.mkdir()
+    (archive / "manifest.json").write_text(DEEP)
+    before = tree(tmp_path)
+    out = run(["import", str(archive)], cli_env, tmp_path)
+    one_line_error(out, "manifest.json is nested too deeply")
+    assert tree(tmp_path) == before
+
+
+def test_deeply_nested_checkpoint_pointer_is_one_line_and_the_run_is_kept(
+    interrupted_run,  # noqa: F811 - the fixture of test_bad_input
+):
+    from pongexp.tracking.checkpoint import CheckpointError
+
+    cfg, c, run_id, folder = interrupted_run
+    for deep in (DEEP, '{"a": ' * 40 + "1" + "}" * 40):  # past the parser, past the limit
+        (folder / "latest.json").write_text(deep)
+        with pytest.raises(CheckpointError, match="nested too deeply") as err:
+            _train(cfg, c.tracking_uri)
+        assert "\n" not in str(err.value)
+        assert c.get_run(run_id).info.status == "FAILED"  # left as it was, not restarted
+        assert (folder / "latest.json").read_text() == deep

@@ -9,6 +9,10 @@ from typing import Any
 
 from pongexp.config import is_count, is_real
 
+# no file pongexp writes nests deeper than a few levels; a deeper value (``[[[[...``) is refused
+# before Python's recursion limit is met in the parser or in the code that walks the value
+MAX_JSON_DEPTH = 32
+
 
 def read_json(path: str | Path, label: str, max_bytes: int, error: type[Exception]) -> Any:
     """The JSON value in ``path``, read only if it is a file of at most ``max_bytes``; anything
@@ -19,9 +23,37 @@ def read_json(path: str | Path, label: str, max_bytes: int, error: type[Exceptio
     if p.stat().st_size > max_bytes:
         raise error(f"{label} is too large")
     try:
-        return json.loads(p.read_text(encoding="utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError):
+        text = p.read_text(encoding="utf-8")
+    except UnicodeDecodeError:
         raise error(f"{label} is not valid JSON") from None
+    return parse_json(text, label, error)
+
+
+def parse_json(text: str, label: str, error: type[Exception]) -> Any:
+    """The JSON value of untrusted ``text``: not valid JSON, or nested deeper than
+    ``MAX_JSON_DEPTH``, raises ``error`` with one line that starts with ``label``."""
+    deep = f"{label} is nested too deeply (more than {MAX_JSON_DEPTH} levels)"
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError:
+        raise error(f"{label} is not valid JSON") from None
+    except RecursionError:
+        raise error(deep) from None
+    if _depth(value) > MAX_JSON_DEPTH:
+        raise error(deep)
+    return value
+
+
+def _depth(value: Any) -> int:
+    """How deeply lists and objects nest in ``value``, counted without recursion."""
+    deepest, stack = 0, [(value, 1)]
+    while stack:
+        item, depth = stack.pop()
+        if isinstance(item, dict | list):
+            deepest = max(deepest, depth)
+            inner = item.values() if isinstance(item, dict) else item
+            stack.extend((v, depth + 1) for v in inner if isinstance(v, dict | list))
+    return deepest
 
 
 def read_format_json(
