@@ -72,3 +72,21 @@ def test_deeply_nested_checkpoint_pointer_is_one_line_and_the_run_is_kept(
         assert "\n" not in str(err.value)
         assert c.get_run(run_id).info.status == "FAILED"  # left as it was, not restarted
         assert (folder / "latest.json").read_text() == deep
+
+
+# --- stores ---------------------------------------------------------------------------------------
+def test_a_database_of_another_application_is_refused_untouched(cli_env, tmp_path):
+    import sqlite3
+
+    for name, tables in [("notes.db", ["notes"]), ("optuna.db", ["alembic_version", "studies"])]:
+        db = tmp_path / name
+        with sqlite3.connect(db) as con:  # another application's file (Optuna's uses alembic too)
+            for table in tables:
+                con.execute(f"CREATE TABLE {table} (id INTEGER, text TEXT)")
+                con.execute(f"INSERT INTO {table} VALUES (1, 'keep me')")
+        con.close()
+        before = db.read_bytes()
+        args = ["train", "--study", DEMO, "-q", "--tracking-uri", f"sqlite:///{db}"]
+        line = one_line_error(run(args, cli_env, tmp_path), "is not an MLflow store")
+        assert tables[-1] in line
+        assert db.read_bytes() == before

@@ -192,10 +192,20 @@ def _check_sqlite(uri: str) -> bool:
         con = sqlite3.connect(f"file:{path}?mode=rw", uri=True, timeout=5)
         try:
             con.execute("pragma schema_version").fetchone()
+            rows = con.execute("SELECT name FROM sqlite_master WHERE type = 'table'").fetchall()
         finally:
             con.close()
     except sqlite3.Error as e:
         raise TrackingError(f"tracking URI {uri!r}: not a usable SQLite database: {e}") from None
+    tables = sorted(name for (name,) in rows if not name.startswith("sqlite_"))
+    # MLflow would migrate any database in place, adding its tables to another application's
+    # file; a store holds ``experiments``, and one stamped but cut short, alembic_version alone
+    if tables and "experiments" not in tables and tables != ["alembic_version"]:
+        shown = ", ".join(tables[:5]) + (", ..." if len(tables) > 5 else "")
+        raise TrackingError(
+            f"tracking URI {uri!r}: {str(path)!r} is not an MLflow store (it holds the tables "
+            f"{shown} of another application); name another file"
+        )
     return True
 
 
