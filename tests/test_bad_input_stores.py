@@ -90,3 +90,21 @@ def test_a_database_of_another_application_is_refused_untouched(cli_env, tmp_pat
         line = one_line_error(run(args, cli_env, tmp_path), "is not an MLflow store")
         assert tables[-1] in line
         assert db.read_bytes() == before
+
+
+def test_a_command_that_cannot_reach_a_store_creates_nothing(cli_env, tmp_path):
+    work = tmp_path / "work"
+    work.mkdir()
+    env = {k: v for k, v in cli_env.items() if k != "PONGEXP_STORAGE"}  # the default journal
+    study = str(grid_file(tmp_path))
+    out = run(["grid", study, "--tracking-uri", "http://127.0.0.1:1"], env, work)
+    one_line_error(out, "not reachable")
+    storage = "postgresql://nobody@127.0.0.1:1/x"
+    out = run(["grid", study, "--storage", storage, "--tracking-uri", "sqlite:///m.db"], env, work)
+    one_line_error(out, "not reachable")
+    out = run(
+        ["evaluate", "dbfs:/x", "--games", "1", "--tracking-uri", "sqlite:///o.db"], env, work
+    )
+    one_line_error(out, "give models:/NAME/VERSION")
+    assert tree(work) == set()  # no optuna.journal, m.db, o.db or ./mlflow.db
+

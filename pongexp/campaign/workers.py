@@ -39,11 +39,13 @@ class Stores:
 
 
 def open_stores(storage: str | None, tracking_uri: str | None, study: str) -> Stores:
-    """Check the Optuna storage first (an unreachable one fails before anything is written),
-    then create and migrate the MLflow store and the study's experiment, once, before any
-    worker starts. Raises StorageError / TrackingError (one line)."""
-    storage_obj = workqueue.open_storage(storage)
+    """Check the Optuna storage first, then create and migrate the MLflow store and the
+    study's experiment, once, before any worker starts; the storage is created last, so an
+    unusable store of either kind fails before anything is written. Raises StorageError /
+    TrackingError (one line)."""
+    workqueue.check_storage(storage)
     uri = init_store(tracking_uri)
+    storage_obj = workqueue.open_storage(storage)
     client = mlflow_client(uri)
     exp_id = experiment_id(client, study, uri)
     return Stores(storage_obj, workqueue.resolve_storage(storage), uri, client, exp_id)

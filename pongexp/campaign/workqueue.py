@@ -58,17 +58,7 @@ def open_storage(url: str | None = None, read_only: bool = False):
     url = resolve_storage(url)
     try:
         if url.startswith("journal:"):
-            path = Path(url[len("journal:") :]).expanduser()
-            if path.parent and not path.parent.is_dir():
-                raise StorageError(f"storage {url!r}: folder {str(path.parent)!r} does not exist")
-            if path.is_dir():
-                raise StorageError(f"storage {url!r}: {str(path)!r} is a folder, not a file")
-            if path.exists() and not path.is_file():  # /dev/null, /dev/full, a pipe
-                raise StorageError(f"storage {url!r}: {str(path)!r} is not a regular file")
-            if read_only and not path.is_file():
-                raise StorageError(
-                    f"storage {url!r}: {str(path)!r} does not exist (nothing queued yet)"
-                )
+            path = _journal_path(url, read_only)
             lock = RepairingLock(JournalFileSymlinkLock(str(path)), path)
             return JournalStorage(checked_journal(JournalFileBackend)(str(path), lock_obj=lock))
         if "://" not in url:
@@ -92,6 +82,49 @@ def open_storage(url: str | None = None, read_only: bool = False):
         return RDBStorage(url, engine_kwargs=engine, **kwargs)
     except StorageError:
         raise
+    except Exception as e:  # noqa: BLE001 - any failure here means "storage unusable"
+        first = (str(e).strip().splitlines() or [type(e).__name__])[0]
+        raise StorageError(f"storage {url!r} is not reachable: {first[:200]}") from None
+
+
+def _journal_path(url: str, read_only: bool = False) -> Path:
+    """The file of a ``journal:PATH`` storage, if it can be one; else StorageError."""
+    path = Path(url[len("journal:") :]).expanduser()
+    if path.parent and not path.parent.is_dir():
+        raise StorageError(f"storage {url!r}: folder {str(path.parent)!r} does not exist")
+    if path.is_dir():
+        raise StorageError(f"storage {url!r}: {str(path)!r} is a folder, not a file")
+    if path.exists() and not path.is_file():  # /dev/null, /dev/full, a pipe
+        raise StorageError(f"storage {url!r}: {str(path)!r} is not a regular file")
+    if read_only and not path.is_file():
+        raise StorageError(f"storage {url!r}: {str(path)!r} does not exist (nothing queued yet)")
+    return path
+
+
+def check_storage(url: str | None = None) -> None:
+    """Raise StorageError unless the storage at ``url`` can be used, creating nothing: a
+    journal's file can be one, an existing journal reads, a database answers."""
+    url = resolve_storage(url)
+    if url.startswith("journal:"):
+        if _journal_path(url).is_file():
+            open_storage(url, read_only=True)  # reads it: a damaged line is said now
+        return
+    if "://" not in url:
+        raise StorageError(f"storage {url!r}: use journal:PATH or postgresql://...")
+    if url.startswith("sqlite:///") and not Path(url[len("sqlite:///") :]).parent.is_dir():
+        folder = str(Path(url[len("sqlite:///") :]).parent)
+        raise StorageError(f"storage {url!r}: folder {folder!r} does not exist")
+    if url.startswith("sqlite"):
+        return
+    import sqlalchemy as sa
+
+    try:
+        eng = sa.create_engine(url, connect_args={"connect_timeout": 10})
+        try:
+            with eng.connect():
+                pass
+        finally:
+            eng.dispose()
     except Exception as e:  # noqa: BLE001 - any failure here means "storage unusable"
         first = (str(e).strip().splitlines() or [type(e).__name__])[0]
         raise StorageError(f"storage {url!r} is not reachable: {first[:200]}") from None

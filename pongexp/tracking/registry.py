@@ -377,6 +377,13 @@ def load_policy(model_uri: str, tracking_uri: str | None = None) -> Policy:
     problem is a one-line ModelLoadError."""
     quiet_mlflow()
     uri = resolve_uri(tracking_uri)
+    if not _is_local(model_uri) and not model_uri.startswith(("models:", "runs:", "file:")):
+        # another scheme's artifact repository (dbfs:, s3:, ...) reads MLflow's global
+        # tracking URI, and would create ./mlflow.db before failing
+        raise ModelLoadError(
+            f"cannot load model {model_uri!r}: give models:/NAME/VERSION, models:/NAME@ALIAS, "
+            "runs:/ID[/PATH], file:///FOLDER or a model folder"
+        )
     if not _is_local(model_uri) and model_uri.startswith(("models:", "runs:")):
         try:  # an unusable store fails in seconds here, not after MLflow's retries
             init_store(uri)
