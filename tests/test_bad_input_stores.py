@@ -108,3 +108,26 @@ def test_a_command_that_cannot_reach_a_store_creates_nothing(cli_env, tmp_path):
     one_line_error(out, "give models:/NAME/VERSION")
     assert tree(work) == set()  # no optuna.journal, m.db, o.db or ./mlflow.db
 
+
+# --- workers --------------------------------------------------------------------------------------
+SMALL_RUN = "[run]\nepisodes = 1\nreplay_size = 5000\nlearning_starts = 100\nnum_envs = 1\n"
+
+
+@pytest.mark.slow
+def test_grid_workers_are_bounded_and_capped_at_the_cells_waiting(cli_env, tmp_path):
+    study = grid_file(tmp_path)
+    study.write_text(study.read_text() + SMALL_RUN)
+    storage = f"journal:{tmp_path / 'q.journal'}"
+    # --stop-after 0: the workers start and take no cell
+    args = ["grid", str(study), "--workers", "6", "--storage", storage, "--stop-after", "0"]
+    out = run(args, cli_env, tmp_path)
+    assert "Traceback" not in out.stderr, out.stderr[-2000:]
+    assert "starting 2 worker(s) (--workers 6: 2 cell(s) waiting)" in out.stdout, out.stdout
+    assert out.stdout.count(": ran 0 cell(s); --stop-after reached") == 2, out.stdout
+    out = run(
+        ["grid", str(study), "--workers", "65", "--storage", storage, "--stop-after", "0"],
+        cli_env,
+        tmp_path,
+    )
+    assert out.returncode == 2 and "Traceback" not in out.stderr, out.stderr[-2000:]
+    assert "'--workers': Input should be less than or equal to 64" in out.stderr

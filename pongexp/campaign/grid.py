@@ -192,9 +192,11 @@ def launch(
     if count["done"] == total:
         print(f"{study.name}: all {total} cells are done; nothing to do")
         return 0
+    asked, workers = workers, min(workers, max(1, count["waiting"]))  # a worker per cell
+    capped = f" (--workers {asked}: {count['waiting']} cell(s) waiting)" if workers < asked else ""
     print(
         f"{study.name}: {count['done']} of {total} cells done, {queued} queued now; "
-        f"starting {workers} worker(s)",
+        f"starting {workers} worker(s){capped}",
         flush=True,
     )
     args = ["--study", study.name, "--storage", workqueue.resolve_storage(storage)]

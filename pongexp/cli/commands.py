@@ -21,6 +21,7 @@ from pongexp.cli.options import (
     StorageOpt,
     StudyOpt,
     UriOpt,
+    WorkersOpt,
     check_game_seed,
     overrides,
     run_config,
@@ -74,7 +75,7 @@ def train(
 @one_line_errors
 def grid(
     study: Annotated[str, typer.Argument(help="study TOML file")],
-    workers: Annotated[int, typer.Option(min=1, help="local worker processes")] = 1,
+    workers: WorkersOpt = 1,
     storage: StorageOpt = None,
     tracking_uri: UriOpt = None,
     status: Annotated[bool, typer.Option("--status", help="print where the grid stands")] = False,
@@ -150,7 +151,7 @@ def tune(
     trials: Annotated[
         int | None, typer.Option(help="finished trials wanted per method (default: [tune])")
     ] = None,
-    workers: Annotated[int, typer.Option(min=1, help="local worker processes")] = 1,
+    workers: WorkersOpt = 1,
     storage: StorageOpt = None,
     tracking_uri: UriOpt = None,
     export: Annotated[
@@ -200,7 +201,7 @@ def tune_check(
         int | None, typer.Option(min=1, help="agent steps per run (default: the [tune] budget)")
     ] = None,
     games: Annotated[int, typer.Option(min=1, max=MAX_GAMES, help="test games per model")] = 100,
-    workers: Annotated[int, typer.Option(min=1, help="local worker processes")] = 1,
+    workers: WorkersOpt = 1,
     out: Annotated[str | None, typer.Option(help="output folder (default results/STUDY)")] = None,
     storage: StorageOpt = None,
     tracking_uri: UriOpt = None,

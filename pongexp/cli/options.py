@@ -10,7 +10,9 @@ from pongexp.config import ConfigError, RunConfig, check_study_name, load_study,
 
 MAX_GAME_SEED = 2**31 - 2**20  # ALE seeds are int32; game i of a batch gets seed + i
 MAX_GAMES = 100_000  # test games per model: about a week of play on one core
+MAX_WORKERS = 64  # local worker processes: each loads torch and plays its own games
 
+WorkersOpt = Annotated[int, typer.Option(min=1, max=MAX_WORKERS, help="local worker processes")]
 StudyOpt = Annotated[str, typer.Option("--study", "-s", help="study TOML file")]
 SetOpt = Annotated[
     list[str] | None, typer.Option("--set", help="override a config field: key=value (repeat)")
