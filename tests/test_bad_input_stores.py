@@ -131,3 +131,13 @@ def test_grid_workers_are_bounded_and_capped_at_the_cells_waiting(cli_env, tmp_p
     )
     assert out.returncode == 2 and "Traceback" not in out.stderr, out.stderr[-2000:]
     assert "'--workers': Input should be less than or equal to 64" in out.stderr
+
+
+# --- study files ----------------------------------------------------------------------------------
+def test_a_study_file_with_a_byte_order_mark_is_read(tmp_path):
+    from pongexp.config import load_study
+
+    study = grid_file(tmp_path, seeds="3, 4")
+    study.write_bytes(b"\xef\xbb\xbf" + study.read_bytes())  # as a Windows editor saves it
+    spec = load_study(study)
+    assert spec.name == "real" and [c.seed for c in spec.cells()] == [3, 4]

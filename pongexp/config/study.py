@@ -54,8 +54,8 @@ def load_study(path: str | Path) -> StudyConfig:
         raise ConfigError(f"study file {str(p)!r} is a folder, not a TOML file")
     if not p.is_file():
         raise ConfigError(f"study file {str(p)!r} not found")
-    try:
-        data = tomllib.loads(p.read_text(encoding="utf-8"))
+    try:  # "utf-8-sig": a byte-order mark (some Windows editors write one) is not TOML
+        data = tomllib.loads(p.read_text(encoding="utf-8-sig"))
     except UnicodeDecodeError:
         raise ConfigError(f"study file {str(p)!r} is not UTF-8 text") from None
     except tomllib.TOMLDecodeError as e:
