@@ -141,3 +141,61 @@ def test_a_study_file_with_a_byte_order_mark_is_read(tmp_path):
     study.write_bytes(b"\xef\xbb\xbf" + study.read_bytes())  # as a Windows editor saves it
     spec = load_study(study)
     assert spec.name == "real" and [c.seed for c in spec.cells()] == [3, 4]
+
+
+# --- messages -------------------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    "args, where, said",
+    [
+        (["import", "a"], "pongexp.archive.write.import_archive", "to finish (runs imported whole"),
+        (["export", "s", "a"], "pongexp.archive.write.export_study", "to finish the archive"),
+        (["report", "s"], "pongexp.report.build.build", "to write the report"),
+    ],
+)
+def test_an_interrupt_of_a_command_without_checkpoints_says_what_it_leaves(
+    args, where, said, monkeypatch, tmp_path
+):
+    import importlib
+
+    from typer.testing import CliRunner
+
+    from pongexp.cli.commands import app
+
+    def ctrl_c(*_, **__):
+        raise KeyboardInterrupt
+
+    module, name = where.rsplit(".", 1)
+    monkeypatch.setattr(importlib.import_module(module), name, ctrl_c)  # Ctrl-C mid-command
+    monkeypatch.chdir(tmp_path)
+    out = CliRunner().invoke(app, [*args, "--tracking-uri", f"sqlite:///{tmp_path / 'm.db'}"])
+    lines = out.stderr.strip().splitlines()
+    assert out.exit_code == 130 and len(lines) == 1, out.stderr
+    assert lines[0].startswith("interrupted: ") and said in lines[0], lines[0]
+    assert "checkpoint" not in lines[0]
+
+
+def test_a_bad_setting_in_a_models_policy_names_the_model(cli_env, tmp_path):
+    import hashlib
+    import json
+
+    import torch
+
+    from pongexp.agent.nets import QNetwork
+
+    folder = tmp_path / "model"
+    folder.mkdir()
+    torch.save(QNetwork((4, 80, 64), 6, "none").state_dict(), folder / "weights.pt")
+    policy = {
+        "format": "pongexp-policy",
+        "format_version": 1,
+        "memory": "none",
+        "obs_shape": [4, 80, 64],
+        "n_actions": 6,
+        "weights": "weights.pt",
+        "weights_sha256": hashlib.sha256((folder / "weights.pt").read_bytes()).hexdigest(),
+        "meta": {"study": "other", "game": "nosuchgame"},
+    }
+    (folder / "policy.json").write_text(json.dumps(policy))
+    out = run(["evaluate", str(folder), "--games", "1"], cli_env, tmp_path, timeout=120)
+    line = one_line_error(out, f"cannot play model {str(folder)!r}")
+    assert "game: 'nosuchgame' is not an ALE game" in line

@@ -170,7 +170,7 @@ def tune(
 
 
 @app.command("tune-report")
-@one_line_errors
+@one_line_errors(interrupted="run the command again to write the report")
 def tune_report(
     study: Annotated[str, typer.Argument(help="study TOML file with a [tune] table")],
     out: Annotated[str | None, typer.Option(help="output folder (default results/STUDY)")] = None,
@@ -229,7 +229,7 @@ def tune_check(
 
 
 @app.command()
-@one_line_errors
+@one_line_errors(interrupted="no games were recorded")
 def evaluate(
     model_uri: Annotated[
         str,
@@ -269,7 +269,7 @@ def evaluate(
 
 
 @app.command()
-@one_line_errors
+@one_line_errors(interrupted="run the command again to write the report")
 def report(
     study: Annotated[str, typer.Argument(help="study TOML file (or a study name)")],
     games: Annotated[int, typer.Option(min=1, max=MAX_GAMES, help="test games per model")] = 100,
@@ -307,7 +307,7 @@ def report(
 
 
 @app.command()
-@one_line_errors
+@one_line_errors(interrupted="run the command again to finish the archive")
 def export(
     study: Annotated[str, typer.Argument(help="study TOML file (or a study name)")],
     archive: Annotated[str, typer.Argument(help="archive folder (created if missing)")],
@@ -322,7 +322,7 @@ def export(
 
 
 @app.command("import")
-@one_line_errors
+@one_line_errors(interrupted="run it again to finish (runs imported whole are skipped)")
 def import_(
     archive: Annotated[str, typer.Argument(help="archive folder written by pongexp export")],
     tracking_uri: UriOpt = None,
@@ -359,7 +359,7 @@ def ui(
 
 
 @app.command()
-@one_line_errors
+@one_line_errors(interrupted="nothing was recorded")
 def bench(
     study: StudyOpt = "studies/paper.toml",
     num_envs: Annotated[int, typer.Option(min=1, max=256, help="games stepped together")] = 8,

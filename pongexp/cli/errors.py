@@ -35,8 +35,15 @@ def _user_errors() -> tuple[type[Exception], ...]:
     return (*USER_ERRORS, *loaded)
 
 
-def one_line_errors(fn: Callable) -> Callable:
-    """Turn the user-fixable errors into one line on stderr and exit status 2."""
+CHECKPOINT_KEPT = "progress up to the last checkpoint is kept"
+
+
+def one_line_errors(fn: Callable | None = None, *, interrupted: str = CHECKPOINT_KEPT):
+    """Turn the user-fixable errors into one line on stderr and exit status 2; an interrupt
+    into ``interrupted: ...`` (what a training command keeps, unless the command says what
+    it leaves: ``@one_line_errors(interrupted=...)``)."""
+    if fn is None:
+        return lambda f: one_line_errors(f, interrupted=interrupted)
 
     @wraps(fn)
     def wrapper(*args: Any, **kwargs: Any):
@@ -46,7 +53,7 @@ def one_line_errors(fn: Callable) -> Callable:
             typer.echo(f"error: {e}", err=True)
             raise typer.Exit(2) from None
         except KeyboardInterrupt as e:  # Ctrl-C, or SIGTERM in a training run (Terminated)
-            typer.echo("interrupted: progress up to the last checkpoint is kept", err=True)
+            typer.echo(f"interrupted: {interrupted}", err=True)
             raise typer.Exit(interrupted_status(e)) from None
 
     return wrapper

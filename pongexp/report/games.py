@@ -39,10 +39,16 @@ def evaluate_model(
     The forward pass runs on ``torch_threads`` threads (0: torch's default) while ale-py steps
     the games on its own threads; the previous setting is restored afterwards. ``actions``
     (optional) is filled with the games' action statistics."""
-    from pongexp.tracking.registry import load_policy
+    from pongexp.config import ConfigError
+    from pongexp.tracking.registry import ModelLoadError, load_policy
 
     pol = load_policy(model_uri, tracking_uri)
-    env = env_for(pol.meta, min(num_envs, games))
+    try:  # the settings come from the model's files: name the model, not a bare key
+        env = env_for(pol.meta, min(num_envs, games))
+    except ConfigError as e:
+        raise ModelLoadError(
+            f"cannot play model {model_uri!r}: a setting it was trained with is refused: {e}"
+        ) from None
     try:
         check_fits(pol.meta, env, model_uri)
         with torch_threads_set(torch_threads):
