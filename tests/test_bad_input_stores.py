@@ -199,3 +199,17 @@ def test_a_bad_setting_in_a_models_policy_names_the_model(cli_env, tmp_path):
     out = run(["evaluate", str(folder), "--games", "1"], cli_env, tmp_path, timeout=120)
     line = one_line_error(out, f"cannot play model {str(folder)!r}")
     assert "game: 'nosuchgame' is not an ALE game" in line
+
+
+# --- archives -------------------------------------------------------------------------------------
+def test_export_into_an_archive_with_a_symlink_is_refused_before_writing(cli_env, tmp_path):
+    elsewhere = tmp_path / "elsewhere"
+    (elsewhere / "dqn-none-s0-abc").mkdir(parents=True)
+    (elsewhere / "dqn-none-s0-abc" / "keep.txt").write_text("mine")
+    archive = tmp_path / "archive"
+    archive.mkdir()
+    (archive / "runs").symlink_to(elsewhere)
+    before = tree(tmp_path)
+    out = run(["export", "demo", str(archive)], cli_env, tmp_path)
+    one_line_error(out, "'runs' is a symlink (refused)")
+    assert tree(tmp_path) == before

@@ -89,7 +89,8 @@ def _file(root: Path, rel: str, label: str) -> Path:
     return full
 
 
-def _no_symlinks(root: Path) -> None:
+def no_symlinks(root: Path) -> None:
+    """Raise ArchiveError naming the first symlink under ``root`` (export and import)."""
     for folder, dirs, files in os.walk(root):
         for name in dirs + files:
             if (Path(folder) / name).is_symlink():
@@ -304,7 +305,7 @@ def read_archive(archive: str | Path) -> tuple[dict[str, Any], list[ArchivedRun]
     root = Path(archive)
     if not root.is_dir():
         raise ArchiveError(f"archive {str(root)!r} is not a folder")
-    _no_symlinks(root)
+    no_symlinks(root)
     manifest = read_manifest(root)
     runs = [_read_run(root, name, manifest["study"]) for name in manifest["runs"]]
     parents = {r.source_run_id for r in runs if r.kind == "parent"}

@@ -45,6 +45,7 @@ from pongexp.archive.read import (
     archive_kind,
     check_eval_file,
     check_run_folder,
+    no_symlinks,
     read_archive,
     read_manifest,
 )
@@ -159,6 +160,8 @@ def export_study(
         raise ArchiveError(f"archive {str(root)!r} is not a folder")
     if not root.parent.is_dir():
         raise ArchiveError(f"archive {str(root)!r}: folder {str(root.parent)!r} does not exist")
+    if root.is_dir():  # a symlink would be written through, and import refuses it
+        no_symlinks(root)
     kept: list[str] = []
     if (root / "manifest.json").exists():
         manifest = read_manifest(root)
