@@ -213,3 +213,61 @@ def test_export_into_an_archive_with_a_symlink_is_refused_before_writing(cli_env
     out = run(["export", "demo", str(archive)], cli_env, tmp_path)
     one_line_error(out, "'runs' is a symlink (refused)")
     assert tree(tmp_path) == before
+
+
+def _caught_sigterm(pid: int) -> bool:
+    import signal
+
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("SigCgt:"):
+            return bool(int(line.split()[1], 16) >> (signal.SIGTERM - 1) & 1)
+    return False
+
+
+def test_export_removes_staging_folders_a_killed_export_left_and_sigterm_is_one_line(
+    store, cli_env, tmp_path
+):
+    import os
+    import signal
+    import subprocess
+    import time
+
+    from conftest import pongexp_cmd
+    from envs import bookkeeping_config
+
+    cfg = bookkeeping_config("kept", 1)
+    _train(cfg, store)  # a finished run to export
+    runs = tmp_path / "archive" / "runs"
+    runs.mkdir(parents=True)
+    dead = 2**22 + 1  # above the largest pid Linux gives
+    left = [
+        runs / ".dqn-none-s0-abc.q1w2e3r4",  # an earlier export's staging form
+        runs / f".dqn-none-s0-abc.staging-{dead}-a1b2c3d4",  # its process is gone
+    ]
+    live = runs / f".other-run.staging-{os.getpid()}-zz99yy88"  # an export still writing
+    for folder in [*left, live]:
+        folder.mkdir()
+        (folder / "run.json").write_text("{}")
+    out = run(["export", "kept", str(tmp_path / "archive")], cli_env, tmp_path)
+    assert out.returncode == 0, out.stderr
+    names = {p.name for p in runs.iterdir()}
+    assert live.name in names and not any(p.name in names for p in left), names
+    assert len(names) == 2  # the live one and the run exported
+    # SIGTERM once the export is under way: one line, no staging folder of its own left
+    proc = subprocess.Popen(
+        [*pongexp_cmd(), "export", "kept", str(tmp_path / "archive")],
+        env=cli_env,
+        cwd=tmp_path,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    while proc.poll() is None and not _caught_sigterm(proc.pid):
+        time.sleep(0.01)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 143, err
+    assert err.strip().splitlines() == [
+        "interrupted: run the command again to finish the archive"
+    ], err
+    assert {p.name for p in runs.iterdir()} == names

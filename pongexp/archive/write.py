@@ -26,6 +26,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import re
 import shutil
 import tempfile
 from collections.abc import Callable
@@ -49,6 +50,7 @@ from pongexp.archive.read import (
     read_archive,
     read_manifest,
 )
+from pongexp.tracking.cell_lock import process_start
 from pongexp.tracking.store import TAG, experiment_id, init_store, mlflow_client, quoted
 
 __all__ = ["ArchiveError", "IMPORTED_FROM", "export_study", "import_archive", "read_archive"]
@@ -188,9 +190,11 @@ def export_study(
     folders: list[str] = []
     try:
         (root / "runs").mkdir(parents=True, exist_ok=True)
+        remove_stale_staging(root / "runs")
         for i, run in enumerate(runs, 1):
             folder = names[run.info.run_id]
-            staging = Path(tempfile.mkdtemp(prefix=f".{folder}.", dir=root / "runs"))
+            prefix = f".{folder}{STAGING}{os.getpid()}-"
+            staging = Path(tempfile.mkdtemp(prefix=prefix, dir=root / "runs"))
             try:
                 _export_run(client, uri, run, staging, sources)
                 shutil.rmtree(root / "runs" / folder, ignore_errors=True)
@@ -219,6 +223,23 @@ def export_study(
         why = e.strerror or type(e).__name__
         raise ArchiveError(f"archive {str(root)!r} cannot be written: {why}; {done}") from None
     return len(runs)
+
+
+STAGING = ".staging-"  # runs/.FOLDER.staging-PID-XXXXXXXX: a run folder PID is writing
+# a staging folder of a killed export: of this pid-less form (earlier exports), or its pid dead
+STALE = re.compile(r"\..+\.(?:staging-(\d+)-)?[a-z0-9_]{8}")
+
+
+def remove_stale_staging(runs: Path) -> None:
+    """Remove the staging folders under ``runs`` that an export killed meanwhile (SIGKILL)
+    left behind; those of a live export are kept."""
+    for path in runs.iterdir():
+        found = STALE.fullmatch(path.name)
+        if not found or path.is_symlink() or not path.is_dir():
+            continue
+        pid = found[1]
+        if pid is None or not process_start(int(pid)):
+            shutil.rmtree(path, ignore_errors=True)
 
 
 def _write_whole(path: Path, text: str) -> None:

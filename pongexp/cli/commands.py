@@ -315,9 +315,11 @@ def export(
 ) -> None:
     """Write the study's finished runs and their registered models into an archive folder."""
     from pongexp.archive.write import export_study
+    from pongexp.runtime import stop_signals
 
     name = study_name(study)
-    count = export_study(name, archive, tracking_uri, progress=typer.echo)
+    with stop_signals():  # SIGTERM too is one line, and removes the run folder being written
+        count = export_study(name, archive, tracking_uri, progress=typer.echo)
     typer.echo(f"exported {count} finished run(s) of study {name!r} to {archive}")
 
 
