@@ -271,3 +271,32 @@ def test_export_removes_staging_folders_a_killed_export_left_and_sigterm_is_one_
         "interrupted: run the command again to finish the archive"
     ], err
     assert {p.name for p in runs.iterdir()} == names
+
+
+@pytest.mark.slow
+def test_a_study_experiment_deleted_in_the_ui_is_named_with_what_to_do(
+    store, cli_env, tmp_path, empty_store
+):
+    from envs import bookkeeping_config
+    from mlflow.tracking import MlflowClient
+
+    _train(bookkeeping_config("kept", 1), store)
+    archive = tmp_path / "archive"
+    assert run(["export", "kept", str(archive)], cli_env, tmp_path).returncode == 0
+    other = empty_store(tmp_path / "other")  # a store where the study was deleted in the UI
+    client = MlflowClient(other, other)
+    client.delete_experiment(client.create_experiment("kept"))
+    study = tmp_path / "kept.toml"
+    study.write_text('[study]\nname = "kept"\n' + SMALL_RUN)
+    env = {**cli_env, "MLFLOW_TRACKING_URI": other}
+    journal = tmp_path / "q.journal"
+    for args in (
+        ["import", str(archive)],
+        ["train", "--study", str(study), "-q"],
+        ["grid", str(study), "--storage", f"journal:{journal}"],
+    ):
+        line = one_line_error(run(args, env, tmp_path), "experiment 'kept' (id ")
+        assert "was deleted" in line and "mlflow experiments restore" in line
+        assert "another name" in line
+    assert not journal.exists()
+    assert client.search_runs([client.get_experiment_by_name("kept").experiment_id]) == []

@@ -45,9 +45,9 @@ def open_stores(storage: str | None, tracking_uri: str | None, study: str) -> St
     TrackingError (one line)."""
     workqueue.check_storage(storage)
     uri = init_store(tracking_uri)
-    storage_obj = workqueue.open_storage(storage)
     client = mlflow_client(uri)
     exp_id = experiment_id(client, study, uri)
+    storage_obj = workqueue.open_storage(storage)
     return Stores(storage_obj, workqueue.resolve_storage(storage), uri, client, exp_id)
 
 

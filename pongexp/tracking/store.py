@@ -263,9 +263,15 @@ EXPERIMENT_KIND = ("mlflow.experimentKind", "custom_model_development")
 
 def experiment_id(client, study: str, uri: str) -> str:
     """Id of the experiment named ``study``, created if needed (safe under races) and tagged
-    with ``EXPERIMENT_KIND``."""
+    with ``EXPERIMENT_KIND``; a deleted one is a TrackingError saying how to restore it."""
     key, kind = EXPERIMENT_KIND
     exp = client.get_experiment_by_name(study)
+    if exp is not None and exp.lifecycle_stage == "deleted":  # in the MLflow UI, say
+        raise TrackingError(
+            f"experiment {study!r} (id {exp.experiment_id}) was deleted in tracking store "
+            f"{uri!r}: restore it (MLFLOW_TRACKING_URI={uri} mlflow experiments restore "
+            f"--experiment-id {exp.experiment_id}), or give the study another name"
+        )
     if exp is None:
         try:
             return client.create_experiment(
