@@ -300,3 +300,29 @@ def test_a_study_experiment_deleted_in_the_ui_is_named_with_what_to_do(
         assert "another name" in line
     assert not journal.exists()
     assert client.search_runs([client.get_experiment_by_name("kept").experiment_id]) == []
+
+
+# --- viewing --------------------------------------------------------------------------------------
+def test_ui_checks_its_port_and_study_before_anything_and_writes_nothing(store, cli_env, tmp_path):
+    import socket
+
+    from backends import free_port
+    from mlflow.tracking import MlflowClient
+
+    client = MlflowClient(store, store)
+    client.create_experiment("kept")
+    before = [e.name for e in client.search_experiments()]
+    port = free_port()
+    with socket.socket() as busy:  # another server on the port
+        busy.bind(("127.0.0.1", port))
+        busy.listen()
+        out = run(["ui", "--study", "kept", "--port", str(port)], cli_env, tmp_path, timeout=60)
+    one_line_error(out, f"--port {port}: 127.0.0.1:{port} is in use")
+    assert out.stdout == ""  # no page printed that the other server would answer
+    out = run(["ui", "--study", "typo", "--port", str(port)], cli_env, tmp_path, timeout=60)
+    one_line_error(out, "no study 'typo' in tracking store")
+    assert [e.name for e in client.search_experiments()] == before  # no empty 'typo'
+    missing = tmp_path / "none.db"
+    args = ["ui", "--study", "kept", "--port", str(port), "--tracking-uri", f"sqlite:///{missing}"]
+    one_line_error(run(args, cli_env, tmp_path, timeout=60), "does not exist")
+    assert not missing.exists()

@@ -64,6 +64,7 @@ def test_ui_stopped_by_ctrl_c_leaves_no_server_on_its_port(tmp_path, empty_store
     # the server (and its workers) once outlived `pongexp ui`, holding the port; SIGTERM is
     # checked after the page above
     uri = empty_store(tmp_path)
+    experiment_id(mlflow_client(uri), "uistudy", uri)  # the UI opens on a study that exists
     port = free_port()
     proc = _start_ui(uri, port, stdout=subprocess.DEVNULL, preexec_fn=ctrl_c_as_from_a_terminal)
     try:

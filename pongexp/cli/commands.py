@@ -345,14 +345,22 @@ def ui(
 ) -> None:
     """Serve the MLflow UI on the store, opening on the study's training runs (its URL is
     printed); with a tracking server, print that server's page of them."""
-    from pongexp.tracking.store import init_store, mlflow_client, runs_page
+    from pongexp.cli.serve import check_port_free
+    from pongexp.tracking import store as st
 
     if not 0 < port < 65536:
         raise ConfigError(f"--port {port}: not a TCP port (1-65535)")
     name = study_name(study)
-    uri = init_store(tracking_uri)
+    uri = st.resolve_uri(tracking_uri)
     server = uri.startswith(("http://", "https://"))
-    page = runs_page(mlflow_client(uri), name, uri, uri if server else f"http://127.0.0.1:{port}")
+    if not server:
+        check_port_free(port)  # before a page is printed that another server would answer
+    path = st.sqlite_path(uri)
+    if path is not None and not path.is_file():  # a viewer creates no store
+        raise st.TrackingError(f"tracking store {uri!r} does not exist (nothing trained yet)")
+    uri = st.init_store(uri)
+    exp = st.existing_experiment(st.mlflow_client(uri), name, uri)
+    page = st.runs_page(exp, uri if server else f"http://127.0.0.1:{port}")
     typer.echo(f"study {name!r} in the MLflow UI: {page}")
     if server:
         return

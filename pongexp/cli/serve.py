@@ -5,13 +5,28 @@ from __future__ import annotations
 import contextlib
 import os
 import signal
+import socket
 import subprocess
 import sys
 import time
 
 import typer
 
+from pongexp.config import ConfigError
 from pongexp.runtime import interrupted_status, stop_signals
+
+
+def check_port_free(port: int, host: str = "127.0.0.1") -> None:
+    """Raise ConfigError if a server already listens on ``host:port``. Bound as the server
+    binds it (SO_REUSEADDR): a port left in TIME_WAIT is free."""
+    with socket.socket() as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind((host, port))
+        except OSError as e:
+            raise ConfigError(
+                f"--port {port}: {host}:{port} is in use ({e.strerror}); give another --port"
+            ) from None
 
 
 def serve_until_stopped(cmd: list[str], grace_s: float = 15.0) -> None:

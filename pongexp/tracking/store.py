@@ -265,13 +265,7 @@ def experiment_id(client, study: str, uri: str) -> str:
     """Id of the experiment named ``study``, created if needed (safe under races) and tagged
     with ``EXPERIMENT_KIND``; a deleted one is a TrackingError saying how to restore it."""
     key, kind = EXPERIMENT_KIND
-    exp = client.get_experiment_by_name(study)
-    if exp is not None and exp.lifecycle_stage == "deleted":  # in the MLflow UI, say
-        raise TrackingError(
-            f"experiment {study!r} (id {exp.experiment_id}) was deleted in tracking store "
-            f"{uri!r}: restore it (MLFLOW_TRACKING_URI={uri} mlflow experiments restore "
-            f"--experiment-id {exp.experiment_id}), or give the study another name"
-        )
+    exp = _not_deleted(client.get_experiment_by_name(study), study, uri)
     if exp is None:
         try:
             return client.create_experiment(
@@ -286,12 +280,32 @@ def experiment_id(client, study: str, uri: str) -> str:
     return exp.experiment_id
 
 
-def runs_page(client, study: str, uri: str, ui: str) -> str:
-    """The address of the study's training runs in the MLflow UI at ``ui``. MLflow 3.18's UI
-    picks its GenAI or model-training pages by a ``workflowType`` it keeps in the browser
-    (GenAI unless told), not by the experiment's kind tag; the address tells it."""
-    exp = experiment_id(client, study, uri)
-    return f"{ui.rstrip('/')}/#/experiments/{exp}/runs?workflowType=machine_learning"
+def _not_deleted(exp, study: str, uri: str):
+    """``exp`` (an experiment or None), unless it was deleted (in the MLflow UI, say): then a
+    TrackingError saying how to restore it."""
+    if exp is not None and exp.lifecycle_stage == "deleted":
+        raise TrackingError(
+            f"experiment {study!r} (id {exp.experiment_id}) was deleted in tracking store "
+            f"{uri!r}: restore it (MLFLOW_TRACKING_URI={uri} mlflow experiments restore "
+            f"--experiment-id {exp.experiment_id}), or give the study another name"
+        )
+    return exp
+
+
+def existing_experiment(client, study: str, uri: str) -> str:
+    """Id of the experiment named ``study``, which must exist (a viewer creates nothing)."""
+    exp = _not_deleted(client.get_experiment_by_name(study), study, uri)
+    if exp is None:
+        raise TrackingError(f"no study {study!r} in tracking store {uri!r} (nothing trained yet)")
+    return exp.experiment_id
+
+
+def runs_page(experiment: str, ui: str) -> str:
+    """The address of the training runs of experiment id ``experiment`` in the MLflow UI at
+    ``ui``. MLflow 3.18's UI picks its GenAI or model-training pages by a ``workflowType`` it
+    keeps in the browser (GenAI unless told), not by the experiment's kind tag; the address
+    tells it."""
+    return f"{ui.rstrip('/')}/#/experiments/{experiment}/runs?workflowType=machine_learning"
 
 
 def report_experiment(study: str) -> str:
