@@ -326,3 +326,13 @@ def test_ui_checks_its_port_and_study_before_anything_and_writes_nothing(store, 
     args = ["ui", "--study", "kept", "--port", str(port), "--tracking-uri", f"sqlite:///{missing}"]
     one_line_error(run(args, cli_env, tmp_path, timeout=60), "does not exist")
     assert not missing.exists()
+
+
+def test_a_sqlite_path_with_a_percent_escape_is_refused_and_leaves_nothing(cli_env, tmp_path):
+    for folder in ("p%41", "pA"):  # the folder named, and the one MLflow would read
+        (tmp_path / folder).mkdir()
+    before = tree(tmp_path)
+    args = ["train", "--study", DEMO, "-q", "--tracking-uri", "sqlite:///p%41/m.db"]
+    line = one_line_error(run(args, cli_env, tmp_path), "the path holds '%'")
+    assert "not reachable" not in line
+    assert tree(tmp_path) == before  # no store, no temporary store, in either folder

@@ -182,6 +182,11 @@ def _check_sqlite(uri: str) -> bool:
             f"tracking URI {uri!r} is an in-memory database: every run and model would be "
             "lost at exit; use sqlite:///PATH"
         )
+    if "%" in str(path):  # SQLAlchemy decodes %41 to A: MLflow would open another file
+        raise TrackingError(
+            f"tracking URI {uri!r}: the path holds '%', which MLflow reads as an escape "
+            "(%41 is A) and so opens another file; name a path without '%'"
+        )
     if path.is_dir():
         raise TrackingError(f"tracking URI {uri!r}: {str(path)!r} is a folder, not a database")
     if not path.parent.is_dir():
