@@ -336,3 +336,37 @@ def test_a_sqlite_path_with_a_percent_escape_is_refused_and_leaves_nothing(cli_e
     line = one_line_error(run(args, cli_env, tmp_path), "the path holds '%'")
     assert "not reachable" not in line
     assert tree(tmp_path) == before  # no store, no temporary store, in either folder
+
+
+# --- a full disk ----------------------------------------------------------------------------------
+def _report(gif_bytes: int):
+    import pandas as pd
+
+    from pongexp.report.build import Report
+
+    tables = [k for k, v in Report.__annotations__.items() if v == "pd.DataFrame"]
+    return Report(
+        study="s",
+        games=1,
+        models=[],
+        notes=[],
+        figures={f"fig_{n}.png": b"png" for n in ("actions", "runs", "test_hist", "training")},
+        gifs={"a.gif": b"\0" * gif_bytes},
+        **{k: pd.DataFrame() for k in tables},
+    )
+
+
+def test_a_report_onto_a_full_disk_is_one_line_and_leaves_the_folder_as_it_was(small_disk):
+    from pongexp.report.files import write
+    from pongexp.report.models import ReportError
+
+    old = small_disk.path / "old"
+    write(_report(1000), old)  # a report written before
+    before = {p.name: p.read_bytes() for p in old.iterdir()}
+    assert "report.html" in before
+    for out in (old, small_disk.path / "new" / "deeper"):
+        with pytest.raises(ReportError, match="cannot be written: No space left on device") as e:
+            write(_report(32 << 20), out)  # more than the disk holds
+        assert "\n" not in str(e.value)
+    assert {p.name: p.read_bytes() for p in old.iterdir()} == before
+    assert sorted(p.name for p in small_disk.path.iterdir()) == ["old"]  # no staging, no new/

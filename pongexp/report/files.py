@@ -4,6 +4,7 @@ tables. ``report.build`` makes the ``Report`` these write."""
 from __future__ import annotations
 
 import base64
+import contextlib
 from pathlib import Path
 
 import numpy as np
@@ -167,8 +168,38 @@ def check_out(out: Path) -> None:
 
 
 def write(report: Report, out: Path) -> list[Path]:
-    """Write report.md, report.html (self-contained), CSVs, PNGs and GIFs into ``out``."""
-    out.mkdir(parents=True, exist_ok=True)
+    """Write report.md, report.html (self-contained), CSVs, PNGs and GIFs into ``out``: into
+    a staging folder beside it first, moved into ``out`` only once every file is written, so
+    a full disk leaves ``out`` as it was (a ReportError, one line)."""
+    import os
+    import shutil
+
+    made = [p for p in (out, *out.parents) if not p.exists()]  # removed again on failure
+    staging = out.parent / f".{out.name}.staging-{os.getpid()}"
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        shutil.rmtree(staging, ignore_errors=True)
+        staging.mkdir()
+        written = _write_files(report, staging)
+        out.mkdir(exist_ok=True)
+        for path in written:  # renames on one file system: they need no space
+            os.replace(path, out / path.name)
+    except OSError as e:
+        shutil.rmtree(staging, ignore_errors=True)
+        for path in made:  # out first, then the folders made above it
+            with contextlib.suppress(OSError):
+                path.rmdir()  # only if empty
+        raise ReportError(
+            f"report {str(out)!r} cannot be written: {e.strerror or type(e).__name__}; "
+            "the folder is as it was"
+        ) from None
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+    return [out / path.name for path in written]
+
+
+def _write_files(report: Report, out: Path) -> list[Path]:
+    """Write every file of the report into the folder ``out``; the paths written."""
     files = []
     for name, df in (
         ("table1.csv", report.table1),
