@@ -182,7 +182,7 @@ def write(report: Report, out: Path) -> list[Path]:
         staging.mkdir()
         written = _write_files(report, staging)
         out.mkdir(exist_ok=True)
-        for path in written:  # renames on one file system: they need no space
+        for path in staging.iterdir():  # renames on one file system: they need no space
             os.replace(path, out / path.name)
     except OSError as e:
         shutil.rmtree(staging, ignore_errors=True)
