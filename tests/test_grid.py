@@ -306,7 +306,9 @@ def test_stop_after_starts_no_cell_and_a_second_grid_finishes(tmp_path):
 
         out = grid_for("0")
         assert out.returncode == 1, out.stderr
-        assert out.stdout.count("--stop-after reached") == 4  # each worker: serve, then its exit
+        # one worker for the one cell waiting (--workers 2 is capped): serve, then its exit
+        assert "(--workers 2: 1 cell(s) waiting)" in out.stdout
+        assert out.stdout.count("--stop-after reached") == 2
         assert "1 cell(s) not done" in out.stdout
         assert [t.state for t in trials(s)] == [TrialState.WAITING]  # queued, never started
         assert runs(s)[1] == []
