@@ -26,6 +26,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import re
 import shutil
 import tempfile
 from collections.abc import Callable
@@ -45,10 +46,12 @@ from pongexp.archive.read import (
     archive_kind,
     check_eval_file,
     check_run_folder,
+    no_symlinks,
     read_archive,
     read_manifest,
 )
 from pongexp.runtime import stop_signals
+from pongexp.tracking.cell_lock import process_start
 from pongexp.tracking.run import BY_STEP, IMPORTING, by_agent_step, method_tag
 from pongexp.tracking.store import (
     TAG,
@@ -59,6 +62,7 @@ from pongexp.tracking.store import (
     init_store,
     mlflow_client,
     quoted,
+    write_methods_view,
 )
 
 __all__ = ["ArchiveError", "IMPORTED_FROM", "export_study", "import_archive", "read_archive"]
@@ -174,6 +178,8 @@ def export_study(
         raise ArchiveError(f"archive {str(root)!r} is not a folder")
     if not root.parent.is_dir():
         raise ArchiveError(f"archive {str(root)!r}: folder {str(root.parent)!r} does not exist")
+    if root.is_dir():  # a symlink would be written through, and import refuses it
+        no_symlinks(root)
     kept: list[str] = []
     if (root / "manifest.json").exists():
         manifest = read_manifest(root)
@@ -200,9 +206,11 @@ def export_study(
     folders: list[str] = []
     try:
         (root / "runs").mkdir(parents=True, exist_ok=True)
+        remove_stale_staging(root / "runs")
         for i, run in enumerate(runs, 1):
             folder = names[run.info.run_id]
-            staging = Path(tempfile.mkdtemp(prefix=f".{folder}.", dir=root / "runs"))
+            prefix = f".{folder}{STAGING}{os.getpid()}-"
+            staging = Path(tempfile.mkdtemp(prefix=prefix, dir=root / "runs"))
             try:
                 _export_run(client, uri, run, staging, sources)
                 shutil.rmtree(root / "runs" / folder, ignore_errors=True)
@@ -231,6 +239,23 @@ def export_study(
         why = e.strerror or type(e).__name__
         raise ArchiveError(f"archive {str(root)!r} cannot be written: {why}; {done}") from None
     return len(runs)
+
+
+STAGING = ".staging-"  # runs/.FOLDER.staging-PID-XXXXXXXX: a run folder PID is writing
+# a staging folder of a killed export: of this pid-less form (earlier exports), or its pid dead
+STALE = re.compile(r"\..+\.(?:staging-(\d+)-)?[a-z0-9_]{8}")
+
+
+def remove_stale_staging(runs: Path) -> None:
+    """Remove the staging folders under ``runs`` that an export killed meanwhile (SIGKILL)
+    left behind; those of a live export are kept."""
+    for path in runs.iterdir():
+        found = STALE.fullmatch(path.name)
+        if not found or path.is_symlink() or not path.is_dir():
+            continue
+        pid = found[1]
+        if pid is None or not process_start(int(pid)):
+            shutil.rmtree(path, ignore_errors=True)
 
 
 def _write_whole(path: Path, text: str) -> None:
@@ -392,6 +417,7 @@ def import_archive(
         if created:
             for key, value in manifest.get("experiment_tags", {}).items():
                 client.set_experiment_tag(exp_id, key, value)
+        write_methods_view(client, exp_id)
         here: dict[str, str] = {}  # source run id -> the run that stands for it in this store
         with stop_signals():  # SIGTERM as Ctrl-C: the run being imported is discarded
             _import_runs(client, exp_id, runs, here, progress, done)

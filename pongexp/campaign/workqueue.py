@@ -58,19 +58,9 @@ def open_storage(url: str | None = None, read_only: bool = False):
     url = resolve_storage(url)
     try:
         if url.startswith("journal:"):
-            path = Path(url[len("journal:") :]).expanduser()
-            if path.parent and not path.parent.is_dir():
-                raise StorageError(f"storage {url!r}: folder {str(path.parent)!r} does not exist")
-            if path.is_dir():
-                raise StorageError(f"storage {url!r}: {str(path)!r} is a folder, not a file")
-            if path.exists() and not path.is_file():  # /dev/null, /dev/full, a pipe
-                raise StorageError(f"storage {url!r}: {str(path)!r} is not a regular file")
-            if read_only and not path.is_file():
-                raise StorageError(
-                    f"storage {url!r}: {str(path)!r} does not exist (nothing queued yet)"
-                )
+            path = _journal_path(url, read_only)
             lock = RepairingLock(JournalFileSymlinkLock(str(path)), path)
-            return JournalStorage(JournalFileBackend(str(path), lock_obj=lock))
+            return JournalStorage(checked_journal(JournalFileBackend)(str(path), lock_obj=lock))
         if "://" not in url:
             raise StorageError(f"storage {url!r}: use journal:PATH or postgresql://...")
         if in_memory_sqlite(url):  # each process would have a queue of its own, lost at exit
@@ -112,6 +102,49 @@ def in_memory_sqlite(url: str) -> bool:
     return path in ("", ":memory:") or "mode=memory" in rest
 
 
+def _journal_path(url: str, read_only: bool = False) -> Path:
+    """The file of a ``journal:PATH`` storage, if it can be one; else StorageError."""
+    path = Path(url[len("journal:") :]).expanduser()
+    if path.parent and not path.parent.is_dir():
+        raise StorageError(f"storage {url!r}: folder {str(path.parent)!r} does not exist")
+    if path.is_dir():
+        raise StorageError(f"storage {url!r}: {str(path)!r} is a folder, not a file")
+    if path.exists() and not path.is_file():  # /dev/null, /dev/full, a pipe
+        raise StorageError(f"storage {url!r}: {str(path)!r} is not a regular file")
+    if read_only and not path.is_file():
+        raise StorageError(f"storage {url!r}: {str(path)!r} does not exist (nothing queued yet)")
+    return path
+
+
+def check_storage(url: str | None = None) -> None:
+    """Raise StorageError unless the storage at ``url`` can be used, creating nothing: a
+    journal's file can be one, an existing journal reads, a database answers."""
+    url = resolve_storage(url)
+    if url.startswith("journal:"):
+        if _journal_path(url).is_file():
+            open_storage(url, read_only=True)  # reads it: a damaged line is said now
+        return
+    if "://" not in url:
+        raise StorageError(f"storage {url!r}: use journal:PATH or postgresql://...")
+    if url.startswith("sqlite:///") and not Path(url[len("sqlite:///") :]).parent.is_dir():
+        folder = str(Path(url[len("sqlite:///") :]).parent)
+        raise StorageError(f"storage {url!r}: folder {folder!r} does not exist")
+    if url.startswith("sqlite"):
+        return
+    import sqlalchemy as sa
+
+    try:
+        eng = sa.create_engine(url, connect_args={"connect_timeout": 10})
+        try:
+            with eng.connect():
+                pass
+        finally:
+            eng.dispose()
+    except Exception as e:  # noqa: BLE001 - any failure here means "storage unusable"
+        first = (str(e).strip().splitlines() or [type(e).__name__])[0]
+        raise StorageError(f"storage {url!r} is not reachable: {first[:200]}") from None
+
+
 class RepairingLock:
     """Optuna's journal lock, which also drops a last record cut short by a crash before the
     holder appends: every committed record ends with a newline and is written under this
@@ -129,6 +162,32 @@ class RepairingLock:
 
     def release(self) -> None:
         self.lock.release()
+
+
+def checked_journal(backend: type) -> type:
+    """``backend`` (Optuna's journal file) whose records are checked as they are read: a line
+    that is not a JSON record of Optuna's raises StorageError naming its line number, not
+    "Expecting value: line 1 column 1" for the whole queue. (A cut last line is dropped by
+    ``RepairingLock``; a damaged line before others cannot be: the records after it build on
+    the ones before.)"""
+
+    class CheckedJournalFile(backend):
+        def read_logs(self, log_number_from: int):
+            line = log_number_from + 1  # Optuna yields the records from there, one a line
+            try:
+                for log in super().read_logs(log_number_from):
+                    if not (isinstance(log, dict) and "op_code" in log):
+                        raise ValueError("not a record")
+                    yield log
+                    line += 1
+            except ValueError:  # json.JSONDecodeError too
+                raise StorageError(
+                    f"storage 'journal:{self._file_path}': line {line} is not a record Optuna "
+                    "wrote, and no cell of the queue can be read past it; restore a copy of "
+                    "the file, or delete that line if nothing but it was damaged"
+                ) from None
+
+    return CheckedJournalFile
 
 
 def drop_cut_record(path: Path) -> int:

@@ -21,6 +21,7 @@ from pongexp.cli.options import (
     StorageOpt,
     StudyOpt,
     UriOpt,
+    WorkersOpt,
     check_game_seed,
     overrides,
     run_config,
@@ -74,7 +75,7 @@ def train(
 @one_line_errors
 def grid(
     study: Annotated[str, typer.Argument(help="study TOML file")],
-    workers: Annotated[int, typer.Option(min=1, help="local worker processes")] = 1,
+    workers: WorkersOpt = 1,
     storage: StorageOpt = None,
     tracking_uri: UriOpt = None,
     status: Annotated[bool, typer.Option("--status", help="print where the grid stands")] = False,
@@ -153,7 +154,7 @@ def tune(
     trials: Annotated[
         int | None, typer.Option(help="finished trials wanted per method (default: [tune])")
     ] = None,
-    workers: Annotated[int, typer.Option(min=1, help="local worker processes")] = 1,
+    workers: WorkersOpt = 1,
     storage: StorageOpt = None,
     tracking_uri: UriOpt = None,
     export: Annotated[
@@ -178,7 +179,7 @@ def tune(
 
 
 @app.command("tune-report")
-@one_line_errors
+@one_line_errors(interrupted="run the command again to write the report")
 def tune_report(
     study: Annotated[str, typer.Argument(help="study TOML file with a [tune] table")],
     out: Annotated[str | None, typer.Option(help="output folder (default results/STUDY)")] = None,
@@ -209,7 +210,7 @@ def tune_check(
         int | None, typer.Option(min=1, help="agent steps per run (default: the [tune] budget)")
     ] = None,
     games: Annotated[int, typer.Option(min=1, max=MAX_GAMES, help="test games per model")] = 100,
-    workers: Annotated[int, typer.Option(min=1, help="local worker processes")] = 1,
+    workers: WorkersOpt = 1,
     out: Annotated[str | None, typer.Option(help="output folder (default results/STUDY)")] = None,
     storage: StorageOpt = None,
     tracking_uri: UriOpt = None,
@@ -237,7 +238,7 @@ def tune_check(
 
 
 @app.command()
-@one_line_errors
+@one_line_errors(interrupted="no games were recorded")
 def evaluate(
     model_uri: Annotated[
         str,
@@ -281,7 +282,7 @@ def evaluate(
 
 
 @app.command()
-@one_line_errors
+@one_line_errors(interrupted="run the command again to write the report")
 def report(
     study: Annotated[str, typer.Argument(help="study TOML file (or a study name)")],
     games: Annotated[int, typer.Option(min=1, max=MAX_GAMES, help="test games per model")] = 100,
@@ -319,7 +320,7 @@ def report(
 
 
 @app.command()
-@one_line_errors
+@one_line_errors(interrupted="run the command again to finish the archive")
 def export(
     study: Annotated[str, typer.Argument(help="study TOML file (or a study name)")],
     archive: Annotated[str, typer.Argument(help="archive folder (created if missing)")],
@@ -327,14 +328,16 @@ def export(
 ) -> None:
     """Write the study's finished runs and their registered models into an archive folder."""
     from pongexp.archive.write import export_study
+    from pongexp.runtime import stop_signals
 
     name = study_name(study)
-    count = export_study(name, archive, tracking_uri, progress=typer.echo)
+    with stop_signals():  # SIGTERM too is one line, and removes the run folder being written
+        count = export_study(name, archive, tracking_uri, progress=typer.echo)
     typer.echo(f"exported {count} finished run(s) of study {name!r} to {archive}")
 
 
 @app.command("import")
-@one_line_errors
+@one_line_errors(interrupted="run it again to finish (runs imported whole are skipped)")
 def import_(
     archive: Annotated[str, typer.Argument(help="archive folder written by pongexp export")],
     tracking_uri: UriOpt = None,
@@ -364,17 +367,26 @@ def ui(
 ) -> None:
     """Serve the MLflow UI on the store (without MLflow's job runner), opening on the study's
     training runs; the URLs of them and of its methods compared are printed. With a tracking
-    server, print that server's pages of them."""
-    from pongexp.tracking.store import init_store, methods_page, mlflow_client, runs_page
+    server, print that server's pages of them. It writes nothing to the store."""
+    from pongexp.cli.serve import check_port_free
+    from pongexp.tracking import store as st
 
     if not 0 < port < 65536:
         raise ConfigError(f"--port {port}: not a TCP port (1-65535)")
     name = study_name(study)
-    uri = init_store(tracking_uri)
+    uri = st.resolve_uri(tracking_uri)
     server = uri.startswith(("http://", "https://"))
-    client, ui = mlflow_client(uri), uri if server else f"http://127.0.0.1:{port}"
-    typer.echo(f"study {name!r} in the MLflow UI: {runs_page(client, name, uri, ui)}")
-    typer.echo(f"its methods compared: {methods_page(client, name, uri, ui)}")
+    if not server:
+        check_port_free(port)  # before a page is printed that another server would answer
+    path = st.sqlite_path(uri)
+    if path is not None and not path.is_file():  # a viewer creates no store
+        raise st.TrackingError(f"tracking store {uri!r} does not exist (nothing trained yet)")
+    uri = st.init_store(uri)
+    client, ui = st.mlflow_client(uri), uri if server else f"http://127.0.0.1:{port}"
+    exp = st.existing_experiment(client, name, uri)
+    typer.echo(f"study {name!r} in the MLflow UI: {st.runs_page(exp, ui)}")
+    methods = st.methods_page(client, exp, ui)
+    typer.echo(f"its methods compared: {methods or 'after `pongexp report` (it writes the view)'}")
     if server:
         return
     cmd = [sys.executable, "-m", "mlflow", "ui", "--backend-store-uri", uri]
@@ -384,7 +396,7 @@ def ui(
 
 
 @app.command()
-@one_line_errors
+@one_line_errors(interrupted="nothing was recorded")
 def bench(
     study: StudyOpt = "studies/paper.toml",
     num_envs: Annotated[int, typer.Option(min=1, max=256, help="games stepped together")] = 8,

@@ -23,7 +23,13 @@ from pongexp.report.tables import (
     run_curves,
     training_table,
 )
-from pongexp.tracking.store import check_writable, init_store, mlflow_client
+from pongexp.tracking.store import (
+    check_writable,
+    experiment_id,
+    init_store,
+    mlflow_client,
+    write_methods_view,
+)
 
 
 @dataclass(kw_only=True)
@@ -78,6 +84,7 @@ def build(
             f"{len(m.rewards)} games {how}, mean {m.rewards.mean():+.2f}"
         )
     progress(write_scores(client, models, games=games, seed=seed))
+    write_methods_view(client, experiment_id(client, study, uri))  # the UI's page sorts by them
     samples = {
         meth: np.concatenate([m.rewards for m in models if m.method == meth])
         for meth in dict.fromkeys(m.method for m in models)
@@ -147,7 +154,7 @@ def build(
 def log_report_run(report: Report, out: Path, *, tracking_uri: str | None) -> str:
     """A run named ``report`` in the study's report experiment (``report_experiment``),
     holding every file as an artifact."""
-    from pongexp.tracking.store import experiment_id, report_experiment
+    from pongexp.tracking.store import report_experiment
 
     uri = init_store(tracking_uri)
     client = mlflow_client(uri)

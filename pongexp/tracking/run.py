@@ -23,6 +23,7 @@ from pongexp.tracking.store import (
     quoted,
     sqlite_path,
     store_write,
+    write_methods_view,
 )
 
 
@@ -115,6 +116,7 @@ class RunTracker:
         self.client = mlflow_client(self.uri)
         try:
             self.exp_id = experiment_id(self.client, cfg.study, self.uri)
+            write_methods_view(self.client, self.exp_id)
         except TrackingError:
             raise
         except Exception as e:  # noqa: BLE001 - the store refused to create the experiment

@@ -188,6 +188,11 @@ def _check_sqlite(uri: str) -> bool:
             f"tracking URI {uri!r} is an in-memory database: every run and model would be "
             "lost at exit; use sqlite:///PATH"
         )
+    if "%" in str(path):  # SQLAlchemy decodes %41 to A: MLflow would open another file
+        raise TrackingError(
+            f"tracking URI {uri!r}: the path holds '%', which MLflow reads as an escape "
+            "(%41 is A) and so opens another file; name a path without '%'"
+        )
     if path.is_dir():
         raise TrackingError(f"tracking URI {uri!r}: {str(path)!r} is a folder, not a database")
     if not path.parent.is_dir():
@@ -198,10 +203,20 @@ def _check_sqlite(uri: str) -> bool:
         con = sqlite3.connect(f"file:{path}?mode=rw", uri=True, timeout=5)
         try:
             con.execute("pragma schema_version").fetchone()
+            rows = con.execute("SELECT name FROM sqlite_master WHERE type = 'table'").fetchall()
         finally:
             con.close()
     except sqlite3.Error as e:
         raise TrackingError(f"tracking URI {uri!r}: not a usable SQLite database: {e}") from None
+    tables = sorted(name for (name,) in rows if not name.startswith("sqlite_"))
+    # MLflow would migrate any database in place, adding its tables to another application's
+    # file; a store holds ``experiments``, and one stamped but cut short, alembic_version alone
+    if tables and "experiments" not in tables and tables != ["alembic_version"]:
+        shown = ", ".join(tables[:5]) + (", ..." if len(tables) > 5 else "")
+        raise TrackingError(
+            f"tracking URI {uri!r}: {str(path)!r} is not an MLflow store (it holds the tables "
+            f"{shown} of another application); name another file"
+        )
     return True
 
 
@@ -259,9 +274,9 @@ EXPERIMENT_KIND = ("mlflow.experimentKind", "custom_model_development")
 
 def experiment_id(client, study: str, uri: str) -> str:
     """Id of the experiment named ``study``, created if needed (safe under races) and tagged
-    with ``EXPERIMENT_KIND``."""
+    with ``EXPERIMENT_KIND``; a deleted one is a TrackingError saying how to restore it."""
     key, kind = EXPERIMENT_KIND
-    exp = client.get_experiment_by_name(study)
+    exp = _not_deleted(client.get_experiment_by_name(study), study, uri)
     if exp is None:
         try:
             return client.create_experiment(
@@ -276,12 +291,32 @@ def experiment_id(client, study: str, uri: str) -> str:
     return exp.experiment_id
 
 
-def runs_page(client, study: str, uri: str, ui: str) -> str:
-    """The address of the study's training runs in the MLflow UI at ``ui``. MLflow 3.18's UI
-    picks its GenAI or model-training pages by a ``workflowType`` it keeps in the browser
-    (GenAI unless told), not by the experiment's kind tag; the address tells it."""
-    exp = experiment_id(client, study, uri)
-    return f"{ui.rstrip('/')}/#/experiments/{exp}/runs?workflowType=machine_learning"
+def _not_deleted(exp, study: str, uri: str):
+    """``exp`` (an experiment or None), unless it was deleted (in the MLflow UI, say): then a
+    TrackingError saying how to restore it."""
+    if exp is not None and exp.lifecycle_stage == "deleted":
+        raise TrackingError(
+            f"experiment {study!r} (id {exp.experiment_id}) was deleted in tracking store "
+            f"{uri!r}: restore it (MLFLOW_TRACKING_URI={uri} mlflow experiments restore "
+            f"--experiment-id {exp.experiment_id}), or give the study another name"
+        )
+    return exp
+
+
+def existing_experiment(client, study: str, uri: str) -> str:
+    """Id of the experiment named ``study``, which must exist (a viewer creates nothing)."""
+    exp = _not_deleted(client.get_experiment_by_name(study), study, uri)
+    if exp is None:
+        raise TrackingError(f"no study {study!r} in tracking store {uri!r} (nothing trained yet)")
+    return exp.experiment_id
+
+
+def runs_page(experiment: str, ui: str) -> str:
+    """The address of the training runs of experiment id ``experiment`` in the MLflow UI at
+    ``ui``. MLflow 3.18's UI picks its GenAI or model-training pages by a ``workflowType`` it
+    keeps in the browser (GenAI unless told), not by the experiment's kind tag; the address
+    tells it."""
+    return f"{ui.rstrip('/')}/#/experiments/{experiment}/runs?workflowType=machine_learning"
 
 
 def _chart(key: str, kind: str = "LINE") -> dict[str, Any]:
@@ -327,16 +362,24 @@ METHODS_VIEW = {
 }
 
 
-def methods_page(client, study: str, uri: str, ui: str) -> str:
-    """The address of the study's methods compared in the MLflow UI at ``ui``: its runs
-    page (``runs_page``) in chart mode with ``METHODS_VIEW``, written onto the experiment
-    where it is not there yet."""
-    exp = experiment_id(client, study, uri)
-    key, view = f"mlflow.sharedViewState.{METHODS_VIEW_KEY}", json.dumps(METHODS_VIEW)
-    if client.get_experiment(exp).tags.get(key) != view:
-        client.set_experiment_tag(exp, key, view)
-    page = runs_page(client, study, uri, ui)
-    return f"{page}&compareRunsMode=CHART&viewStateShareKey={METHODS_VIEW_KEY}"
+METHODS_VIEW_TAG = f"mlflow.sharedViewState.{METHODS_VIEW_KEY}"
+
+
+def write_methods_view(client, experiment: str) -> None:
+    """Put ``METHODS_VIEW`` onto the training runs' experiment id ``experiment`` where it is
+    not there as it is now (training, import and the report write it; the UI only reads)."""
+    view = json.dumps(METHODS_VIEW)
+    if client.get_experiment(experiment).tags.get(METHODS_VIEW_TAG) != view:
+        client.set_experiment_tag(experiment, METHODS_VIEW_TAG, view)
+
+
+def methods_page(client, experiment: str, ui: str) -> str | None:
+    """The address of the methods compared in the MLflow UI at ``ui``: the runs page of
+    experiment id ``experiment`` (``runs_page``) in chart mode with ``METHODS_VIEW``; None
+    where the experiment holds no view yet (runs written before it, until a report)."""
+    if METHODS_VIEW_TAG not in client.get_experiment(experiment).tags:
+        return None
+    return f"{runs_page(experiment, ui)}&compareRunsMode=CHART&viewStateShareKey={METHODS_VIEW_KEY}"
 
 
 def report_experiment(study: str) -> str:
