@@ -373,3 +373,46 @@ def test_a_report_onto_a_full_disk_is_one_line_and_leaves_the_folder_as_it_was(s
         assert "\n" not in str(e.value)
     assert {p.name: p.read_bytes() for p in old.iterdir()} == before
     assert sorted(p.name for p in small_disk.path.iterdir()) == ["old"]  # no staging, no new/
+
+
+# --- a store another client creates -------------------------------------------------------------
+# another MLflow client (a `mlflow ui`, a notebook's MlflowClient) creating a new store, each of
+# its ~150 schema steps a tenth of a second slower: a migration of 15 s or more
+SLOW_MIGRATION = """
+import sys, time
+import alembic.operations as ops
+invoke = ops.Operations.invoke
+def slow(self, op):
+    time.sleep(0.1)
+    return invoke(self, op)
+ops.Operations.invoke = slow
+from mlflow.tracking import MlflowClient
+MlflowClient(sys.argv[1]).search_experiments()
+"""
+
+
+@pytest.mark.slow
+def test_a_store_another_client_is_migrating_is_waited_for(tmp_path):
+    """The other client's migration is under way when the command opens the store: it waits
+    for the newest schema instead of migrating beside it (which left the store half-made)."""
+    import subprocess
+    import sys
+    import time
+
+    from mlflow.tracking import MlflowClient
+
+    from pongexp.tracking.store import init_store
+
+    path = tmp_path / "mlflow.db"
+    uri = f"sqlite:///{path}"
+    other = subprocess.Popen([sys.executable, "-c", SLOW_MIGRATION, uri], stderr=subprocess.PIPE)
+    try:
+        deadline = time.monotonic() + 120
+        while not (path.exists() and path.stat().st_size) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert other.poll() is None, "the other client finished before the test began"
+        assert init_store(uri) == uri  # no "not reachable", no "half-migrated"
+        assert MlflowClient(uri).search_experiments()  # the store answers, whole
+    finally:
+        _, err = other.communicate(timeout=300)
+    assert other.returncode == 0, err.decode()[-2000:]

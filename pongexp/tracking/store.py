@@ -79,6 +79,8 @@ def init_store(uri: str | None = None) -> str:
             _ping_database(uri)  # MLflow itself retries a dead database for many seconds
         if uri.startswith("sqlite:") and not existed:
             _create_sqlite_store(sqlite_path(uri))
+        if uri.startswith("sqlite:"):  # another client may be creating or migrating it now
+            _wait_while_migrating(sqlite_path(uri))
         mlflow_client(uri).search_experiments(max_results=1)
     except Exception as e:  # noqa: BLE001 - any failure here means "store unusable"
         line = first_line(e)
@@ -165,6 +167,50 @@ def _create_sqlite_store(path: Path) -> None:
                     os.link(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
+
+
+def _schema_state(path: Path) -> str | None:
+    """The SQLite store's schema revision (``alembic_version``), ``"locked"`` while another
+    process writes it, None where it has no revision (yet)."""
+    import sqlite3
+
+    try:
+        with contextlib.closing(
+            sqlite3.connect(f"file:{path}?mode=ro", uri=True, timeout=0.5)
+        ) as db:
+            row = db.execute("SELECT version_num FROM alembic_version").fetchone()
+    except sqlite3.OperationalError as e:
+        return "locked" if "locked" in str(e) else None
+    except sqlite3.Error:
+        return None
+    return str(row[0]) if row else None
+
+
+MIGRATION_SETTLE_S = 5.0  # a schema that has not moved this long is not being migrated
+MIGRATION_LIMIT_S = 300.0
+
+
+def _wait_while_migrating(path: Path | None) -> None:
+    """Wait while another process (a ``mlflow ui``, a notebook's client) creates or migrates
+    the SQLite store at ``path``: until its schema is MLflow's newest, or has stood still for
+    ``MIGRATION_SETTLE_S`` unlocked (then opening it says what is wrong), at most
+    ``MIGRATION_LIMIT_S``. A store at the newest schema costs one read."""
+    import time
+
+    from mlflow.store.db.utils import _get_latest_schema_revision
+
+    if path is None:
+        return
+    head = _get_latest_schema_revision()
+    start = since = time.monotonic()
+    last = _schema_state(path)
+    while last != head and time.monotonic() - start < MIGRATION_LIMIT_S:
+        time.sleep(0.25)
+        state, now = _schema_state(path), time.monotonic()
+        if state != last:
+            last, since = state, now
+        elif state != "locked" and now - since >= MIGRATION_SETTLE_S:
+            return
 
 
 def sqlite_path(uri: str) -> Path | None:
