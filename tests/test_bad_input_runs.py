@@ -153,7 +153,9 @@ def test_sigterm_during_import_is_one_line_and_the_next_import_redoes_it(archive
     out = _import_signalled("SIGTERM", archive, uri)
     assert out.returncode == 128 + signal.SIGTERM, out.stderr[-2000:]
     lines = out.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("import interrupted"), out.stderr[-2000:]
+    assert len(lines) == 1 and lines[0].startswith(
+        "interrupted: the runs imported so far are kept"
+    ), out.stderr[-2000:]
     assert [r.info.status for r in _runs_of(uri) if r.info.lifecycle_stage == "active"] == []
     assert import_archive(archive, uri, progress=lambda s: None) == (2, 0)
 

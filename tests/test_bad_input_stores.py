@@ -150,7 +150,7 @@ def test_a_study_file_with_a_byte_order_mark_is_read(tmp_path):
 @pytest.mark.parametrize(
     "args, where, said",
     [
-        (["import", "a"], "pongexp.archive.write.import_archive", "to finish (runs imported whole"),
+        (["import", "a"], "pongexp.archive.write.import_archive", "runs imported so far are kept"),
         (["export", "s", "a"], "pongexp.archive.write.export_study", "to finish the archive"),
         (["report", "s"], "pongexp.report.build.build", "to write the report"),
     ],
@@ -200,7 +200,7 @@ def test_a_bad_setting_in_a_models_policy_names_the_model(cli_env, tmp_path):
     }
     (folder / "policy.json").write_text(json.dumps(policy))
     out = run(["evaluate", str(folder), "--games", "1"], cli_env, tmp_path, timeout=120)
-    line = one_line_error(out, f"cannot play model {str(folder)!r}")
+    line = one_line_error(out, f"cannot load model {str(folder)!r}")
     assert "game: 'nosuchgame' is not an ALE game" in line
 
 
@@ -346,6 +346,7 @@ def _report(gif_bytes: int):
     import pandas as pd
 
     from pongexp.report.build import Report
+    from pongexp.report.games import ShownGame
 
     tables = [k for k, v in Report.__annotations__.items() if v == "pd.DataFrame"]
     return Report(
@@ -354,7 +355,7 @@ def _report(gif_bytes: int):
         models=[],
         notes=[],
         figures={f"fig_{n}.png": b"png" for n in ("actions", "runs", "test_hist", "training")},
-        gifs={"a.gif": b"\0" * gif_bytes},
+        gifs={"a.gif": ShownGame("DQN", 0, "1", 21, 0, b"\0" * gif_bytes, "eval/a.gif")},
         **{k: pd.DataFrame() for k in tables},
     )
 

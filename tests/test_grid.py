@@ -310,10 +310,11 @@ def test_bad_storage_url_is_one_line_and_writes_nothing(tmp_path):
 )
 def test_make_grid_starts_one_single_thread_worker_per_core(args, environ, workers):
     cores = usable_cores()
+    outer = ("MAKEFLAGS", "MAKELEVEL", "MFLAGS")  # as from a shell, not from `make test`
     out = subprocess.run(
-        ["make", "-n", "grid", "STUDY=studies/demo.toml", *args],
+        ["make", "--no-print-directory", "-n", "grid", "STUDY=studies/demo.toml", *args],
         cwd=REPO,
-        env={**os.environ, **environ},
+        env={**{k: v for k, v in os.environ.items() if k not in outer}, **environ},
         capture_output=True,
         text=True,
         timeout=60,

@@ -337,24 +337,18 @@ def export(
 
 
 @app.command("import")
-@one_line_errors(interrupted="run it again to finish (runs imported whole are skipped)")
+@one_line_errors(
+    interrupted="the runs imported so far are kept (the one being written is discarded); run "
+    "the same command again to import the rest"
+)
 def import_(
     archive: Annotated[str, typer.Argument(help="archive folder written by pongexp export")],
     tracking_uri: UriOpt = None,
 ) -> None:
     """Import an archive's runs and models into this store (runs already here are skipped)."""
     from pongexp.archive.write import import_archive
-    from pongexp.runtime import interrupted_status
 
-    try:
-        imported, skipped = import_archive(archive, tracking_uri, progress=typer.echo)
-    except KeyboardInterrupt as e:  # Ctrl-C or SIGTERM: the run being imported was discarded
-        typer.echo(
-            "import interrupted: the runs imported so far are kept; run the same command "
-            "again to import the rest",
-            err=True,
-        )
-        raise typer.Exit(interrupted_status(e)) from None
+    imported, skipped = import_archive(archive, tracking_uri, progress=typer.echo)
     typer.echo(f"imported {imported} run(s), skipped {skipped} already in this store")
 
 
