@@ -650,7 +650,7 @@ def _queue_a_grid(journal: Path) -> None:
     import optuna
 
     from pongexp.campaign.grid import queue_name
-    from pongexp.campaign.workqueue import open_storage
+    from pongexp.campaign.storage import open_storage
 
     optuna.create_study(study_name=queue_name("real"), storage=open_storage(f"journal:{journal}"))
 

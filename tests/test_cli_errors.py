@@ -101,7 +101,7 @@ def test_worker_for_a_study_never_tuned_is_one_line_and_writes_nothing(cli_env, 
     import optuna
 
     from pongexp.campaign.grid import queue_name
-    from pongexp.campaign.workqueue import open_storage
+    from pongexp.campaign.storage import open_storage
 
     journal = tmp_path / "q.journal"
     args = ["worker", "--study", "real", "--tune", "--storage", f"journal:{journal}"]

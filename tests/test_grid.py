@@ -15,13 +15,8 @@ from conftest import REPO, pongexp_cmd
 from mlflow.tracking import MlflowClient
 from optuna.trial import TrialState
 
-from pongexp.campaign.workqueue import (
-    CONNECTIONS_PER_PROCESS,
-    StorageError,
-    open_storage,
-    usable_cores,
-    worker_threads,
-)
+from pongexp.campaign.storage import CONNECTIONS_PER_PROCESS, StorageError, open_storage
+from pongexp.campaign.workqueue import usable_cores, worker_threads
 
 pytestmark = pytest.mark.slow
 

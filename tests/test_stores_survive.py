@@ -64,7 +64,7 @@ def test_a_half_migrated_store_is_named_so_with_what_to_do(tmp_path):
 def test_a_journal_whose_last_record_was_cut_keeps_every_record_after_it(tmp_path):
     import optuna
 
-    from pongexp.campaign.workqueue import open_storage
+    from pongexp.campaign.storage import open_storage
 
     journal = tmp_path / "optuna.journal"
     url = f"journal:{journal}"

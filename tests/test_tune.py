@@ -13,8 +13,8 @@ from backends import stores
 from mlflow.tracking import MlflowClient
 from optuna.trial import TrialState
 
+from pongexp.campaign.storage import open_storage
 from pongexp.campaign.workers import ProgressAttr
-from pongexp.campaign.workqueue import open_storage
 from pongexp.config import ConfigError, load_study
 from pongexp.runtime import StopTraining
 from pongexp.tune.run import parse_tune_table, tune

@@ -11,7 +11,7 @@ import pytest
 from conftest import pongexp_cmd
 from mlflow.tracking import MlflowClient
 
-from pongexp.campaign.workqueue import open_storage
+from pongexp.campaign.storage import open_storage
 from pongexp.tune.study import optuna_study_name
 
 pytestmark = pytest.mark.slow

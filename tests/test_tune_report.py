@@ -10,7 +10,7 @@ import pandas as pd
 import pytest
 from conftest import pongexp_cmd
 
-from pongexp.campaign.workqueue import open_storage
+from pongexp.campaign.storage import open_storage
 from pongexp.tune.study import optuna_study_name
 
 STUDY = """

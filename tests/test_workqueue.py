@@ -74,7 +74,7 @@ def test_a_read_only_look_writes_nothing_into_a_schema_being_created(tmp_path):
     import sqlalchemy as sa
     from optuna.storages._rdb import models
 
-    from pongexp.campaign.workqueue import StorageError, open_storage
+    from pongexp.campaign.storage import StorageError, open_storage
 
     url = f"sqlite:///{tmp_path / 'optuna.db'}"
     with pytest.raises(StorageError, match="does not exist"):
@@ -98,10 +98,10 @@ def test_started_cells_are_taken_before_the_cells_that_never_ran(tmp_path):
     import optuna
     from optuna.trial import TrialState
 
+    from pongexp.campaign.storage import open_storage
     from pongexp.campaign.workqueue import (
         cell_states,
         enqueue_missing,
-        open_storage,
         recover_dead_local,
         requeued_first,
     )

@@ -8,6 +8,7 @@ import math
 from collections import Counter
 
 from pongexp.campaign import workqueue
+from pongexp.campaign.storage import StorageError, open_storage, resolve_storage
 from pongexp.campaign.workers import (
     ProgressAttr,
     Served,
@@ -40,7 +41,7 @@ def open_queue(storage: str | None, study: str):
 
     return optuna.create_study(
         study_name=queue_name(study),
-        storage=workqueue.open_storage(storage),
+        storage=open_storage(storage),
         load_if_exists=True,
         direction="maximize",
     )
@@ -51,12 +52,12 @@ def load_queue(storage: str | None, study: str):
     name was ever queued in ``storage`` (``pongexp grid STUDY`` queues it)."""
     import optuna
 
-    backend = workqueue.open_storage(storage, read_only=True)
+    backend = open_storage(storage, read_only=True)
     try:
         return optuna.load_study(study_name=queue_name(study), storage=backend)
     except KeyError:
-        raise workqueue.StorageError(
-            f"no grid named {study!r} in storage {workqueue.resolve_storage(storage)!r} "
+        raise StorageError(
+            f"no grid named {study!r} in storage {resolve_storage(storage)!r} "
             "(queue it first with `pongexp grid STUDY_FILE`)"
         ) from None
 
@@ -212,7 +213,7 @@ def launch(
         f"starting {workers} worker(s) of {threads} torch thread(s){fewer}",
         flush=True,
     )
-    args = ["--study", study.name, "--storage", workqueue.resolve_storage(storage)]
+    args = ["--study", study.name, "--storage", resolve_storage(storage)]
     args += ["--tracking-uri", resolve_uri(tracking_uri), *minutes_left(deadline)]
     procs = spawn(workers, args)
     try:

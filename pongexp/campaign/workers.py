@@ -18,6 +18,7 @@ from dataclasses import dataclass
 from typing import Any, NamedTuple
 
 from pongexp.campaign import workqueue
+from pongexp.campaign.storage import check_storage, open_storage, resolve_storage
 from pongexp.config import ConfigError
 from pongexp.runtime import StopTraining, Terminated, stop_signals
 from pongexp.stats import smoothed
@@ -43,12 +44,12 @@ def open_stores(storage: str | None, tracking_uri: str | None, study: str) -> St
     study's experiment, once, before any worker starts; the storage is created last, so an
     unusable store of either kind fails before anything is written. Raises StorageError /
     TrackingError (one line)."""
-    workqueue.check_storage(storage)
+    check_storage(storage)
     uri = init_store(tracking_uri)
     client = mlflow_client(uri)
     exp_id = experiment_id(client, study, uri)
-    storage_obj = workqueue.open_storage(storage)
-    return Stores(storage_obj, workqueue.resolve_storage(storage), uri, client, exp_id)
+    storage_obj = open_storage(storage)
+    return Stores(storage_obj, resolve_storage(storage), uri, client, exp_id)
 
 
 # --- one worker ------------------------------------------------------------------------------

@@ -26,7 +26,7 @@ LAZY_USER_ERRORS = {
     "pongexp.tracking.registry": "ModelLoadError",
     "pongexp.report.models": "ReportError",
     "pongexp.tracking.store": "TrackingError",
-    "pongexp.campaign.workqueue": "StorageError",
+    "pongexp.campaign.storage": "StorageError",
 }
 
 

@@ -22,7 +22,7 @@ import numpy as np
 import pandas as pd
 
 from pongexp import stats
-from pongexp.campaign.workqueue import StorageError
+from pongexp.campaign.storage import StorageError
 from pongexp.config import ConfigError, StudyConfig
 from pongexp.tune.config import TuneSpec, parse_tune_table
 from pongexp.tune.study import best_trial, format_params, load_method_study, optuna_study_name

@@ -21,6 +21,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from pongexp.campaign import workqueue
+from pongexp.campaign.storage import open_storage
 
 JOURNAL = "optuna.journal"
 KEPT_STATES = ("COMPLETE", "PRUNED", "FAIL")
@@ -74,7 +75,7 @@ def save_trials(method_studies: dict[str, object], folder: Path) -> Path:
     os.close(fd)
     os.unlink(tmp)  # the journal backend creates it
     try:
-        storage = workqueue.open_storage(f"journal:{tmp}")
+        storage = open_storage(f"journal:{tmp}")
         for name, method_study in method_studies.items():
             _copy_trials(method_study, storage, name)
         del storage
@@ -129,7 +130,7 @@ def resume_from(
         copy = Path(tmp) / JOURNAL
         shutil.copyfile(journal, copy)
         try:  # untrusted: JSON records only, checked by Optuna as it replays them
-            source = workqueue.open_storage(f"journal:{copy}", read_only=True)
+            source = open_storage(f"journal:{copy}", read_only=True)
             summaries = optuna.get_all_study_summaries(source, include_best_trial=False)
             archived = {
                 s.study_name: optuna.load_study(study_name=s.study_name, storage=source)

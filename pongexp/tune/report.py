@@ -25,7 +25,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from pongexp.campaign.workqueue import resolve_storage
+from pongexp.campaign.storage import resolve_storage
 from pongexp.config import StudyConfig
 from pongexp.report.files import markdown_table
 from pongexp.tune.config import parse_tune_table

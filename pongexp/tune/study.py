@@ -14,13 +14,8 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
-from pongexp.campaign.workqueue import (
-    StorageError,
-    open_storage,
-    progress_parts,
-    read_progress,
-    resolve_storage,
-)
+from pongexp.campaign.storage import StorageError, open_storage, resolve_storage
+from pongexp.campaign.workqueue import progress_parts, read_progress
 from pongexp.config import StudyConfig
 from pongexp.tune.config import TuneSpec
 
