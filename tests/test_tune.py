@@ -17,9 +17,9 @@ from pongexp.campaign.storage import open_storage
 from pongexp.campaign.workers import ProgressAttr
 from pongexp.config import ConfigError, load_study
 from pongexp.runtime import StopTraining
+from pongexp.tune.objective import Reporter, curve_value, eval_step
 from pongexp.tune.run import parse_tune_table, tune
 from pongexp.tune.study import optuna_study_name, pruner, running_line, trial_line
-from pongexp.tune.trial import Reporter, curve_value, eval_step
 
 pytestmark = pytest.mark.slow
 

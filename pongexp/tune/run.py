@@ -4,9 +4,9 @@ A study file's ``[tune]`` table (``tune.config``) holds the search space, the ob
 sampler and the pruner. Each method (algorithm × memory) gets its own Optuna study
 ``{study}:tune:{algorithm}-{memory}`` (``tune.study``) on the same storages as the grid, and
 its own MLflow parent run ``tune-{algorithm}-{memory}`` (``tune.parent``) whose nested runs are
-the trials (``tune.trial``). Workers are ``pongexp worker --study NAME --tune`` processes, here
-or on other machines; ``--export`` writes the best parameters as a study file
-(``tune.export``).
+the trials (``tune.trial``). Workers (``tune.worker``) are ``pongexp worker --study NAME
+--tune`` processes, here or on other machines; ``--export`` writes the best parameters as a
+study file (``tune.export``).
 """
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ from pongexp.tune.study import (
     published_study,
     running_line,
 )
-from pongexp.tune.trial import keep_archive, prepare_method, run_tune_worker
+from pongexp.tune.worker import keep_archive, prepare_method, run_tune_worker
 
 
 def _check_export(study: StudyConfig, export: str | None) -> None:

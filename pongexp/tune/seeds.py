@@ -88,7 +88,7 @@ class _ChildReporter:
             raise StopTraining(f"pruned at {self.unit} {step} (the mean of the trial's seeds)")
 
     def on_episode(self, index: int, rewards: list[float]) -> None:
-        from pongexp.tune.trial import training_value
+        from pongexp.tune.objective import training_value
 
         if self.spec.objective != "eval_curve" and not (index + 1) % self.spec.report_every:
             if rewards:
@@ -97,7 +97,7 @@ class _ChildReporter:
         self._check()
 
     def on_eval(self, evals: list[tuple[int, float]]) -> None:
-        from pongexp.tune.trial import curve_value, eval_step
+        from pongexp.tune.objective import curve_value, eval_step
 
         if self.spec.objective == "eval_curve":
             points = {
@@ -246,7 +246,7 @@ def train_seeds_at_once(
     KeyboardInterrupt when a seed was interrupted."""
     import optuna
 
-    from pongexp.tune.trial import NoResult
+    from pongexp.tune.objective import NoResult
 
     ctx = multiprocessing.get_context("spawn")
     messages = ctx.Queue()

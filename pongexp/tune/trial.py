@@ -1,16 +1,14 @@
-"""One tuning trial and the worker that runs them: sample, train, report, prune, record.
+"""One tuning trial: sample, train, report, prune, record.
 
 A trial is a short training run (the ``[tune]`` budget) with sampled values, tracked as an
 MLflow run nested under its method's parent run (tags ``pongexp.trial``,
-``pongexp.optuna_study``). The training loop reports the objective every ``report_every``
-episodes; a pruned trial is PRUNED in Optuna and KILLED in MLflow (``pongexp.pruned``); a
-diverged one (NaN loss) or one without a value is FAIL, the reason in its ``error``. A trial
-of ``seeds_per_trial`` > 1 trains its seeds at once, one child process each, and is pruned on
-the mean of their curves (``tune.seeds``).
-
-Crash safety: ``trials`` counts finished (COMPLETE + PRUNED) trials, so a worker runs only what
-is missing; a trial whose worker died on this host, or that was interrupted, is re-queued with
-the same params and resumes the same MLflow run (same cell key) from its checkpoint.
+``pongexp.optuna_study``). The training loop reports the objective (``tune.objective``) every
+``report_every`` episodes; a pruned trial is PRUNED in Optuna and KILLED in MLflow
+(``pongexp.pruned``); a diverged one (NaN loss) or one without a value is FAIL, the reason in
+its ``error``. A trial of ``seeds_per_trial`` > 1 trains its seeds at once, one child process
+each, and is pruned on the mean of their curves (``tune.seeds``). An interrupted trial is
+re-queued with the same params and resumes the same MLflow run (same cell key) from its
+checkpoint.
 """
 
 from __future__ import annotations
@@ -23,21 +21,20 @@ from dataclasses import dataclass
 from typing import Any
 
 from pongexp.campaign import workqueue
-from pongexp.campaign.workers import ProgressAttr, Stores, claim, failure_reason, run_cell, serve
+from pongexp.campaign.workers import ProgressAttr, Stores, claim, failure_reason, run_cell
 from pongexp.config import ConfigError, RunConfig, StudyConfig
-from pongexp.runtime import StopTraining, TrainingDiverged
-from pongexp.stats import recent_mean
+from pongexp.runtime import StopTraining
 from pongexp.tracking.run import RunTracker
 from pongexp.tracking.store import TAG
-from pongexp.tune.config import TuneSpec, parse_tune_table
-from pongexp.tune.parent import log_parent, parent_run
-from pongexp.tune.study import (
-    count_trials,
-    open_method_study,
-    optuna_study_name,
-    sampler,
-    trial_line,
+from pongexp.tune.config import TuneSpec
+from pongexp.tune.objective import (
+    NoResult,
+    Reporter,
+    curve_value,
+    evaluate_net,
+    training_value,
 )
+from pongexp.tune.study import optuna_study_name
 
 PROGRESS_EVERY_S = 60.0  # a trial's progress attribute: a trial is long, the journal kept
 
@@ -97,66 +94,8 @@ class TrialTracker(RunTracker):
             self.on_run(self.run_id)
 
 
-class Reporter:
-    """The trial's pruning hooks (``Trainer(on_episode=..., on_eval=...)``): report the
-    objective's intermediate value and prune. ``train_reward`` and ``eval`` report the
-    training curve every ``report_every`` episodes (step = episode index), ``eval_curve`` its
-    value so far at each evaluation (step = agent step, as ``eval_step`` aligns it)."""
-
-    def __init__(self, trial, spec: TuneSpec, eval_every: int = 0):
-        self.trial, self.spec, self.eval_every = trial, spec, eval_every
-        self.pruned_at: tuple[str, int] | None = None  # (tag, episode or agent step)
-
-    def on_episode(self, index: int, rewards: list[float]) -> None:
-        if self.spec.objective == "eval_curve" or (index + 1) % self.spec.report_every:
-            return
-        self._report(training_value(rewards, self.spec.last_k), index, "episode")
-
-    def on_eval(self, evals: list[tuple[int, float]]) -> None:
-        if self.spec.objective == "eval_curve":
-            self._report(curve_value(evals), eval_step(evals, self.eval_every), "step")
-
-    def _report(self, value: float, step: int, unit: str) -> None:
-        self.trial.report(value, step=step)
-        if self.trial.should_prune():
-            self.pruned_at = (f"{TAG}pruned_at_{unit}", step)
-            self.trial.set_user_attr("pruned_at", f"{unit} {step:,}")
-            raise StopTraining(f"pruned at {unit} {step} (value {value:+.2f})")
-
-
-def eval_step(evals: list[tuple[int, float]], every: int) -> int:
-    """The step the last of ``evals`` is reported at: the multiple of ``every`` it was scheduled
-    for (it runs at the first vector step past it, a few agent steps later); the evaluation of
-    the final net after the last scheduled one at its own step. Optuna's pruners compare trials
-    at equal steps only, so unaligned steps would leave a trial judged against none or one."""
-    step = evals[-1][0]
-    if not every:
-        return step
-    scheduled = step - step % every
-    return scheduled if len(evals) < 2 or scheduled > evals[-2][0] else step
-
-
-class NoResult(RuntimeError):
-    """A trial that cannot give a value (e.g. no episode finished); it ends FAIL."""
-
-
 class Surplus(RuntimeError):
     """Another worker took the last trial wanted; this one ends FAIL without running."""
-
-
-def training_value(rewards: list[float], last_k: int) -> float:
-    """The ``train_reward`` objective: the mean of the last ``last_k`` training episodes."""
-    if not rewards:
-        raise NoResult("no training episode finished within the trial budget")
-    return recent_mean(rewards, last_k)
-
-
-def curve_value(evals: list[tuple[int, float]]) -> float:
-    """The ``eval_curve`` objective: the mean of the evaluations during training (the area
-    under the evaluation curve per evaluation), which rewards learning early and well."""
-    if not evals:
-        raise NoResult("no evaluation during training within the trial budget")
-    return sum(v for _, v in evals) / len(evals)
 
 
 def _is_surplus(trial, target: int) -> bool:
@@ -167,18 +106,6 @@ def _is_surplus(trial, target: int) -> bool:
         if t.number < trial.number and t.state.name in ("COMPLETE", "PRUNED", "RUNNING")
     ]
     return len(ahead) >= target
-
-
-def evaluate_net(net, cfg: RunConfig, games: int, seed: int) -> float:
-    """Mean reward of ``games`` greedy Pong games played by ``net`` (a copy, on the CPU)."""
-    from pongexp.agent.env import PongVecEnv
-    from pongexp.agent.play import play_net
-
-    env = PongVecEnv(cfg, min(games, max(cfg.num_envs, 1)))
-    try:
-        return float(play_net(net, env, games, seed).mean())
-    finally:
-        env.close()
 
 
 def _value_of_finished_run(trainer, tracker: RunTracker, spec: TuneSpec) -> float:
@@ -331,93 +258,3 @@ def _run_seeds(trial, spec: TuneSpec, cfg: RunConfig, tracking_uri: str, tags: d
     trial.set_user_attr("episodes", sum(r.episodes for r in results))
     trial.set_user_attr("steps", sum(r.steps for r in results))
     return sum(values) / len(values)
-
-
-def prepare_method(
-    stores: Stores, study: StudyConfig, spec: TuneSpec, method: tuple[str, str], target: int
-):
-    """The method's Optuna study (enqueued points added once) and its MLflow parent run."""
-    name = optuna_study_name(study.name, *method)
-    method_study = open_method_study(stores.storage, name, spec)
-    for point in spec.enqueue:
-        method_study.enqueue_trial(
-            dict(point), user_attrs={workqueue.QUEUED_PARAMS: dict(point)}, skip_if_exists=True
-        )
-    parent_id = parent_run(stores.client, stores.experiment_id, name, method, spec)
-    log_parent(stores.client, parent_id, method_study, target)
-    return method_study, parent_id
-
-
-def run_tune_worker(
-    study: StudyConfig,
-    stores: Stores,
-    target: int,
-    threads: int = 0,
-    worker_index: int = 0,
-    deadline: float | None = None,
-    archive: str | None = None,
-) -> int:
-    """Run trials of each method of ``study`` in turn until it has ``target`` finished ones;
-    none starts after ``deadline`` (``campaign.serve``). ``archive``: after each trial that
-    ends, the study's runs and Optuna trials are exported there (``tune.keep``).
-
-    Any number of these may run at once, on this machine (journal storage) or on many
-    (PostgreSQL). Returns the number of trials this worker ran."""
-    import optuna
-
-    spec = parse_tune_table(study)
-    max_failures = spec.max_failures or target
-    prepared = {m: prepare_method(stores, study, spec, m, target) for m in spec.methods}
-    ran = 0
-    for method in spec.methods:
-        method_study, parent_id = prepared[method]
-        objective = _objective(study, spec, method, stores, parent_id, threads, target)
-        label = "-".join(method)
-
-        def after_trial(s, trial, parent_id=parent_id, label=label):
-            log_parent(stores.client, parent_id, s, target)
-            if not trial.user_attrs.get("surplus"):
-                print(f"{label}: {trial_line(trial)}", flush=True)
-                if archive:
-                    keep_archive(study, stores, prepared, archive)
-
-        def more(method_study=method_study, label=label) -> bool:
-            optuna.storages.fail_stale_trials(method_study)  # RDB: dead workers' trials re-queued
-            workqueue.recover_dead_local(method_study)
-            counts = count_trials(method_study)
-            if counts.finished + counts.running >= target:
-                return False
-            if counts.failed >= max_failures:
-                print(f"{label}: {counts.failed} failed trials (max_failures); giving up")
-                return False
-            # seeded by history, so a resumed or repeated study samples reproducibly
-            history = len(method_study.get_trials(deepcopy=False))
-            method_study.sampler = sampler(spec, history + 7919 * worker_index)
-            return True
-
-        catch = (TrainingDiverged, NoResult, Surplus)
-        ran += serve(
-            method_study,
-            objective,
-            more=more,
-            catch=catch,
-            callbacks=[after_trial],
-            deadline=deadline,
-        ).taken
-        log_parent(stores.client, parent_id, method_study, target)
-    return ran
-
-
-def keep_archive(study: StudyConfig, stores: Stores, prepared: dict, archive: str) -> None:
-    """Export the study's runs and Optuna trials into ``archive`` (``tune.keep``); a failure
-    is one line and tuning goes on (the stores still hold everything)."""
-    from pongexp.archive.read import ArchiveError
-    from pongexp.tune.keep import keep
-
-    studies = {optuna_study_name(study.name, *m): s for m, (s, _) in prepared.items()}
-    try:
-        count = keep(study.name, studies, archive, stores.tracking_uri)
-    except (ArchiveError, OSError) as e:
-        print(f"archive {archive}: not written ({e})", flush=True)
-        return
-    print(f"archive {archive}: {count} run(s) and the trials kept", flush=True)
