@@ -18,7 +18,9 @@ from conftest import REPO
 from mlflow.tracking import MlflowClient
 from test_bad_input import hostile_pickle, set_pyfunc_flavor
 
-from pongexp.archive.write import IMPORTED_FROM, ArchiveError, export_study, import_archive
+from pongexp.archive.export import export_study
+from pongexp.archive.import_runs import import_archive
+from pongexp.archive.read import IMPORTED_FROM, ArchiveError
 from pongexp.config import load_study
 from pongexp.report import build as rep
 from pongexp.runner import train

@@ -18,7 +18,9 @@ from conftest import run_pongexp as run
 from mlflow.tracking import MlflowClient
 from test_bad_input import one_line_error
 
-from pongexp.archive.write import ArchiveError, export_study, import_archive
+from pongexp.archive.export import export_study
+from pongexp.archive.import_runs import import_archive
+from pongexp.archive.read import ArchiveError
 
 STUDY = "runs"
 # the tests of the module's archive run on one worker, which builds it once (--dist loadgroup)

@@ -150,8 +150,12 @@ def test_a_study_file_with_a_byte_order_mark_is_read(tmp_path):
 @pytest.mark.parametrize(
     "args, where, said",
     [
-        (["import", "a"], "pongexp.archive.write.import_archive", "to finish (runs imported whole"),
-        (["export", "s", "a"], "pongexp.archive.write.export_study", "to finish the archive"),
+        (
+            ["import", "a"],
+            "pongexp.archive.import_runs.import_archive",
+            "to finish (runs imported whole",
+        ),
+        (["export", "s", "a"], "pongexp.archive.export.export_study", "to finish the archive"),
         (["report", "s"], "pongexp.report.build.build", "to write the report"),
     ],
 )
@@ -162,7 +166,7 @@ def test_an_interrupt_of_a_command_without_checkpoints_says_what_it_leaves(
 
     from typer.testing import CliRunner
 
-    from pongexp.cli.commands import app
+    from pongexp.cli import app
 
     def ctrl_c(*_, **__):
         raise KeyboardInterrupt

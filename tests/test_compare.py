@@ -11,7 +11,7 @@ from conftest import REPO
 from envs import CueEnv, bookkeeping_config, registered_cue_runs
 
 from pongexp import stats
-from pongexp.archive.write import import_archive
+from pongexp.archive.import_runs import import_archive
 from pongexp.config import LABELS
 from pongexp.report.models import find_models
 from pongexp.report.scores import write_scores

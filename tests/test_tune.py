@@ -166,7 +166,8 @@ def test_a_tuning_study_moves_to_another_store_with_its_trials_under_one_parent(
 ):
     """Export the study's trials (complete and pruned) and their parent, import them into an
     empty store, and tuning there goes on under the imported parent (one study, one parent)."""
-    from pongexp.archive.write import export_study, import_archive
+    from pongexp.archive.export import export_study
+    from pongexp.archive.import_runs import import_archive
 
     study = write_study(tmp_path)
     storage = f"journal:{tmp_path / 'optuna.journal'}"

@@ -327,7 +327,7 @@ def export(
     tracking_uri: UriOpt = None,
 ) -> None:
     """Write the study's finished runs and their registered models into an archive folder."""
-    from pongexp.archive.write import export_study
+    from pongexp.archive.export import export_study
     from pongexp.runtime import stop_signals
 
     name = study_name(study)
@@ -343,7 +343,7 @@ def import_(
     tracking_uri: UriOpt = None,
 ) -> None:
     """Import an archive's runs and models into this store (runs already here are skipped)."""
-    from pongexp.archive.write import import_archive
+    from pongexp.archive.import_runs import import_archive
     from pongexp.runtime import interrupted_status
 
     try:

@@ -94,7 +94,7 @@ def keep(
 ) -> int:
     """Export the study's finished runs and its Optuna trials into ``folder``; returns the
     runs exported."""
-    from pongexp.archive.write import export_study
+    from pongexp.archive.export import export_study
 
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
@@ -112,8 +112,8 @@ def resume_from(
     imported). A folder without an archive imports nothing."""
     import optuna
 
+    from pongexp.archive.import_runs import import_archive
     from pongexp.archive.read import ArchiveError
-    from pongexp.archive.write import import_archive
 
     folder = Path(folder)
     runs = 0
