@@ -1,5 +1,5 @@
 """``python -m pongexp.cli``: the command line, as the local workers start it."""
 
-from pongexp.cli.commands import app
+from pongexp.cli import app
 
 app()

@@ -1,4 +1,5 @@
-"""The ``pongexp`` command line. Thin: parse, load config, call one function.
+"""The ``pongexp`` commands that train, tune and test: train, grid, worker, tune, tune-report,
+tune-check, evaluate, report. Thin: parse, load config, call one function.
 
 Errors the user can fix (bad config, unreachable store, corrupted checkpoint, missing model)
 print one line ``error: ...`` and exit with status 2.
@@ -7,12 +8,12 @@ print one line ``error: ...`` and exit with status 2.
 from __future__ import annotations
 
 import os
-import sys
 import time
 from typing import Annotated
 
 import typer
 
+from pongexp.cli.app import app
 from pongexp.cli.errors import one_line_errors
 from pongexp.cli.options import (
     MAX_GAMES,
@@ -23,20 +24,10 @@ from pongexp.cli.options import (
     UriOpt,
     WorkersOpt,
     check_game_seed,
-    overrides,
     run_config,
     study_name,
 )
-from pongexp.cli.serve import serve_until_stopped
 from pongexp.config import ConfigError, load_study
-
-app = typer.Typer(
-    add_completion=False,
-    no_args_is_help=True,
-    pretty_exceptions_show_locals=False,
-    rich_markup_mode=None,  # help texts name TOML tables, e.g. [tune], which markup would eat
-    help="DQN / Deep SARSA (± LSTM) on Atari Pong, tracked in MLflow, tuned with Optuna.",
-)
 
 
 @app.command()
@@ -317,115 +308,3 @@ def report(
     print_tables(built)
     run_id = log_report_run(built, folder, tracking_uri=tracking_uri)
     typer.echo(f"report written to {folder}/report.html (and .md, CSVs, PNGs); run {run_id}")
-
-
-@app.command()
-@one_line_errors(interrupted="run the command again to finish the archive")
-def export(
-    study: Annotated[str, typer.Argument(help="study TOML file (or a study name)")],
-    archive: Annotated[str, typer.Argument(help="archive folder (created if missing)")],
-    tracking_uri: UriOpt = None,
-) -> None:
-    """Write the study's finished runs and their registered models into an archive folder."""
-    from pongexp.archive.export import export_study
-    from pongexp.runtime import stop_signals
-
-    name = study_name(study)
-    with stop_signals():  # SIGTERM too is one line, and removes the run folder being written
-        count = export_study(name, archive, tracking_uri, progress=typer.echo)
-    typer.echo(f"exported {count} finished run(s) of study {name!r} to {archive}")
-
-
-@app.command("import")
-@one_line_errors(interrupted="run it again to finish (runs imported whole are skipped)")
-def import_(
-    archive: Annotated[str, typer.Argument(help="archive folder written by pongexp export")],
-    tracking_uri: UriOpt = None,
-) -> None:
-    """Import an archive's runs and models into this store (runs already here are skipped)."""
-    from pongexp.archive.import_runs import import_archive
-    from pongexp.runtime import interrupted_status
-
-    try:
-        imported, skipped = import_archive(archive, tracking_uri, progress=typer.echo)
-    except KeyboardInterrupt as e:  # Ctrl-C or SIGTERM: the run being imported was discarded
-        typer.echo(
-            "import interrupted: the runs imported so far are kept; run the same command "
-            "again to import the rest",
-            err=True,
-        )
-        raise typer.Exit(interrupted_status(e)) from None
-    typer.echo(f"imported {imported} run(s), skipped {skipped} already in this store")
-
-
-@app.command()
-@one_line_errors
-def ui(
-    study: StudyOpt = "studies/paper.toml",
-    port: Annotated[int, typer.Option(help="port of the UI on 127.0.0.1")] = 5000,
-    tracking_uri: UriOpt = None,
-) -> None:
-    """Serve the MLflow UI on the store (without MLflow's job runner), opening on the study's
-    training runs; the URLs of them and of its methods compared are printed. With a tracking
-    server, print that server's pages of them. It writes nothing to the store."""
-    from pongexp.cli.serve import check_port_free
-    from pongexp.tracking import store as st
-
-    if not 0 < port < 65536:
-        raise ConfigError(f"--port {port}: not a TCP port (1-65535)")
-    name = study_name(study)
-    uri = st.resolve_uri(tracking_uri)
-    server = uri.startswith(("http://", "https://"))
-    if not server:
-        check_port_free(port)  # before a page is printed that another server would answer
-    path = st.sqlite_path(uri)
-    if path is not None and not path.is_file():  # a viewer creates no store
-        raise st.TrackingError(f"tracking store {uri!r} does not exist (nothing trained yet)")
-    uri = st.init_store(uri)
-    client, ui = st.mlflow_client(uri), uri if server else f"http://127.0.0.1:{port}"
-    exp = st.existing_experiment(client, name, uri)
-    typer.echo(f"study {name!r} in the MLflow UI: {st.runs_page(exp, ui)}")
-    methods = st.methods_page(client, exp, ui)
-    typer.echo(f"its methods compared: {methods or 'after `pongexp report` (it writes the view)'}")
-    if server:
-        return
-    cmd = [sys.executable, "-m", "mlflow", "ui", "--backend-store-uri", uri]
-    # no job runner (huey_consumer processes, for GenAI jobs the study never runs)
-    env = {**os.environ, "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"}
-    serve_until_stopped([*cmd, "--host", "127.0.0.1", "--port", str(port)], env=env)
-
-
-@app.command()
-@one_line_errors(interrupted="nothing was recorded")
-def bench(
-    study: StudyOpt = "studies/paper.toml",
-    num_envs: Annotated[int, typer.Option(min=1, max=256, help="games stepped together")] = 8,
-    seconds: Annotated[
-        float, typer.Option(min=0.1, max=3600.0, help="seconds per measurement")
-    ] = 5.0,
-    set_: SetOpt = None,
-    baseline: Annotated[
-        str | None,
-        typer.Option(
-            help="another study file whose end-to-end figures are measured beside, as its "
-            "file has them (--set changes the study only)"
-        ),
-    ] = None,
-) -> None:
-    """Print steps/s of the env, the acting path, updates and end-to-end training."""
-    from pongexp.bench import run_bench
-
-    base = load_study(baseline) if baseline else None
-    run_bench(load_study(study), overrides(set_), num_envs, seconds, base)
-
-
-@app.command("config")
-def config_fields(
-    markdown: Annotated[
-        bool, typer.Option("--markdown", help="as docs/configuration.md (a Markdown table)")
-    ] = False,
-) -> None:
-    """Every run config field with its default, values, unit and meaning."""
-    from pongexp.config_docs import render_markdown, render_text
-
-    typer.echo(render_markdown() if markdown else render_text(), nl=False)
