@@ -83,7 +83,7 @@ def empty_store(tmp_path_factory) -> Callable[[Path], str]:
     Each is a copy of one store migrated once per test process: migrating a new database costs
     4-7 s, dozens of times over in the suite. (The grid tests start from nothing, and so test
     a store's creation.)"""
-    from pongexp.tracking.store import init_store
+    from pongexp.tracking.store_setup import init_store
 
     template = tmp_path_factory.mktemp("migrated") / "mlflow.db"
     init_store(f"sqlite:///{template}")

@@ -93,11 +93,11 @@ def new_format_model(folder: Path, marker: Path) -> Path:
 
 def policy_folder(folder: Path) -> Path:
     """A sound policy folder of today's format (random weights; an MLmodel of the pongexp and
-    python_function flavors), as ``registry.save_model`` writes it."""
+    python_function flavors), as ``policy_files.save_model`` writes it."""
     from mlflow.models import Model
 
     from pongexp.agent.nets import QNetwork
-    from pongexp.tracking.registry import save_model
+    from pongexp.tracking.policy_files import save_model
 
     net = QNetwork((4, 80, 64), 6, "none")
     save_model(str(folder), Model(), net, {"study": "evil", "game": "pong"})
@@ -192,7 +192,7 @@ def test_pyfunc_loader_refuses_pickled_weights_in_one_line(tmp_path):
     import mlflow.pyfunc
     from mlflow.models import Model
 
-    from pongexp.tracking.registry import ModelLoadError, write_mlmodel
+    from pongexp.tracking.policy_files import ModelLoadError, write_mlmodel
 
     marker = tmp_path / "PWNED"
     folder = new_format_model(tmp_path / "model", marker)
@@ -278,7 +278,8 @@ def test_registered_model_loads_as_exported_policy_without_unpickling(store):
 
     from pongexp.agent.nets import ExportedPolicy, QNetwork
     from pongexp.config import make_config
-    from pongexp.tracking.registry import WEIGHTS_FILE, load_policy, log_policy
+    from pongexp.tracking.policy_files import WEIGHTS_FILE
+    from pongexp.tracking.registry import load_policy, log_policy
     from pongexp.tracking.run import RunTracker
 
     cfg = make_config({"study": "fmt", "memory": "lstm", "episodes": 1})

@@ -401,7 +401,7 @@ def test_a_store_another_client_is_migrating_is_waited_for(tmp_path):
 
     from mlflow.tracking import MlflowClient
 
-    from pongexp.tracking.store import init_store
+    from pongexp.tracking.store_setup import init_store
 
     path = tmp_path / "mlflow.db"
     uri = f"sqlite:///{path}"

@@ -13,7 +13,8 @@ import pytest
 from conftest import REPO, ctrl_c_as_from_a_terminal, pongexp_cmd, run_pongexp, signal_state
 from mlflow.tracking import MlflowClient
 
-from pongexp.tracking.store import TrackingError, init_store
+from pongexp.tracking.store import TrackingError
+from pongexp.tracking.store_setup import init_store
 
 DEMO = str(REPO / "studies" / "demo.toml")
 
@@ -114,7 +115,7 @@ def _store_on(disk) -> str:
     """A new store on ``disk``, made by another process (one that holds it open here keeps
     the disk from being remounted read-only)."""
     uri = f"sqlite:///{disk.path / 'mlflow.db'}"
-    code = f"from pongexp.tracking.store import init_store; init_store({uri!r})"
+    code = f"from pongexp.tracking.store_setup import init_store; init_store({uri!r})"
     subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
     return uri
 

@@ -84,8 +84,8 @@ class ExportedPolicy(nn.Module):
 
     ``forward(obs[B,C,H,W] uint8, h[1,B,256], c[1,B,256]) -> (q[B,A], h, c)``; for
     ``memory="none"`` the state passes through unchanged. A registered model is the wrapped
-    net's ``state_dict`` plus JSON metadata (``pongexp.tracking.registry``); loading rebuilds the
-    ``QNetwork`` and wraps it in this class, so nothing is unpickled as code.
+    net's ``state_dict`` plus JSON metadata (``pongexp.tracking.policy_files``); loading
+    rebuilds the ``QNetwork`` and wraps it in this class, so nothing is unpickled as code.
     """
 
     def __init__(self, net: QNetwork):

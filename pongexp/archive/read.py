@@ -285,7 +285,8 @@ def _cell_tags(tags: dict[str, str], study: str, label: str) -> None:
 def _check_model(folder: Path, label: str) -> None:
     """The model folder holds a pongexp MLmodel (whose python_function flavor, if any, is
     pongexp's own) and a policy that loads without unpickling."""
-    from pongexp.tracking.registry import FLAVOR_NAME, ModelLoadError, load_policy
+    from pongexp.tracking.policy_files import FLAVOR_NAME, ModelLoadError
+    from pongexp.tracking.registry import load_policy
 
     for name in MODEL_FILES:
         _file(folder, f"model/{name}", label)

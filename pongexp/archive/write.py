@@ -56,14 +56,13 @@ from pongexp.tracking.run import BY_STEP, IMPORTING, by_agent_step, method_tag
 from pongexp.tracking.store import (
     TAG,
     TrackingError,
-    check_writable,
     experiment_id,
     first_line,
-    init_store,
     mlflow_client,
     quoted,
-    write_methods_view,
 )
+from pongexp.tracking.store_setup import check_writable, init_store
+from pongexp.tracking.ui_views import write_methods_view
 
 __all__ = ["ArchiveError", "IMPORTED_FROM", "export_study", "import_archive", "read_archive"]
 
@@ -330,7 +329,8 @@ def _register(client, exp_id: str, run_id: str, run: ArchivedRun) -> str:
     the input example)."""
     from mlflow.entities import LoggedModelOutput
 
-    from pongexp.tracking.registry import FLAVOR_NAME, complete_model, register_version
+    from pongexp.tracking.policy_files import FLAVOR_NAME
+    from pongexp.tracking.registry import complete_model, register_version
 
     logged = client.create_logged_model(
         exp_id, name="model", source_run_id=run_id, model_type=FLAVOR_NAME

@@ -21,7 +21,8 @@ from pongexp.campaign import workqueue
 from pongexp.config import ConfigError
 from pongexp.runtime import StopTraining, Terminated, stop_signals
 from pongexp.stats import smoothed
-from pongexp.tracking.store import experiment_id, init_store, mlflow_client
+from pongexp.tracking.store import experiment_id, mlflow_client
+from pongexp.tracking.store_setup import init_store
 
 WATCH_EVERY_S = 30.0  # a status line this often when stdout is not a terminal
 STOP_GRACE_S = 15.0  # what a worker gets to end its run and re-queue its trial

@@ -121,7 +121,7 @@ def worker(
     if threads < 0:
         raise ConfigError(f"--threads: {threads} is out of range (must be >= 0)")
     from pongexp.campaign.workers import deadline_after
-    from pongexp.tracking.store import init_store
+    from pongexp.tracking.store_setup import init_store
 
     deadline = deadline_after(stop_after)
     if tune:
@@ -370,6 +370,7 @@ def ui(
     server, print that server's pages of them. It writes nothing to the store."""
     from pongexp.cli.serve import check_port_free
     from pongexp.tracking import store as st
+    from pongexp.tracking import store_setup, ui_views
 
     if not 0 < port < 65536:
         raise ConfigError(f"--port {port}: not a TCP port (1-65535)")
@@ -381,11 +382,11 @@ def ui(
     path = st.sqlite_path(uri)
     if path is not None and not path.is_file():  # a viewer creates no store
         raise st.TrackingError(f"tracking store {uri!r} does not exist (nothing trained yet)")
-    uri = st.init_store(uri)
+    uri = store_setup.init_store(uri)
     client, ui = st.mlflow_client(uri), uri if server else f"http://127.0.0.1:{port}"
     exp = st.existing_experiment(client, name, uri)
-    typer.echo(f"study {name!r} in the MLflow UI: {st.runs_page(exp, ui)}")
-    methods = st.methods_page(client, exp, ui)
+    typer.echo(f"study {name!r} in the MLflow UI: {ui_views.runs_page(exp, ui)}")
+    methods = ui_views.methods_page(client, exp, ui)
     typer.echo(f"its methods compared: {methods or 'after `pongexp report` (it writes the view)'}")
     if server:
         return

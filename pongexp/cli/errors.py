@@ -23,7 +23,7 @@ USER_ERRORS: tuple[type[Exception], ...] = (ConfigError, CheckpointError, CellBu
 # before a one-line error about a config value)
 LAZY_USER_ERRORS = {
     "pongexp.archive.read": "ArchiveError",
-    "pongexp.tracking.registry": "ModelLoadError",
+    "pongexp.tracking.policy_files": "ModelLoadError",
     "pongexp.report.models": "ReportError",
     "pongexp.tracking.store": "TrackingError",
     "pongexp.campaign.workqueue": "StorageError",

@@ -23,13 +23,9 @@ from pongexp.report.tables import (
     run_curves,
     training_table,
 )
-from pongexp.tracking.store import (
-    check_writable,
-    experiment_id,
-    init_store,
-    mlflow_client,
-    write_methods_view,
-)
+from pongexp.tracking.store import experiment_id, mlflow_client
+from pongexp.tracking.store_setup import check_writable, init_store
+from pongexp.tracking.ui_views import write_methods_view
 
 
 @dataclass(kw_only=True)

@@ -16,7 +16,7 @@ def check_fits(meta: dict, env, model_uri: str) -> None:
     """Raise ModelLoadError unless the model takes the env's observations and acts in its
     action set: a model for another shape or game would fail mid-game, play the wrong
     actions silently, or play a game that never ends."""
-    from pongexp.tracking.registry import ModelLoadError
+    from pongexp.tracking.policy_files import ModelLoadError
 
     want = [int(meta.get("obs_shape", [4])[0]), *env.frame_shape]
     if list(meta.get("obs_shape", [])) != want or meta.get("n_actions") != env.n_actions:
@@ -50,7 +50,8 @@ def evaluate_model(
     torch's default) while ale-py steps the games on its own threads; the previous setting is
     restored afterwards. ``actions`` (optional) is filled with the games' action statistics."""
     from pongexp.config import ConfigError
-    from pongexp.tracking.registry import ModelLoadError, load_policy
+    from pongexp.tracking.policy_files import ModelLoadError
+    from pongexp.tracking.registry import load_policy
 
     pol = load_policy(model_uri, tracking_uri)
     try:  # the settings come from the model's files: name the model, not a bare key

@@ -14,17 +14,16 @@ from pongexp.tracking.store import (
     METHOD_TAG,
     TAG,
     TrackingError,
-    check_writable,
     experiment_id,
     first_line,
-    init_store,
     log_tags,
     mlflow_client,
     quoted,
     sqlite_path,
     store_write,
-    write_methods_view,
 )
+from pongexp.tracking.store_setup import check_writable, init_store
+from pongexp.tracking.ui_views import write_methods_view
 
 
 def cell_tags(cfg: RunConfig) -> dict[str, str]:

@@ -106,7 +106,8 @@ def plan_check(
 def gather(plan: CheckPlan, *, games: int, seed: int, tracking_uri: str | None, progress=print):
     """Every registered model of both grids with its test games (played once, then cached)."""
     from pongexp.report.models import find_models, test_rewards
-    from pongexp.tracking.store import init_store, mlflow_client
+    from pongexp.tracking.store import mlflow_client
+    from pongexp.tracking.store_setup import init_store
 
     uri = init_store(tracking_uri)
     client = mlflow_client(uri)
