@@ -49,7 +49,8 @@ from pongexp.archive.read import (
 )
 from pongexp.tracking.cell_lock import process_start
 from pongexp.tracking.run import IMPORTING
-from pongexp.tracking.store import TAG, init_store, mlflow_client, quoted
+from pongexp.tracking.store import TAG, mlflow_client, quoted
+from pongexp.tracking.store_setup import init_store
 
 __all__ = ["export_study"]
 

@@ -112,7 +112,7 @@ def worker(
     if threads < 0:
         raise ConfigError(f"--threads: {threads} is out of range (must be >= 0)")
     from pongexp.campaign.workers import deadline_after
-    from pongexp.tracking.store import init_store
+    from pongexp.tracking.store_setup import init_store
 
     deadline = deadline_after(stop_after)
     if tune:
