@@ -24,6 +24,7 @@ from pongexp.runtime import StopTraining, Terminated, stop_signals
 from pongexp.stats import smoothed
 from pongexp.tracking.store import experiment_id, mlflow_client
 from pongexp.tracking.store_setup import init_store
+from pongexp.tracking.ui_views import write_methods_view
 
 WATCH_EVERY_S = 30.0  # a status line this often when stdout is not a terminal
 STOP_GRACE_S = 15.0  # what a worker gets to end its run and re-queue its trial
@@ -49,6 +50,7 @@ def open_stores(storage: str | None, tracking_uri: str | None, study: str) -> St
     uri = init_store(tracking_uri)
     client = mlflow_client(uri)
     exp_id = experiment_id(client, study, uri)
+    write_methods_view(client, exp_id)  # once here, before the workers start their runs
     storage_obj = open_storage(storage)
     return Stores(storage_obj, resolve_storage(storage), uri, client, exp_id)
 

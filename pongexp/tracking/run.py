@@ -115,7 +115,7 @@ class RunTracker:
         self.client = mlflow_client(self.uri)
         try:
             self.exp_id = experiment_id(self.client, cfg.study, self.uri)
-            write_methods_view(self.client, self.exp_id)
+            write_methods_view(self.client, self.exp_id, replace=False)
         except TrackingError:
             raise
         except Exception as e:  # noqa: BLE001 - the store refused to create the experiment

@@ -63,11 +63,14 @@ METHODS_VIEW = {
 METHODS_VIEW_TAG = f"mlflow.sharedViewState.{METHODS_VIEW_KEY}"
 
 
-def write_methods_view(client, experiment: str) -> None:
+def write_methods_view(client, experiment: str, *, replace: bool = True) -> None:
     """Put ``METHODS_VIEW`` onto the training runs' experiment id ``experiment`` where it is
-    not there as it is now (training, import and the report write it; the UI only reads)."""
+    not there as it is now (``replace=False``: where it is not there at all, so that the
+    workers of a grid, which found it written by the grid, write nothing at once). Training,
+    import and the report write it; the UI only reads."""
     view = json.dumps(METHODS_VIEW)
-    if client.get_experiment(experiment).tags.get(METHODS_VIEW_TAG) != view:
+    have = client.get_experiment(experiment).tags.get(METHODS_VIEW_TAG)
+    if have != view and (replace or have is None):
         client.set_experiment_tag(experiment, METHODS_VIEW_TAG, view)
 
 
