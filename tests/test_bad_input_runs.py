@@ -260,8 +260,17 @@ def test_a_value_beyond_what_ale_or_torch_takes_is_one_line_before_any_work(
     assert not (tmp_path / "mlartifacts").exists()
 
 
-def test_a_model_whose_env_settings_no_env_takes_is_one_line_before_any_game(cli_env, tmp_path):
-    # once: imported fine, then evaluate and report crashed in ALE
+@pytest.mark.parametrize(
+    ("meta", "needle"),
+    [
+        ({"max_episode_frames": 2**31}, "max_episode_frames: 2147483648 is out of range"),
+        ({"game": "nosuchgame"}, "game: 'nosuchgame' is not an ALE game"),
+    ],
+)
+def test_a_model_whose_env_settings_no_env_takes_is_one_line_before_any_game(
+    cli_env, tmp_path, meta, needle
+):
+    # once: imported fine, then evaluate and report crashed in ALE; the line names the model
     import hashlib
 
     import torch
@@ -279,12 +288,12 @@ def test_a_model_whose_env_settings_no_env_takes_is_one_line_before_any_game(cli
         "n_actions": 6,
         "weights": "weights.pt",
         "weights_sha256": hashlib.sha256((folder / "weights.pt").read_bytes()).hexdigest(),
-        "meta": {"study": "other", "game": "pong", "max_episode_frames": 2**31},
+        "meta": {"study": "other", "game": "pong", **meta},
     }
     (folder / "policy.json").write_text(json.dumps(policy))
     (folder / "MLmodel").write_text("flavors:\n  pongexp:\n    format: pongexp-policy\n")
     out = run(["evaluate", str(folder), "--games", "1"], cli_env, tmp_path, timeout=120)
-    one_line_error(out, "policy.json meta max_episode_frames: 2147483648 is out of range")
+    one_line_error(out, f"cannot load model {str(folder)!r}: policy.json meta {needle}")
 
 
 # --- a checkpoint with the right pointer and checksum, and the wrong content ------------------

@@ -181,33 +181,6 @@ def test_an_interrupt_of_a_command_without_checkpoints_says_what_it_leaves(
     assert "checkpoint" not in lines[0]
 
 
-def test_a_bad_setting_in_a_models_policy_names_the_model(cli_env, tmp_path):
-    import hashlib
-    import json
-
-    import torch
-
-    from pongexp.agent.nets import QNetwork
-
-    folder = tmp_path / "model"
-    folder.mkdir()
-    torch.save(QNetwork((4, 80, 64), 6, "none").state_dict(), folder / "weights.pt")
-    policy = {
-        "format": "pongexp-policy",
-        "format_version": 1,
-        "memory": "none",
-        "obs_shape": [4, 80, 64],
-        "n_actions": 6,
-        "weights": "weights.pt",
-        "weights_sha256": hashlib.sha256((folder / "weights.pt").read_bytes()).hexdigest(),
-        "meta": {"study": "other", "game": "nosuchgame"},
-    }
-    (folder / "policy.json").write_text(json.dumps(policy))
-    out = run(["evaluate", str(folder), "--games", "1"], cli_env, tmp_path, timeout=120)
-    line = one_line_error(out, f"cannot load model {str(folder)!r}")
-    assert "game: 'nosuchgame' is not an ALE game" in line
-
-
 # --- archives -------------------------------------------------------------------------------------
 def test_export_into_an_archive_with_a_symlink_is_refused_before_writing(cli_env, tmp_path):
     elsewhere = tmp_path / "elsewhere"
