@@ -17,16 +17,21 @@ MAX_JSON_DEPTH = 32
 def read_json(path: str | Path, label: str, max_bytes: int, error: type[Exception]) -> Any:
     """The JSON value in ``path``, read only if it is a file of at most ``max_bytes``; anything
     else raises ``error`` with one line that starts with ``label``."""
+    return parse_json(_read_text(path, label, max_bytes, error, "JSON"), label, error)
+
+
+def _read_text(path: str | Path, label: str, max_bytes: int, error: type[Exception], kind: str):
+    """The UTF-8 text of ``path`` if it is a file of at most ``max_bytes``; else ``error``
+    (``label is missing`` / ``is too large`` / ``is not valid KIND``)."""
     p = Path(path)
     if not p.is_file():
         raise error(f"{label} is missing")
     if p.stat().st_size > max_bytes:
         raise error(f"{label} is too large")
     try:
-        text = p.read_text(encoding="utf-8")
+        return p.read_text(encoding="utf-8")
     except UnicodeDecodeError:
-        raise error(f"{label} is not valid JSON") from None
-    return parse_json(text, label, error)
+        raise error(f"{label} is not valid {kind}") from None
 
 
 def parse_json(text: str, label: str, error: type[Exception]) -> Any:
@@ -62,14 +67,10 @@ def read_yaml(path: str | Path, label: str, max_bytes: int, error: type[Exceptio
     starts with ``label``."""
     import yaml
 
-    p = Path(path)
-    if not p.is_file():
-        raise error(f"{label} is missing")
-    if p.stat().st_size > max_bytes:
-        raise error(f"{label} is too large")
+    text = _read_text(path, label, max_bytes, error, "YAML")
     try:
-        return yaml.safe_load(p.read_text(encoding="utf-8"))
-    except (UnicodeDecodeError, yaml.YAMLError):
+        return yaml.safe_load(text)
+    except yaml.YAMLError:
         raise error(f"{label} is not valid YAML") from None
 
 
