@@ -14,8 +14,10 @@ import time
 import numpy as np
 import torch
 
-from pongexp.agent.env import Acting, PongVecEnv
-from pongexp.agent.learner import Learner, epsilon_greedy
+from pongexp.agent.actor import Actor
+from pongexp.agent.agent import replay_margins, sample_batch
+from pongexp.agent.env import PongVecEnv
+from pongexp.agent.learner import Learner
 from pongexp.agent.nets import HIDDEN, QNetwork
 from pongexp.agent.replay import ReplayBuffer
 from pongexp.config import StudyConfig
@@ -64,22 +66,22 @@ def bench_env_raw(cfg, num_envs: int, seconds: float) -> float:
 
 
 def bench_acting(cfg, num_envs: int, seconds: float) -> float:
+    """Agent steps/s of acting as training acts (``Actor``), without storing or learning."""
     env = PongVecEnv(cfg, num_envs)
     net = QNetwork((cfg.frame_stack, *env.frame_shape), env.n_actions, cfg.memory)
-    acting = Acting(num_envs, cfg.frame_stack, env.frame_shape)
+    hidden = HIDDEN if net.recurrent else 0
+    actor = Actor(num_envs, cfg.frame_stack, env.frame_shape, hidden=hidden)
     frames = env.reset(seed=0)
     rng = np.random.default_rng(0)
-    state = net.initial_state(num_envs) if net.recurrent else None
     learner = Learner(
         cfg, net, QNetwork(net.obs_shape, env.n_actions, cfg.memory), torch.device("cpu")
     )
 
-    def step():  # as training acts: a recurrent state is reset where an episode starts
-        nonlocal frames, state
-        stack = torch.from_numpy(acting.observe(frames))
-        greedy, state = learner.greedy(stack, acting.carry(state))
-        frames, _, term, trunc = env.step(epsilon_greedy(greedy.numpy(), 0.1, rng, env.n_actions))
-        acting.advance(term, trunc)
+    def step():
+        nonlocal frames
+        actions, _ = actor.act(frames, learner.acting_q, 0.1, rng)
+        frames, _, term, trunc = env.step(actions)
+        actor.advance(term, trunc)
 
     rate = _timed(step, seconds) * num_envs
     env.close()
@@ -95,14 +97,12 @@ def bench_forward(cfg, num_envs: int, seconds: float) -> float:
     state = net.initial_state(num_envs) if net.recurrent else None
 
     def fwd():
-        learner.greedy(obs, state)
+        learner.acting_q(obs, state)
 
     return _timed(fwd, seconds)
 
 
 def bench_updates(cfg, memory: str, precision: str, seconds: float) -> float:
-    from pongexp.agent.trainer import sample_batch
-
     cfg = with_memory(cfg, memory).replace(precision=precision)
     shape = (cfg.frame_stack, 80, 64)
     net, tgt = QNetwork(shape, 6, memory), QNetwork(shape, 6, memory)
@@ -133,9 +133,9 @@ def bench_updates(cfg, memory: str, precision: str, seconds: float) -> float:
 def bench_train(cfg, steps: int, acting_rate: float) -> tuple[float, int]:
     """Training steps/s once learning runs: learning starts as soon as replay holds one batch,
     and those first steps (at about ``acting_rate``) are taken out of both counts."""
-    from pongexp.agent.trainer import Trainer, replay_margins
+    from pongexp.agent.trainer import Trainer
 
-    # vector steps before replay can give a batch (Trainer.can_learn)
+    # vector steps before replay can give a batch (Agent.can_learn)
     needed = ReplayBuffer.entries_needed(*replay_margins(cfg))
     warm = max(-(-cfg.batch_size // cfg.num_envs), needed) * cfg.num_envs
     # no evaluation games: the final one would be timed as training

@@ -5,13 +5,15 @@ trained model, and end the run FINISHED, KILLED or FAILED."""
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Iterable
 from dataclasses import dataclass, replace
 from typing import Any
 
 import torch
 
-from pongexp.agent.trainer import Trainer, TrainResult
+from pongexp.agent.callbacks import Callbacks
+from pongexp.agent.state import TrainingState
+from pongexp.agent.trainer import MetricRecord, Trainer, TrainResult
 from pongexp.config import RunConfig
 from pongexp.runtime import StopTraining, Terminated, cpu_name, stop_signals, uninterrupted
 from pongexp.stats import smoothed
@@ -28,24 +30,24 @@ class RunResult(TrainResult):
     resumed_from: int | None = None  # episodes done when the run resumed
 
 
-class Runner:
+class Runner(Callbacks):
     """The run of one cell: ``tracker`` (a RunTracker) owns the MLflow run, and
-    ``Trainer(cfg, **trainer_args)`` trains (``runner.trainer``; ``env``, ``progress``,
-    ``on_episode``, ``eval_env``, ``on_eval``). ``on_resume(episodes, rewards)`` is called
-    once when the run resumes from a checkpoint, with the episodes it holds (a progress
-    display starts there, not at episode 0)."""
+    ``Trainer(cfg, **trainer_args)`` trains (``runner.trainer``; ``env``, ``eval_env``,
+    ``progress``). ``callbacks`` watch the loop, and the runner is one of them: it checkpoints
+    between episodes. Their ``on_resume`` is called once when the run resumes from a
+    checkpoint, with the episodes it holds (a progress display starts there, not at 0)."""
 
     def __init__(
         self,
         cfg: RunConfig,
         tracker: RunTracker,
         *,
-        on_resume: Callable[[int, list[float]], None] | None = None,
+        callbacks: Iterable[Callbacks] = (),
         **trainer_args: Any,
     ):
-        self.cfg, self.tracker, self.on_resume = cfg, tracker, on_resume
-        self.trainer = Trainer(cfg, **trainer_args)
-        self.pending: list[list] = []  # metric records not yet confirmed in MLflow
+        self.cfg, self.tracker = cfg, tracker
+        self.trainer = Trainer(cfg, callbacks=[*callbacks, self], **trainer_args)
+        self.pending: list[MetricRecord] = []  # metric records not yet confirmed in MLflow
         self._checkpointed_at = time.monotonic()
 
     def run(self) -> RunResult:
@@ -58,7 +60,7 @@ class Runner:
             try:
                 if not self._open(result):
                     return result
-                trained = self.trainer.run(between_episodes=self._between_episodes)
+                trained = self.trainer.run()
                 self._finish(result)
                 result = replace(result, **vars(trained))
             except StopTraining as e:
@@ -99,9 +101,9 @@ class Runner:
         result.run_id = self.tracker.run_id
         self._tag_compute()
         if state is not None:
-            result.resumed_from = self.trainer.episodes
-            if self.on_resume is not None:
-                self.on_resume(self.trainer.episodes, list(self.trainer.rewards))
+            agent = self.trainer.agent
+            result.resumed_from = agent.episodes
+            self.trainer.callbacks.on_resume(agent.episodes, list(agent.rewards))
         return True
 
     def _restore(self, state: dict) -> None:
@@ -109,13 +111,13 @@ class Runner:
         optimiser or replay do not fit this run's (a missing key, another shape) is a one-line
         CheckpointError, and the run keeps its status."""
         try:
-            self.trainer.load_state_dict(state)
+            self.trainer.load_state(TrainingState.from_dict(state))
         except (RuntimeError, ValueError, KeyError, TypeError, IndexError) as e:
             raise checkpoint.CheckpointError(
                 f"checkpoint of run {self.tracker.run_id} does not fit this run: "
                 f"{' '.join(str(e).split())[:300] or type(e).__name__}"
             ) from None
-        self.pending = [list(r) for r in state["pending"]]
+        self.pending = [MetricRecord(*r) for r in state["pending"]]
 
     def _tag_compute(self) -> None:
         """Tag how this run computes: its torch thread count (``pongexp.torch_threads``),
@@ -125,7 +127,7 @@ class Runner:
         differently from the first update on and the run takes its own course."""
         now = {
             "pongexp.torch_threads": str(torch.get_num_threads()),
-            "pongexp.precision": self.trainer.learner.precision,
+            "pongexp.precision": self.trainer.agent.learner.precision,
             "pongexp.cpu": cpu_name(),
         }
         tags = self.tracker.client.get_run(self.tracker.run_id).data.tags
@@ -145,45 +147,43 @@ class Runner:
             self.tracker.log_records([tuple(r) for r in self.pending])
         self.pending = []
 
-    def _between_episodes(self) -> None:
+    def between_episodes(self) -> None:
         """Checkpoint every ``checkpoint_every`` episodes, or ``checkpoint_minutes`` after the
         last one."""
         minutes = self.cfg.checkpoint_minutes
         late = minutes > 0 and time.monotonic() - self._checkpointed_at >= 60 * minutes
-        if late or self.trainer.episodes % self.cfg.checkpoint_every == 0:
+        if late or self.trainer.agent.episodes % self.cfg.checkpoint_every == 0:
             self._checkpoint()
 
     def _checkpoint(self) -> None:
-        trainer = self.trainer
+        trainer, agent = self.trainer, self.trainer.agent
         self.pending += trainer.take_metrics()
-        state = checkpoint.training_state(
-            self.cfg.config_hash, **trainer.state_dict(), pending=list(self.pending)
-        )
+        state = checkpoint.training_state(self.cfg.config_hash, trainer.state(), self.pending)
         with uninterrupted():  # the checkpoint and the metrics it covers go in whole
-            checkpoint.save(self.tracker.client, self.tracker.run_id, state, trainer.episodes)
+            checkpoint.save(self.tracker.client, self.tracker.run_id, state, agent.episodes)
             self._checkpointed_at = time.monotonic()
             self.flush_metrics()
-            smooth = smoothed(trainer.rewards)
+            smooth = smoothed(agent.rewards)
             self.tracker.set_tags(
-                {"pongexp.progress": f"episode {trainer.episodes}, reward(ewma) {smooth:+.2f}"}
+                {"pongexp.progress": f"episode {agent.episodes}, reward(ewma) {smooth:+.2f}"}
             )
 
     @uninterrupted()
     def _finish(self, result: RunResult) -> None:
         """The last checkpoint, the registered model and status FINISHED, done whole."""
         self._checkpoint()
-        trainer = self.trainer
+        trainer, agent = self.trainer, self.trainer.agent
         totals = {
-            "total_steps": trainer.steps,
-            "total_episodes": trainer.episodes,
+            "total_steps": agent.steps,
+            "total_episodes": agent.episodes,
             "wall_seconds": trainer.wall(),
-            "total_updates": trainer.learner.updates,
+            "total_updates": agent.learner.updates,
         }
         if self.cfg.register_model:
             from pongexp.tracking.registry import log_policy, policy_meta
 
             net, snapshot = trainer.net_to_register()
-            env = trainer.env
+            env = agent.env
             meta = {**policy_meta(self.cfg, env.frame_shape, env.n_actions), **snapshot}
             result.model_version = log_policy(self.tracker, net, meta)
         self.tracker.finish(totals)

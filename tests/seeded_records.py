@@ -89,7 +89,8 @@ def _train(cfg, env=None, eval_env=None) -> dict:
     trainer.run()
     records = [r for r in trainer.take_metrics() if r[0] not in CLOCK]
     digest = hashlib.sha256()
-    for name, tensor in sorted(trainer.net.state_dict().items()):
+    net = trainer.agent.net if hasattr(trainer, "agent") else trainer.net  # before: trainer.net
+    for name, tensor in sorted(net.state_dict().items()):
         digest.update(name.encode() + tensor.detach().cpu().numpy().tobytes())
     return {"records": [[r[0], r[1], r[2]] for r in records], "weights": digest.hexdigest()}
 

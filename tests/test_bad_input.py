@@ -18,6 +18,8 @@ import torch
 from conftest import REPO
 from conftest import run_pongexp as run
 
+from pongexp.agent.callbacks import Hooks
+
 DEMO = str(REPO / "studies" / "demo.toml")
 
 
@@ -427,8 +429,25 @@ def test_pointer_to_a_valid_checkpoint_outside_the_run_is_not_read(interrupted_r
     assert c.get_run(run_id).info.status == "FAILED"
 
 
+def _rewrite_checkpoint(folder, change) -> None:
+    """Change the run's latest checkpoint in place (``change(data)``), its pointer's checksum
+    with it, as another tool or an older version could have written it."""
+    ckpt = next(folder.glob("ckpt-*.pt"))
+    data = torch.load(ckpt, weights_only=True)
+    change(data)
+    torch.save(data, ckpt)
+    pointer = json.loads((folder / "latest.json").read_text())
+    pointer["sha256"] = hashlib.sha256(ckpt.read_bytes()).hexdigest()
+    (folder / "latest.json").write_text(json.dumps(pointer))
+
+
 @pytest.mark.parametrize(
-    "part, needle", [(("replay",), "has no 'replay'"), (("counters", "steps"), "counters.steps")]
+    "part, needle",
+    [
+        (("replay",), "has no 'replay'"),
+        (("counters", "steps"), "counters.steps"),
+        (("evals",), "has no 'evals'"),  # optional only in version 1
+    ],
 )
 def test_checkpoint_without_replay_is_one_line(part, needle, interrupted_run):
     """A checkpoint with a valid pointer and checksum that lacks part of the training state
@@ -436,20 +455,51 @@ def test_checkpoint_without_replay_is_one_line(part, needle, interrupted_run):
     from pongexp.tracking.checkpoint import CheckpointError
 
     cfg, c, run_id, folder = interrupted_run
-    ckpt = next(folder.glob("ckpt-*.pt"))
-    data = torch.load(ckpt, weights_only=True)
-    holder = data
-    for key in part[:-1]:
-        holder = holder[key]
-    del holder[part[-1]]
-    torch.save(data, ckpt)
-    pointer = json.loads((folder / "latest.json").read_text())
-    pointer["sha256"] = hashlib.sha256(ckpt.read_bytes()).hexdigest()
-    (folder / "latest.json").write_text(json.dumps(pointer))
+
+    def remove(data):
+        holder = data
+        for key in part[:-1]:
+            holder = holder[key]
+        del holder[part[-1]]
+
+    _rewrite_checkpoint(folder, remove)
     with pytest.raises(CheckpointError, match=needle) as err:
         _train(cfg, c.tracking_uri)
     assert "\n" not in str(err.value)
     assert c.get_run(run_id).info.status == "FAILED"
+
+
+def test_a_version_1_checkpoint_without_best_or_evals_still_resumes(store, tmp_path):
+    """Checkpoints written before the schema followed the training state (version 1) could
+    lack the best snapshot and the evaluations: such a run resumes and finishes."""
+    from envs import CueEnv
+    from mlflow.tracking import MlflowClient
+
+    from pongexp.agent.state import TrainingState
+    from pongexp.runner import Runner
+    from pongexp.tracking.run import RunTracker
+
+    cfg = _cue_cfg(episodes=6)
+
+    def interrupt(i, rewards):
+        if i == 4:  # after the checkpoint of 4 episodes
+            raise KeyboardInterrupt
+
+    tracker = RunTracker(cfg, store)
+    hooks = Hooks(on_episode=interrupt)
+    with pytest.raises(KeyboardInterrupt):
+        Runner(cfg, tracker, env=CueEnv(2), progress=False, callbacks=[hooks]).run()
+    folder = next(tmp_path.glob("mlartifacts/**/checkpoints"))
+
+    def as_version_1(data):
+        assert data["version"] == 2 and set(TrainingState.__dataclass_fields__) <= set(data)
+        data["version"] = 1
+        del data["best"], data["evals"]
+
+    _rewrite_checkpoint(folder, as_version_1)
+    res = _train(cfg, store)
+    assert res.resumed_from == 4 and res.episodes == 6 and res.status == "finished"
+    assert MlflowClient(store, store).get_run(res.run_id).info.status == "FINISHED"
 
 
 def test_store_error_while_reading_the_pointer_fails_instead_of_restarting(interrupted_run):
@@ -481,7 +531,9 @@ def test_only_a_run_without_checkpoint_starts_from_episode_0(store):
     cfg = _cue_cfg()
     tracker = RunTracker(cfg, store)
     with pytest.raises(KeyboardInterrupt):
-        Runner(cfg, tracker, env=CueEnv(2), progress=False, on_episode=interrupt).run()
+        Runner(
+            cfg, tracker, env=CueEnv(2), progress=False, callbacks=[Hooks(on_episode=interrupt)]
+        ).run()
     run_id, c = tracker.run_id, MlflowClient(store, store)
     assert c.get_run(run_id).info.status == "KILLED"
     res = _train(cfg, store)
@@ -742,7 +794,9 @@ def test_disk_full_during_a_checkpoint_is_one_line_and_keeps_the_last(small_disk
 
     tracker = RunTracker(cfg, uri)
     with pytest.raises(KeyboardInterrupt):
-        Runner(cfg, tracker, env=CueEnv(2), progress=False, on_episode=interrupt).run()
+        Runner(
+            cfg, tracker, env=CueEnv(2), progress=False, callbacks=[Hooks(on_episode=interrupt)]
+        ).run()
     folder = next(small_disk.path.glob("mlartifacts/**/checkpoints"))
     kept = {f.name: f.read_bytes() for f in folder.iterdir()}
     assert json.loads(kept["latest.json"])["episodes"] == 3

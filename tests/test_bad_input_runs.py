@@ -18,6 +18,7 @@ from conftest import run_pongexp as run
 from mlflow.tracking import MlflowClient
 from test_bad_input import one_line_error
 
+from pongexp.agent.callbacks import Hooks
 from pongexp.archive.export import export_study
 from pongexp.archive.import_runs import import_archive
 from pongexp.archive.read import ArchiveError
@@ -173,7 +174,7 @@ def _killed_run(uri: str, episodes_done: int = 2):
             raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):
-        _cue_train(cfg, uri, on_episode=interrupt)
+        _cue_train(cfg, uri, callbacks=[Hooks(on_episode=interrupt)])
     client = MlflowClient(uri, uri)
     (run,) = _runs_of(uri)
     assert run.info.status == "KILLED"

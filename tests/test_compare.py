@@ -11,6 +11,7 @@ from conftest import REPO
 from envs import CueEnv, bookkeeping_config, registered_cue_runs
 
 from pongexp import stats
+from pongexp.agent.callbacks import Hooks
 from pongexp.archive.import_runs import import_archive
 from pongexp.config import LABELS
 from pongexp.report.models import find_models
@@ -46,7 +47,7 @@ def test_a_resumed_run_names_its_method_and_has_each_episode_once_by_agent_step(
             RunTracker(cfg, store),
             env=CueEnv(1),
             progress=False,
-            on_episode=stop_at_the_fourth,
+            callbacks=[Hooks(on_episode=stop_at_the_fourth)],
         ).run()
     res = Runner(cfg, RunTracker(cfg, store), env=CueEnv(1), progress=False).run()
     assert res.resumed_from == 3 and res.status == "finished"

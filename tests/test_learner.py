@@ -6,14 +6,8 @@ import torch
 from conftest import bf16_in_hardware
 from test_replay import TWO_STEP, episodes_with_known_ends
 
-from pongexp.agent.learner import (
-    Learner,
-    epsilon_at,
-    epsilon_greedy,
-    next_actions,
-    td_loss,
-    td_targets,
-)
+from pongexp.agent.actor import epsilon_greedy
+from pongexp.agent.learner import Learner, epsilon_at, next_actions, td_loss, td_targets
 from pongexp.agent.nets import QNetwork
 from pongexp.agent.replay import ReplayBuffer
 from pongexp.config import make_config
@@ -25,7 +19,7 @@ TERM = torch.tensor([False, True, False])
 
 def test_dqn_target_uses_max_and_stops_at_terminal():
     a = next_actions(Q_NEXT, "dqn", epsilon=1.0)
-    y = td_targets(Q_NEXT, a, R, TERM, gamma=0.9)
+    y = td_targets(Q_NEXT, a, rewards=R, terminated=TERM, gamma=0.9)
     # 1 + .9*3 ; terminal -> r only ; -1 + .9*2.5
     assert torch.allclose(y, torch.tensor([3.7, 0.0, 1.25]))
 
@@ -50,20 +44,20 @@ def test_sarsa_epsilon_greedy_at_one_is_uniform():
 def test_sarsa_stored_action_target():
     stored = torch.tensor([2, 0, 0])
     valid = torch.tensor([True, True, False])  # third: no stored action -> greedy
-    a = next_actions(Q_NEXT, "sarsa", 0.3, None, stored, valid, "stored")
+    a = next_actions(Q_NEXT, "sarsa", epsilon=0.3, stored=stored, stored_valid=valid, rule="stored")
     assert a.tolist() == [2, 0, 1]
-    y = td_targets(Q_NEXT, a, R, TERM, gamma=0.5)
+    y = td_targets(Q_NEXT, a, rewards=R, terminated=TERM, gamma=0.5)
     assert torch.allclose(y, torch.tensor([1 + 0.5 * 2.0, 0.0, -1 + 0.5 * 2.5]))
 
 
 def test_losses_and_mask():
     q = torch.tensor([1.0, 2.0, 5.0])
     y = torch.tensor([0.0, 0.0, 0.0])
-    assert td_loss(q, y, None, "mse").item() == pytest.approx((1 + 4 + 25) / 3)
+    assert td_loss(q, y, kind="mse").item() == pytest.approx((1 + 4 + 25) / 3)
     mask = torch.tensor([True, True, False])
-    assert td_loss(q, y, mask, "mse").item() == pytest.approx(2.5)
+    assert td_loss(q, y, mask=mask, kind="mse").item() == pytest.approx(2.5)
     # huber: 0.5 x^2 below 1, |x| - 0.5 above
-    assert td_loss(q, y, None, "huber").item() == pytest.approx((0.5 + 1.5 + 4.5) / 3)
+    assert td_loss(q, y, kind="huber").item() == pytest.approx((0.5 + 1.5 + 4.5) / 3)
 
 
 def test_epsilon_schedule_is_linear_then_flat():
@@ -78,7 +72,7 @@ def test_n_step_target_uses_the_per_sample_discount():
     a = next_actions(Q_NEXT, "dqn", epsilon=0.0)
     # rewards already summed over m steps; discount = gamma^m (0.9^3, 0.9^1, 0.9^2)
     disc = torch.tensor([0.729, 0.9, 0.81])
-    y = td_targets(Q_NEXT, a, R, TERM, gamma=disc)
+    y = td_targets(Q_NEXT, a, rewards=R, terminated=TERM, gamma=disc)
     assert torch.allclose(y, torch.tensor([1 + 0.729 * 3.0, 0.0, -1 + 0.81 * 2.5]))
 
 
@@ -98,8 +92,8 @@ def test_sequence_targets_bootstrap_n_steps_ahead_from_the_target_net():
     buf = ReplayBuffer(1, 100, (36, 36), 1, hidden_size=256, seed=0)
     episodes_with_known_ends(buf, (36, 36))
     batch = buf.sample_sequences(200, burn_in=0, seq_len=3, n_step=2, gamma=0.5)
-    _, q_next, mask = learner.q_values(batch)
-    y = learner.td_target(q_next, batch, epsilon=0.0)
+    terms = learner.sequence_loss(batch, epsilon=0.0)
+    y, mask = terms.y, batch.mask
     entry = batch.obs[:3, :, 0, 0, 0].long()
     for i, s in zip(*torch.nonzero(mask, as_tuple=True), strict=True):
         ret, disc, term, boot = TWO_STEP[int(entry[i, s])]
@@ -134,7 +128,7 @@ def _one_update_and_sync(memory: str, compiled: bool):
         batch = buf.sample(8, n_step=2, gamma=0.5)
     loss = learner.update(batch, epsilon=0.0)["loss"]
     learner.sync_target()
-    _, q_next, _ = learner.q_values(batch)
+    q_next = learner.td_terms(batch, epsilon=0.0).q_next
     with torch.no_grad():
         if memory == "lstm":
             plain = learner.target(batch.obs, batch.state)[0].gather(

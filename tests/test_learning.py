@@ -5,6 +5,7 @@ import torch
 from envs import CueEnv, MemoryEnv
 from mlflow.tracking import MlflowClient
 
+from pongexp.agent.callbacks import Hooks
 from pongexp.agent.nets import ExportedPolicy
 from pongexp.agent.play import play
 from pongexp.agent.trainer import Trainer
@@ -46,7 +47,7 @@ def fit(make_env, algorithm, memory, steps, **kw):
     cfg = small_task_config(env, algorithm, memory, steps, **kw)
     trainer = Trainer(cfg, env=env, progress=False)
     trainer.run()
-    rewards, _ = play(ExportedPolicy(trainer.net).eval(), make_env(), 200, seed=123)
+    rewards, _ = play(ExportedPolicy(trainer.agent.net).eval(), make_env(), 200, seed=123)
     return rewards.mean()
 
 
@@ -114,14 +115,14 @@ def test_evaluations_are_logged_by_step_and_best_registers_the_best_snapshot(sto
     trainer = runner.trainer
 
     def break_at_the_end(index, rewards):
-        if trainer.steps >= total - 4:
+        if trainer.agent.steps >= total - 4:
             with torch.no_grad():
-                trainer.net.head[-1].weight.zero_()
-                trainer.net.head[-1].bias.zero_()
+                trainer.agent.net.head[-1].weight.zero_()
+                trainer.agent.net.head[-1].bias.zero_()
 
-    trainer.on_episode = break_at_the_end
     seen = []
-    trainer.on_eval = lambda evals: seen.append(list(evals))
+    hooks = Hooks(on_episode=break_at_the_end, on_eval=lambda evals: seen.append(list(evals)))
+    trainer.callbacks.append(hooks)
     res = runner.run()
     client = MlflowClient(store, store)
     evals = sorted(client.get_metric_history(res.run_id, "eval_reward_mean"), key=lambda m: m.step)
@@ -158,7 +159,7 @@ def test_checkpoint_minutes_shows_the_metrics_in_mlflow_before_the_run_ends(stor
         if index == 12:
             seen.extend(client.get_metric_history(runner.tracker.run_id, "episode_reward"))
 
-    runner.trainer.on_episode = look
+    runner.trainer.callbacks.append(Hooks(on_episode=look))
     res = runner.run()
     assert res.status == "finished"
     if minutes:  # every episode end so far was past its deadline: episodes 0-11 are shown

@@ -5,7 +5,7 @@ import pytest
 import torch
 from envs import CueEnv
 
-from pongexp.agent.env import FrameStacker
+from pongexp.agent.actor import FrameStacker
 from pongexp.agent.replay import ReplayBuffer
 from pongexp.agent.trainer import Trainer
 from pongexp.config import make_config

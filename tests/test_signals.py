@@ -64,6 +64,7 @@ def test_a_signal_that_python_drops_in_a_gc_callback_still_stops_the_loop(sig, e
     # write) is printed as "Exception ignored" and dropped; the run must stop all the same
     import gc
 
+    from pongexp.agent.callbacks import Hooks
     from pongexp.agent.trainer import Trainer
 
     def signal_inside_gc(phase, info):
@@ -81,7 +82,8 @@ def test_a_signal_that_python_drops_in_a_gc_callback_still_stops_the_loop(sig, e
             gc.callbacks.append(signal_inside_gc)
             gc.collect()
 
-    trainer = Trainer(_cfg(40), env=CueEnv(2), progress=False, on_episode=collect_at_the_third)
+    hooks = Hooks(on_episode=collect_at_the_third)
+    trainer = Trainer(_cfg(40), env=CueEnv(2), progress=False, callbacks=[hooks])
     try:
         with pytest.raises(exc), stop_signals():
             trainer.run()

@@ -13,6 +13,7 @@ from backends import stores
 from mlflow.tracking import MlflowClient
 from optuna.trial import TrialState
 
+from pongexp.agent.callbacks import Callbacks, Hooks
 from pongexp.campaign.storage import open_storage
 from pongexp.campaign.workers import ProgressAttr
 from pongexp.config import ConfigError, load_study
@@ -413,7 +414,7 @@ def test_status_shows_a_runs_agent_steps_of_its_budget_rate_and_last_evaluation(
         env=CueEnv(2),
         eval_env=CueEnv(1),
         progress=False,
-        on_episode=progress,
+        callbacks=[progress],
     )
     progress.watch(runner.trainer)
     res = runner.run()
@@ -455,28 +456,24 @@ def test_a_resumed_run_shows_its_episodes_before_its_first_new_one(store):
             RunTracker(cfg, store),
             env=CueEnv(2),
             progress=False,
-            on_episode=stop_at_the_fourth,
+            callbacks=[Hooks(on_episode=stop_at_the_fourth)],
         ).run()
     study = optuna.create_study()  # a real in-memory study: the resumed cell's new trial
     trial = study.ask()
     progress = ProgressAttr(trial, every_s=3600.0)
     seen, held = [], []
 
-    def first_new_episode(i, rewards):
-        seen.append(study.trials[0].user_attrs.get("progress"))
-        progress(i, rewards)
+    class Watch(Callbacks):
+        def on_resume(self, episodes, rewards):
+            held.extend(rewards)
+            progress.on_resume(episodes, rewards)
 
-    def on_resume(episodes, rewards):
-        held.extend(rewards)
-        progress.write(episodes, rewards)
+        def on_episode(self, index, rewards):
+            seen.append(study.trials[0].user_attrs.get("progress"))
+            progress.on_episode(index, rewards)
 
     res = Runner(
-        cfg,
-        RunTracker(cfg, store),
-        on_resume=on_resume,
-        env=CueEnv(2),
-        progress=False,
-        on_episode=first_new_episode,
+        cfg, RunTracker(cfg, store), env=CueEnv(2), progress=False, callbacks=[Watch()]
     ).run()
     assert res.resumed_from == 3 and len(held) == 3
     assert seen[0] == {"episode": 3, "ewma": round(smoothed(held), 2)}

@@ -1,23 +1,35 @@
 """Vectorised Atari Pong with the paper's preprocessing.
 
-The training loop talks to any object with this interface (tests use small synthetic ones):
-
-    num_envs: int                       number of games stepped together
-    frame_shape: tuple[int, int]        (H, W) of one preprocessed uint8 frame
-    n_actions: int
-    reset(seed) -> frames               (num_envs, H, W) uint8, the newest frame of each game
-    step(actions) -> (frames, rewards, terminated, truncated)
-
-Autoreset is "next step": after a game ends, the next ``step`` ignores that game's action and
-returns the first frame of a new game with reward 0. Frame stacking is done by the caller
-(``FrameStacker``) so that replay can store each frame once.
+The training loop talks to any ``VecEnv`` (tests use small synthetic ones). Autoreset is
+"next step": after a game ends, the next ``step`` ignores that game's action and returns the
+first frame of a new game with reward 0. Frame stacking is done by the caller
+(``actor.FrameStacker``) so that replay can store each frame once.
 """
 
 from __future__ import annotations
 
+from typing import Protocol
+
 import numpy as np
 
 from pongexp.config import RunConfig
+
+
+class VecEnv(Protocol):
+    """``num_envs`` games stepped together, each frame (H, W) uint8."""
+
+    num_envs: int
+    frame_shape: tuple[int, int]
+    n_actions: int
+
+    def reset(self, seed: int) -> np.ndarray:
+        """Start every game (game i seeded ``seed + i``); the first frames [num_envs, H, W]."""
+        ...
+
+    def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(frames, rewards, terminated, truncated) of one step of every game."""
+        ...
+
 
 # The ALE renders 210x160. We ask it for 105x64 (a 2x / 2.5x area resize in C++) and crop
 # rows 17:97, the playing field between the score bar and the bottom wall: 80x64.
@@ -114,60 +126,6 @@ class PongScreen:
         self._env.close()
 
 
-class FrameStacker:
-    """The last ``k`` frames of each game; at a game's first frame the stack is that frame k times.
-
-    This is the same rule the replay uses when it rebuilds a stack (indices clamped to the
-    episode's first frame), so acting and learning see identical observations.
-    """
-
-    def __init__(self, num_envs: int, k: int, frame_shape: tuple[int, int]):
-        self.stack = np.zeros((num_envs, k, *frame_shape), dtype=np.uint8)
-
-    def push(self, frames: np.ndarray, first: np.ndarray) -> np.ndarray:
-        """Add the newest frames; ``first`` marks games whose frame starts an episode."""
-        self.stack[:, :-1] = self.stack[:, 1:]
-        self.stack[:, -1] = frames
-        if first.any():
-            self.stack[first] = frames[first, None]
-        return self.stack
-
-
-class Acting:
-    """The bookkeeping of acting in a vector env with next-step autoreset, shared by
-    training, evaluation and the benchmark. After a game's last step, ale-py's next step
-    ignores the action and returns the new episode's first frame: on that step the game has
-    no action (``has_action`` False), and its frame is a first one (``first``: the frame
-    stack starts over, and a recurrent state is reset)."""
-
-    def __init__(self, num_envs: int, k: int, frame_shape: tuple[int, int]):
-        self.stacker = FrameStacker(num_envs, k, frame_shape)
-        self.first = np.ones(num_envs, dtype=bool)
-        self.has_action = np.ones(num_envs, dtype=bool)
-
-    def observe(self, frames: np.ndarray) -> np.ndarray:
-        """The stacked observation of this step's ``frames``."""
-        return self.stacker.push(frames, self.first)
-
-    def carry(self, state):
-        """An LSTM state ``(h, c)`` [1, B, H] carried into this step: zero for the games whose
-        frame is a first one, so each episode starts from the zero state (None stays None)."""
-        if state is None:
-            return None
-        import torch
-
-        keep = torch.from_numpy(~self.first).to(state[0].device).float().view(1, -1, 1)
-        return state[0] * keep, state[1] * keep
-
-    def advance(self, term: np.ndarray, trunc: np.ndarray) -> np.ndarray:
-        """Take this step's ends; returns which games ended an episode (a step with an
-        action and a terminal or truncated result)."""
-        done = (term | trunc) & self.has_action
-        self.first = ~self.has_action  # a frame after an episode's last one starts a new one
-        self.has_action = ~done
-        return done
-
-
-def make_env(cfg: RunConfig):
+def make_env(cfg: RunConfig) -> PongVecEnv:
     """The environment a RunConfig asks for."""
     return PongVecEnv(cfg)

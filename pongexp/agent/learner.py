@@ -1,17 +1,18 @@
 """TD targets, loss and optimisation: one learner for all four methods.
 
 ``algorithm`` changes only the bootstrap action a' (``next_actions``); ``memory`` changes only
-how a batch is unrolled (``_q_transitions`` vs ``_q_sequences``).
+how a batch is unrolled (``transition_loss`` vs ``sequence_loss``).
 """
 
 from __future__ import annotations
 
 import contextlib
+from typing import NamedTuple
 
-import numpy as np
 import torch
 import torch.nn.functional as F
 
+from pongexp.agent.actor import LSTMState
 from pongexp.agent.nets import QNetwork
 from pongexp.agent.replay import Batch, SequenceBatch
 from pongexp.config import RunConfig
@@ -27,21 +28,24 @@ def epsilon_at(step: int, cfg: RunConfig) -> float:
 def next_actions(
     q_next: torch.Tensor,
     algorithm: str,
+    *,
     epsilon: float,
     generator: torch.Generator | None = None,
     stored: torch.Tensor | None = None,
     stored_valid: torch.Tensor | None = None,
-    sarsa_next_action: str = "epsilon_greedy",
+    rule: str = "epsilon_greedy",
 ) -> torch.Tensor:
     """The bootstrap action a' for each row of ``q_next`` ([..., A]).
 
-    dqn: argmax. sarsa / epsilon_greedy: ε-greedy over ``q_next`` at update time (the paper's
-    Algorithm 2). sarsa / stored: the action actually taken in s' (greedy where none was).
+    dqn: argmax. sarsa with ``rule`` epsilon_greedy: ε-greedy over ``q_next`` at update time
+    (the paper's Algorithm 2); with ``rule`` stored: the action actually taken in s' (greedy
+    where none was).
     """
     greedy = q_next.argmax(-1)
     if algorithm == "dqn":
         return greedy
-    if sarsa_next_action == "stored":
+    if rule == "stored":
+        assert stored is not None and stored_valid is not None
         return torch.where(stored_valid, stored, greedy)
     shape, n = greedy.shape, q_next.shape[-1]
     explore = torch.rand(shape, generator=generator) < epsilon
@@ -52,6 +56,7 @@ def next_actions(
 def td_targets(
     q_next: torch.Tensor,
     a_next: torch.Tensor,
+    *,
     rewards: torch.Tensor,
     terminated: torch.Tensor,
     gamma: float | torch.Tensor,
@@ -61,7 +66,9 @@ def td_targets(
     return rewards + gamma * (~terminated).float() * v
 
 
-def td_loss(q_sa: torch.Tensor, y: torch.Tensor, mask: torch.Tensor | None, kind: str):
+def td_loss(
+    q_sa: torch.Tensor, y: torch.Tensor, *, mask: torch.Tensor | None = None, kind: str = "mse"
+) -> torch.Tensor:
     """Mean squared (paper) or Huber error over the unmasked elements."""
     fn = F.mse_loss if kind == "mse" else F.smooth_l1_loss
     err = fn(q_sa, y, reduction="none")
@@ -71,15 +78,14 @@ def td_loss(q_sa: torch.Tensor, y: torch.Tensor, mask: torch.Tensor | None, kind
     return (err * m).sum() / m.sum().clamp_min(1.0)
 
 
-def epsilon_greedy(
-    greedy: np.ndarray, eps: float, rng: np.random.Generator, n_actions: int
-) -> np.ndarray:
-    """``greedy`` with each entry replaced, with probability ``eps``, by a uniform action."""
-    explore = rng.random(len(greedy)) < eps
-    if explore.any():
-        greedy = greedy.copy()
-        greedy[explore] = rng.integers(0, n_actions, int(explore.sum()))
-    return greedy
+class TDTerms(NamedTuple):
+    """One update's loss and its terms: Q(s, a) of the online net, Q_target at each sample's
+    bootstrap observation ([..., A]) and the TD target y."""
+
+    loss: torch.Tensor
+    q_sa: torch.Tensor
+    q_next: torch.Tensor
+    y: torch.Tensor
 
 
 class Learner:
@@ -105,16 +111,14 @@ class Learner:
             return torch.autocast(device_type=self.device.type, dtype=torch.bfloat16)
         return contextlib.nullcontext()
 
-    def greedy(self, obs: torch.Tensor, state=None):
-        """Greedy actions [B] of the online net for one step of stacked uint8 observations
+    def acting_q(self, obs: torch.Tensor, state: LSTMState | None = None):
+        """Q-values [B, A] of the online net for one step of stacked uint8 observations
         [B,C,H,W], in the run's precision; an LSTM's state goes in and comes back."""
         with torch.no_grad(), self._autocast():
             if self.net.recurrent:
                 q, state = self.net(obs.unsqueeze(0), state)
-                q = q[0]
-            else:
-                q = self.net(obs)
-        return q.argmax(1), state
+                return q[0], state
+            return self.net(obs), state
 
     def _forward(self, net: torch.nn.Module, *args):
         """``net(*args)``, through one torch.compile'd graph per net when ``cfg.compile``; the
@@ -126,54 +130,61 @@ class Learner:
             self._compiled[net] = torch.compile(net, dynamic=False)
         return self._compiled[net](*args)
 
-    def _q_transitions(self, b: Batch):
+    def transition_loss(self, b: Batch, epsilon: float) -> TDTerms:
+        """The TD loss of a batch of n-step transitions (memory = "none")."""
+        cfg = self.cfg
         with self._autocast():
-            q = self._forward(self.net, b.obs)
+            q = self._forward(self.net, b.obs)  # [B, A]
             with torch.no_grad():
-                q_next = self._forward(self.target, b.next_obs)
+                q_next = self._forward(self.target, b.next_obs).float()  # Q_target(s_{t+m})
         q_sa = q.float().gather(1, b.actions.unsqueeze(1)).squeeze(1)
-        return q_sa, q_next.float(), None
-
-    def _q_sequences(self, b: SequenceBatch):
-        length = b.actions.shape[0]
-        with self._autocast():
-            with torch.no_grad():
-                q_t, _ = self._forward(self.target, b.obs, b.state)  # [L+n,B,A]
-            # burn-in steps are masked in the loss
-            q, _ = self._forward(self.net, b.obs[:length], b.state)
-        q_sa = q.float().gather(-1, b.actions.unsqueeze(-1)).squeeze(-1)
-        index = b.next_index.unsqueeze(-1).expand(-1, -1, q_t.shape[-1])
-        q_next = q_t.gather(0, index)  # Q_target at step t + m of each step t
-        return q_sa, q_next.float(), b.mask
-
-    def q_values(self, batch: Batch | SequenceBatch):
-        """(Q(s, a) of the online net, Q_target at each sample's bootstrap observation, loss
-        mask or None) for a replay batch; ``memory`` decides only how it is unrolled."""
-        if isinstance(batch, SequenceBatch):
-            return self._q_sequences(batch)
-        return self._q_transitions(batch)
-
-    def td_target(self, q_next: torch.Tensor, b: Batch | SequenceBatch, epsilon: float):
-        """y = r + γ^m (1 - terminal) Q_target(s', a') for a replay batch, a' by the
-        algorithm's rule (``next_actions``)."""
         a_next = next_actions(
             q_next,
-            self.cfg.algorithm,
-            epsilon,
-            self.gen,
-            b.next_actions,
-            b.next_valid,
-            self.cfg.sarsa_next_action,
+            cfg.algorithm,
+            epsilon=epsilon,
+            generator=self.gen,
+            stored=b.next_actions,
+            stored_valid=b.next_valid,
+            rule=cfg.sarsa_next_action,
         )
-        return td_targets(q_next, a_next, b.rewards, b.terminated, b.discount)
+        # y = R + γ^m (1 - terminal) Q_target(s_{t+m}, a')
+        y = td_targets(q_next, a_next, rewards=b.rewards, terminated=b.terminated, gamma=b.discount)
+        return TDTerms(td_loss(q_sa, y, kind=cfg.loss), q_sa, q_next, y)
+
+    def sequence_loss(self, b: SequenceBatch, epsilon: float) -> TDTerms:
+        """The TD loss of a batch of sequences (memory = "lstm"), burn-in steps masked."""
+        cfg = self.cfg
+        length = b.actions.shape[0]  # L = burn_in + seq_len steps; obs is unrolled n further
+        with self._autocast():
+            with torch.no_grad():
+                q_t, _ = self._forward(self.target, b.obs, b.state)  # [L + n, B, A]
+            q, _ = self._forward(self.net, b.obs[:length], b.state)  # [L, B, A]
+        q_sa = q.float().gather(-1, b.actions.unsqueeze(-1)).squeeze(-1)
+        index = b.next_index.unsqueeze(-1).expand(-1, -1, q_t.shape[-1])
+        q_next = q_t.gather(0, index).float()  # Q_target at step t + m of each step t
+        a_next = next_actions(
+            q_next,
+            cfg.algorithm,
+            epsilon=epsilon,
+            generator=self.gen,
+            stored=b.next_actions,
+            stored_valid=b.next_valid,
+            rule=cfg.sarsa_next_action,
+        )
+        # y = R + γ^m (1 - terminal) Q_target(s_{t+m}, a'), the loss only where b.mask
+        y = td_targets(q_next, a_next, rewards=b.rewards, terminated=b.terminated, gamma=b.discount)
+        return TDTerms(td_loss(q_sa, y, mask=b.mask, kind=cfg.loss), q_sa, q_next, y)
+
+    def td_terms(self, batch: Batch | SequenceBatch, epsilon: float) -> TDTerms:
+        """The loss of a replay batch: ``memory`` decides only how it is unrolled."""
+        if isinstance(batch, SequenceBatch):
+            return self.sequence_loss(batch, epsilon)
+        return self.transition_loss(batch, epsilon)
 
     def update(self, batch: Batch | SequenceBatch, epsilon: float) -> dict[str, float]:
         """One gradient step; returns what it measured by name: ``loss`` and ``q_mean`` (the
         mean Q of the taken actions)."""
-        b = _to_device(batch, self.device)
-        q_sa, q_next, mask = self.q_values(b)
-        y = self.td_target(q_next, b, epsilon)
-        loss = td_loss(q_sa, y, mask, self.cfg.loss)
+        loss, q_sa, _, _ = self.td_terms(_to_device(batch, self.device), epsilon)
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         if self.cfg.grad_clip > 0:

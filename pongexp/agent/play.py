@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from pongexp.agent.env import Acting
+from pongexp.agent.actor import Actor, LSTMState
 from pongexp.agent.movie import Movie
 from pongexp.agent.nets import HIDDEN
 
@@ -65,11 +65,15 @@ def play(
     changes = np.zeros(n, dtype=np.int64)
     counts: np.ndarray | None = None
     previous = np.full(n, -1)  # compared only within a game (never at its first step)
-    rng = np.random.default_rng(seed)
+    rng = np.random.default_rng(seed)  # exploration's, when epsilon > 0
     frames = env.reset(seed=seed)
-    acting = Acting(n, frame_stack, env.frame_shape)
-    h = torch.zeros(1, n, HIDDEN)
-    c = torch.zeros(1, n, HIDDEN)
+    actor = Actor(n, frame_stack, env.frame_shape, hidden=HIDDEN)  # h, c: zeros without memory
+
+    def q_of(obs: torch.Tensor, state: LSTMState | None) -> tuple[torch.Tensor, LSTMState]:
+        assert state is not None
+        q, h, c = policy(obs, *state)
+        return q, (h, c)
+
     ret = np.zeros(n)
     screen = env.screen() if record else None
     movie = None
@@ -78,14 +82,8 @@ def play(
         movie.add(screen.reset(seed), frames[0])
     with torch.inference_mode():
         while any(len(r) < q for r, q in zip(results, quota, strict=True)):
-            stack = acting.observe(frames)
-            first, has_action = acting.first, acting.has_action
-            h, c = acting.carry((h, c))
-            q, h, c = policy(torch.from_numpy(stack), h, c)
-            chosen = q.argmax(1).numpy()
-            if epsilon > 0:
-                explore = rng.random(n) < epsilon
-                chosen[explore] = rng.integers(0, q.shape[1], int(explore.sum()))
+            chosen, q = actor.act(frames, q_of, epsilon, rng)
+            first, has_action = actor.first, actor.has_action
             if counts is None:
                 counts = np.zeros((n, q.shape[1]), dtype=np.int64)
             # has_action is False on the step after a game's end: it does not act (autoreset)
@@ -97,7 +95,7 @@ def play(
             if movie is not None and not results[0]:  # game 0 is still on
                 _film(screen, movie, int(chosen[0]), frames[0], float(rew[0]))
             ret += rew * has_action
-            done = acting.advance(term, trunc)
+            done = actor.advance(term, trunc)
             for e in np.flatnonzero(done):
                 if len(results[e]) < quota[e]:
                     results[e].append(float(ret[e]))

@@ -119,23 +119,21 @@ def run_worker(
             trial.set_user_attr("empty", True)
             raise optuna.TrialPruned()
         claim(trial)
-        on_episode = ProgressAttr(trial, PROGRESS_EVERY_S)
+        progress = ProgressAttr(trial, PROGRESS_EVERY_S)
 
         try:  # its config or its store: the reason --status shows
             cfg = make_config(json.loads(attrs["config"]))
             if threads:
                 cfg = cfg.replace(torch_threads=threads)
             tracker = RunTracker(cfg, uri, extra_tags={"pongexp.trial": trial.number})
-            runner = Runner(
-                cfg, tracker, on_resume=on_episode.write, progress=False, on_episode=on_episode
-            )
-            on_episode.watch(runner.trainer)
+            runner = Runner(cfg, tracker, progress=False, callbacks=[progress])
+            progress.watch(runner.trainer)
         except Exception as e:
             trial.set_user_attr("error", failure_reason(e))
             raise
         result = run_cell(trial, runner)
         trial.set_user_attr("run_id", result.run_id)
-        on_episode.write(result.episodes or cfg.episodes, result.rewards)
+        progress.write(result.episodes or cfg.episodes, result.rewards)
         value = recent_mean(result.rewards, VALUE_EPISODES)
         return value if math.isfinite(value) else 0.0
 

@@ -17,6 +17,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
+from pongexp.agent.callbacks import Callbacks
 from pongexp.campaign import workqueue
 from pongexp.campaign.storage import check_storage, open_storage, resolve_storage
 from pongexp.config import ConfigError
@@ -110,12 +111,12 @@ def minutes_left(deadline: float | None) -> list[str]:
     return ["--stop-after", f"{max(0.0, deadline - time.time()) / 60.0:.4f}"]
 
 
-class ProgressAttr:
-    """``on_episode`` hook that keeps a running trial's ``progress`` attribute (as ``grid
-    --status`` and ``tune`` show it) at most every ``every_s`` seconds, so the storage is not
-    written at every episode: episodes so far and the smoothed reward; once ``watch`` gave it
-    the run's trainer, also its agent steps (and budget), steps/s since the last write and
-    last evaluation."""
+class ProgressAttr(Callbacks):
+    """Keeps a running trial's ``progress`` attribute (as ``grid --status`` and ``tune`` show
+    it) at most every ``every_s`` seconds, so the storage is not written at every episode:
+    episodes so far and the smoothed reward; once ``watch`` gave it the run's trainer, also
+    its agent steps (and budget), steps/s since the last write and last evaluation. Written
+    at once when the run resumes."""
 
     def __init__(self, trial, every_s: float):
         self.trial, self.every_s, self.last = trial, every_s, -math.inf  # the first: now
@@ -126,7 +127,10 @@ class ProgressAttr:
         """Write ``trainer``'s agent steps, rate and evaluations with each progress."""
         self.trainer = trainer
 
-    def __call__(self, index: int, rewards: list[float]) -> None:
+    def on_resume(self, episodes: int, rewards: list[float]) -> None:
+        self.write(episodes, rewards)
+
+    def on_episode(self, index: int, rewards: list[float]) -> None:
         if time.monotonic() - self.last > self.every_s:
             self.last = time.monotonic()
             self.write(index + 1, rewards)
@@ -136,7 +140,7 @@ class ProgressAttr:
         ewma = round(value, 2) if math.isfinite(value) else 0.0
         progress: dict[str, Any] = {"episode": episodes, "ewma": ewma}
         if self.trainer is not None:
-            now, steps = time.monotonic(), int(self.trainer.steps)
+            now, steps = time.monotonic(), int(self.trainer.agent.steps)
             progress |= {"steps": steps, "total_steps": int(self.trainer.cfg.total_steps)}
             if self.written is not None and now > self.written[0] and steps >= self.written[1]:
                 progress["steps_per_s"] = round(

@@ -5,7 +5,8 @@ A run's checkpoints live in its artifacts as ``checkpoints/ckpt-NNNNNN.pt`` plus
 the file, so a kill during a save leaves the pointer on the previous complete checkpoint. Both
 are untrusted input when read: the pointer may only name a ``ckpt-*.pt`` file the run holds,
 and a checkpoint is loaded with ``torch.load(weights_only=True)`` and must hold every part of
-the training state, written by this version for the same config.
+the training state (``agent.state.TrainingState``), written by a version this code reads for
+the same config.
 """
 
 from __future__ import annotations
@@ -16,41 +17,42 @@ import logging
 import os
 import re
 import tempfile
+from dataclasses import is_dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, get_origin, get_type_hints
 
+from pongexp.agent.state import Counters, RngStates, TrainingState, part_keys
 from pongexp.config import is_count, is_real
 from pongexp.tracking.store import TrackingError, first_line
 from pongexp.tracking.untrusted import read_json
 
-VERSION = 1
+VERSION = 2  # 1: before the schema followed TrainingState (best, evals could be absent)
+READABLE_VERSIONS = (1, VERSION)
 FOLDER = "checkpoints"
 POINTER = "latest.json"
 CKPT_FILE = re.compile(r"ckpt-[0-9]{1,12}\.pt")
 MAX_POINTER_BYTES = 64 * 1024
 EPISODE_METRIC = "episode_reward"  # one record per episode, logged with its checkpoint
-# the training state a checkpoint holds (the agent's state_dict and the run's pending
-# metrics), each part's type
-TRAINING_STATE = {
+
+
+def _part_type(hint: Any) -> type:
+    """The type a part of TrainingState has in the file (its dataclasses are dicts there)."""
+    if isinstance(hint, type) and is_dataclass(hint):
+        return dict
+    return get_origin(hint) or hint
+
+
+# the parts of a checkpoint and each part's type: TrainingState's fields between the version
+# and config it was written for and the run's metrics not yet logged
+TRAINING_STATE: dict[str, type] = {
     "version": int,
     "config_hash": str,
-    "net": dict,
-    "target": dict,
-    "opt": dict,
-    "counters": dict,
-    "rng": dict,
-    "replay": dict,
-    "rewards": list,
+    **{name: _part_type(hint) for name, hint in get_type_hints(TrainingState).items()},
     "pending": list,
-    "best": dict,
-    "evals": list,
 }
-PARTS = {
-    "counters": ("steps", "episodes", "updates", "wall_seconds", "update_credit", "next_sync"),
-    "rng": ("numpy", "torch", "learner"),
-}
-# absent from checkpoints written before register = "best" / before the evaluation curve
-OPTIONAL = ("best", "evals")
+PARTS = {"counters": part_keys(Counters), "rng": part_keys(RngStates)}
+# absent from version-1 checkpoints written before register = "best" / the evaluation curve
+OPTIONAL_IN_V1 = ("best", "evals")
 
 log = logging.getLogger(__name__)
 
@@ -64,14 +66,12 @@ def checkpoint_name(episodes: int) -> str:
     return f"ckpt-{episodes:06d}.pt"
 
 
-def training_state(config_hash: str, **parts: Any) -> dict:
-    """The checkpoint of a run with config ``config_hash``: ``parts`` are the training state
-    (every key of TRAINING_STATE but version and config_hash), checked against the schema."""
-    state = check_training_state({"version": VERSION, "config_hash": config_hash, **parts})
-    extra = sorted(set(state) - set(TRAINING_STATE))
-    if extra:
-        raise ValueError(f"training state has no part {extra[0]!r} (add it to TRAINING_STATE)")
-    return state
+def training_state(config_hash: str, state: TrainingState, pending: list) -> dict:
+    """The checkpoint of a run with config ``config_hash``: the training state and the metric
+    records not yet logged (as plain lists), checked against the schema."""
+    records = [list(r) for r in pending]
+    data = {"version": VERSION, "config_hash": config_hash, **state.to_dict(), "pending": records}
+    return check_training_state(data)
 
 
 def check_training_state(data: dict, name: str = "") -> dict:
@@ -79,7 +79,7 @@ def check_training_state(data: dict, name: str = "") -> dict:
     CheckpointError naming the first part missing (e.g. a checkpoint without ``replay``)."""
     for key, kind in TRAINING_STATE.items():
         if key not in data:
-            if key in OPTIONAL:
+            if key in OPTIONAL_IN_V1 and data.get("version") == 1:
                 continue
             raise CheckpointError(f"checkpoint {name!r} has no {key!r} (incomplete or foreign)")
         if not isinstance(data[key], kind) or isinstance(data[key], bool):
@@ -278,6 +278,8 @@ def load(client, run_id: str, config_hash: str | None = None) -> dict | None:
         if not Path(path).resolve().is_relative_to(Path(tmp).resolve()):  # pragma: no cover
             raise CheckpointError(f"checkpoint {name!r} was not read from the run")
         state = check_training_state(read_checkpoint(path, meta["sha256"]), name)
-    if state["version"] != VERSION or (config_hash and state["config_hash"] != config_hash):
+    if state["version"] not in READABLE_VERSIONS or (
+        config_hash and state["config_hash"] != config_hash
+    ):
         raise CheckpointError("checkpoint was written by another config or version")
     return state

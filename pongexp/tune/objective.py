@@ -4,6 +4,7 @@ of a trial that cannot give a value."""
 
 from __future__ import annotations
 
+from pongexp.agent.callbacks import Callbacks
 from pongexp.config import RunConfig
 from pongexp.runtime import StopTraining
 from pongexp.stats import recent_mean
@@ -11,8 +12,8 @@ from pongexp.tracking.store import TAG
 from pongexp.tune.config import TuneSpec
 
 
-class Reporter:
-    """The trial's pruning hooks (``Trainer(on_episode=..., on_eval=...)``): report the
+class Reporter(Callbacks):
+    """The trial's pruning callbacks: report the
     objective's intermediate value and prune. ``train_reward`` and ``eval`` report the
     training curve every ``report_every`` episodes (step = episode index), ``eval_curve`` its
     value so far at each evaluation (step = agent step, as ``eval_step`` aligns it)."""

@@ -21,6 +21,7 @@ import queue
 from dataclasses import dataclass
 from typing import Any
 
+from pongexp.agent.callbacks import Callbacks
 from pongexp.campaign.workers import STOP_GRACE_S, failure_reason
 from pongexp.config import RunConfig
 from pongexp.runtime import StopTraining, Terminated, TrainingDiverged, stop_signals
@@ -69,7 +70,7 @@ class _Attrs:
         self.messages.put(("attr", self.index, (key, value)))
 
 
-class _ChildReporter:
+class _ChildReporter(Callbacks):
     """A child's ``Reporter``: sends its curve points to the worker and stops when the worker
     pruned the trial (the shared stop step) or is gone."""
 

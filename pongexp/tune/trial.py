@@ -126,8 +126,8 @@ def _value_of_finished_run(trainer, tracker: RunTracker, spec: TuneSpec) -> floa
     state = checkpoint.load(tracker.client, tracker.run_id, tracker.cfg.config_hash)
     if state is None:
         raise NoResult("the finished run has no checkpoint to evaluate")
-    trainer.net.load_state_dict(state["net"])
-    return evaluate_net(trainer.net, trainer.cfg, spec.eval_games, spec.eval_seed)
+    trainer.agent.net.load_state_dict(state["net"])
+    return evaluate_net(trainer.agent.net, trainer.cfg, spec.eval_games, spec.eval_seed)
 
 
 def _train_seed(trial, spec: TuneSpec, cfg: RunConfig, tracker: TrialTracker, reporter):
@@ -140,19 +140,7 @@ def _train_seed(trial, spec: TuneSpec, cfg: RunConfig, tracker: TrialTracker, re
     from pongexp.runner import Runner
 
     progress = ProgressAttr(trial, PROGRESS_EVERY_S)
-
-    def on_episode(index: int, rewards: list[float]) -> None:
-        progress(index, rewards)
-        reporter.on_episode(index, rewards)
-
-    runner = Runner(
-        cfg,
-        tracker,
-        on_resume=progress.write,
-        progress=False,
-        on_episode=on_episode,
-        on_eval=reporter.on_eval,
-    )
+    runner = Runner(cfg, tracker, progress=False, callbacks=[progress, reporter])
     trainer = runner.trainer
     progress.watch(trainer)
     trained = False
@@ -162,7 +150,7 @@ def _train_seed(trial, spec: TuneSpec, cfg: RunConfig, tracker: TrialTracker, re
         if result.status == "skipped":
             value = _value_of_finished_run(trainer, tracker, spec)
         elif spec.objective == "eval":
-            value = evaluate_net(trainer.net, cfg, spec.eval_games, spec.eval_seed)
+            value = evaluate_net(trainer.agent.net, cfg, spec.eval_games, spec.eval_seed)
         elif spec.objective == "eval_curve":
             value = curve_value(result.evals)
         else:
