@@ -85,11 +85,11 @@ def render_text() -> str:
 HEADER = """\
 # Configuration
 
-Every field of a run (`RunConfig`, `pongexp/config/run.py`), with its default (the paper's
-setting), the values it accepts and its unit. A study file's `[run]` table sets any of them,
-`[grid]` makes any of them an axis (a list of values), and `--set key=value` overrides one on
-the command line; a value outside its range is a one-line error naming the key. `pongexp
-config` prints the same list.
+Every field of a run (`RunConfig`, its fields in `pongexp/config/run.py`), with its default
+(the paper's setting), the values it accepts and its unit. A study file's `[run]` table sets
+any of them, `[grid]` makes any of them an axis (a list of values), and `--set key=value`
+overrides one on the command line; a value outside its range is a one-line error naming the
+key. `pongexp config` prints the same list.
 
 This page is generated: `pongexp config --markdown > docs/configuration.md`.
 

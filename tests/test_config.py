@@ -92,6 +92,19 @@ def test_config_hash_ignores_bookkeeping_only():
     assert dataclasses.replace(a, lr=3e-4).config_hash != a.config_hash
 
 
+def test_replace_checks_like_make_config_and_keeps_the_class():
+    @dataclasses.dataclass(frozen=True)
+    class Kept(RunConfig):
+        pass
+
+    cfg = Kept(**dataclasses.asdict(make_config({"seed": 3})))
+    copy = cfg.replace(lr=1)
+    assert type(copy) is Kept and copy.lr == 1.0 and copy.seed == 3
+    for bad in ({"lr": -1.0}, {"no_such_knob": 1}, {"eps_end": 0.5, "eps_start": 0.1}):
+        with pytest.raises(ConfigError):
+            cfg.replace(**bad)
+
+
 def test_a_runs_logged_params_read_back_as_its_config():
     from pongexp.config import config_from_params
 

@@ -8,8 +8,9 @@ A study file (TOML) has three tables:
 
 Every error is a ``ConfigError`` whose message is one line naming the key.
 
-``run`` holds ``RunConfig`` and its fields, ``values`` the checks of their values, ``study`` the
-study files; import from ``pongexp.config``.
+``run`` holds the fields (``RunFields``), ``values`` the checks of their values and
+``RunConfig``, ``study`` the study files; each imports only those before it. Import from
+``pongexp.config``.
 """
 
 from pongexp.config.run import (
@@ -19,12 +20,12 @@ from pongexp.config.run import (
     MAX_SEED,
     METHODS,
     ConfigError,
-    RunConfig,
     method_label,
 )
 from pongexp.config.study import MAX_CELLS, StudyConfig, load_study
 from pongexp.config.values import (
     STUDY_NAME,
+    RunConfig,
     check_study_name,
     config_from_params,
     is_count,

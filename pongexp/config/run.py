@@ -1,5 +1,6 @@
-"""A run's configuration: ``RunConfig`` (every knob of one training run, the paper's defaults,
-each field's meaning, unit and range in its metadata), ``FIELDS`` and ``ConfigError``."""
+"""A run's fields: ``RunFields`` (every knob of one training run, the paper's defaults, each
+field's meaning, unit and range in its metadata), ``FIELDS`` and ``ConfigError``. ``RunConfig``
+(these fields with a checked ``replace``) is in ``values``, beside the checks it calls."""
 
 from __future__ import annotations
 
@@ -43,9 +44,10 @@ MAX_THREADS = 1024  # torch takes a C int, then starts that many threads at its 
 
 
 @dataclass(frozen=True)
-class RunConfig:
+class RunFields:
     """Every knob of one training run; the defaults are the paper's settings. Each field's
-    metadata holds its meaning, unit and range (``_doc``, ``_range``, ``_choice``)."""
+    metadata holds its meaning, unit and range (``_doc``, ``_range``, ``_choice``). Unchecked:
+    ``make_config`` builds a checked ``RunConfig``."""
 
     # identity of the cell
     study: str = field(
@@ -365,16 +367,8 @@ class RunConfig:
         """Every field as an MLflow param."""
         return {k: str(v) for k, v in dataclasses.asdict(self).items()}
 
-    def replace(self, **changes: Any) -> RunConfig:
-        """A validated copy with ``changes`` applied, of the same class (a tuning trial's
-        config stays one, keeping its own cell keys)."""
-        from pongexp.config.values import make_config  # values imports this module
 
-        checked = make_config({**dataclasses.asdict(self), **changes})
-        return dataclasses.replace(self, **dataclasses.asdict(checked))
-
-
-FIELDS = {f.name: f for f in fields(RunConfig)}
+FIELDS = {f.name: f for f in fields(RunFields)}
 
 
 def method_label(algorithm: str, memory: str) -> str:

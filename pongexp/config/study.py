@@ -10,8 +10,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from pongexp.config.run import FIELDS, ConfigError, RunConfig
-from pongexp.config.values import check_study_name, make_config
+from pongexp.config.run import FIELDS, ConfigError
+from pongexp.config.values import RunConfig, check_study_name, make_config
 
 
 @dataclass(frozen=True)

@@ -1,15 +1,18 @@
 """Checking config values: each field's type and range, the study name, the values that
-cannot run together; ``make_config``, ``config_from_params`` and ``parse_override``."""
+cannot run together; ``RunConfig`` (``RunFields`` with a checked ``replace``),
+``make_config``, ``config_from_params`` and ``parse_override``."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import re
 import sys
 import tomllib
-from typing import Any
+from dataclasses import dataclass
+from typing import Any, Self
 
-from pongexp.config.run import FIELDS, MAX_SEED, ConfigError, RunConfig
+from pongexp.config.run import FIELDS, MAX_SEED, ConfigError, RunFields
 
 
 def is_int(x: Any) -> bool:
@@ -91,6 +94,18 @@ def _check_runnable(cfg: RunConfig) -> None:
         return
     if cfg.game not in get_all_rom_ids():
         raise ConfigError(f"game: {cfg.game!r} is not an ALE game (e.g. pong, breakout)")
+
+
+@dataclass(frozen=True)
+class RunConfig(RunFields):
+    """A run's configuration: its fields (``RunFields``) and ``replace``, which checks the
+    copy as ``make_config`` checks a new one."""
+
+    def replace(self, **changes: Any) -> Self:
+        """A checked copy with ``changes`` applied, of the same class (a tuning trial's config
+        stays one, keeping its own cell keys)."""
+        checked = make_config({**dataclasses.asdict(self), **changes})
+        return dataclasses.replace(self, **dataclasses.asdict(checked))
 
 
 def make_config(values: dict[str, Any]) -> RunConfig:
