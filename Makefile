@@ -85,6 +85,7 @@ lint: setup
 	$(BIN)/ruff check pongexp tests
 	$(BIN)/ruff format --check pongexp tests
 	$(BIN)/lint-imports
+	$(BIN)/mypy
 
 # the suite runs in two processes (pytest-xdist; a module whose fixture is costly stays on one
 # of them: loadgroup); PYTEST_ARGS="" runs it in one
@@ -93,4 +94,4 @@ test: lint
 	$(BIN)/pytest -q $(PYTEST_ARGS)
 
 clean:
-	rm -rf $(VENV) .pytest_cache .ruff_cache
+	rm -rf $(VENV) .pytest_cache .ruff_cache .mypy_cache

@@ -143,7 +143,8 @@ def config_from_params(params: dict[str, str], keys: tuple[str, ...]) -> RunConf
     for key in keys:
         if key not in params:
             continue
-        text, want = params[key], type(FIELDS[key].default)
+        text = params[key]
+        want: type[Any] = type(FIELDS[key].default)  # every field has a default
         try:
             if want is bool:
                 if text not in ("True", "False"):
