@@ -6,7 +6,8 @@ A study file (TOML) has three tables:
     [run]    lr = 1e-4 ...             # base RunConfig values (paper defaults otherwise)
     [grid]   algorithm = ["dqn", ...]  # axes: any RunConfig field given as a list
 
-Every error is a ``ConfigError`` whose message is one line naming the key.
+Every error is a ``ConfigError`` whose message is one line naming the key. A field of choices
+has a ``Literal`` type (``Algorithm``, ``Memory``, ``Precision``, ...) that lists them.
 
 ``run`` holds the fields (``RunFields``), ``values`` the checks of their values and
 ``RunConfig``, ``study`` the study files; each imports only those before it. Import from
@@ -19,7 +20,14 @@ from pongexp.config.run import (
     MAX_REPLAY,
     MAX_SEED,
     METHODS,
+    Algorithm,
     ConfigError,
+    Device,
+    Loss,
+    Memory,
+    Precision,
+    Register,
+    SarsaNextAction,
     method_label,
 )
 from pongexp.config.study import MAX_CELLS, StudyConfig, load_study
@@ -44,8 +52,15 @@ __all__ = [
     "MAX_SEED",
     "METHODS",
     "STUDY_NAME",
+    "Algorithm",
     "ConfigError",
+    "Device",
+    "Loss",
+    "Memory",
+    "Precision",
+    "Register",
     "RunConfig",
+    "SarsaNextAction",
     "StudyConfig",
     "check_study_name",
     "config_from_params",

@@ -9,7 +9,7 @@ import hashlib
 import json
 import math
 from dataclasses import dataclass, field, fields
-from typing import Any
+from typing import Any, Literal, get_args
 
 
 class ConfigError(ValueError):
@@ -22,8 +22,19 @@ def _doc(doc: str, unit: str = "", values: str = "") -> dict[str, Any]:
     return {"doc": doc, "unit": unit, "values": values}
 
 
-def _choice(*options: str, doc: str = "") -> dict[str, Any]:
-    return {"choices": options, **_doc(doc)}
+def _choice(kind: object, doc: str) -> dict[str, Any]:
+    """A choice field's values: those of its ``Literal`` type ``kind``, in their order."""
+    return {"choices": get_args(kind), **_doc(doc)}
+
+
+# the values of each choice field as a type, so that mypy checks what is compared or passed
+Algorithm = Literal["dqn", "sarsa"]
+Memory = Literal["none", "lstm"]
+Loss = Literal["mse", "huber"]
+SarsaNextAction = Literal["epsilon_greedy", "stored"]
+Device = Literal["auto", "cpu", "cuda"]
+Precision = Literal["fp32", "bf16", "auto"]
+Register = Literal["final", "best"]
 
 
 def _range(
@@ -58,19 +69,15 @@ class RunFields:
             values="letters, digits, _ . - (at most 100)",
         ),
     )
-    algorithm: str = field(
+    algorithm: Algorithm = field(
         default="dqn",
         metadata=_choice(
-            "dqn",
-            "sarsa",
-            doc="the bootstrap action a′ of the TD target: argmax (DQN) or Deep SARSA's",
+            Algorithm, "the bootstrap action a′ of the TD target: argmax (DQN) or Deep SARSA's"
         ),
     )
-    memory: str = field(
+    memory: Memory = field(
         default="none",
-        metadata=_choice(
-            "none", "lstm", doc="the network's core: FC-256 or LSTM-256 (replay of sequences)"
-        ),
+        metadata=_choice(Memory, "the network's core: FC-256 or LSTM-256 (replay of sequences)"),
     )
     seed: int = field(
         default=0,
@@ -172,9 +179,8 @@ class RunFields:
     lr: float = field(
         default=1e-4, metadata=_range(0.0, 1.0, lo_open=True, doc="Adam's learning rate")
     )
-    loss: str = field(
-        default="mse",
-        metadata=_choice("mse", "huber", doc="TD loss: squared error (the paper) or Huber"),
+    loss: Loss = field(
+        default="mse", metadata=_choice(Loss, "TD loss: squared error (the paper) or Huber")
     )
     batch_size: int = field(
         default=128,
@@ -213,12 +219,11 @@ class RunFields:
             unit="agent steps",
         ),
     )
-    sarsa_next_action: str = field(
+    sarsa_next_action: SarsaNextAction = field(
         default="epsilon_greedy",
         metadata=_choice(
-            "epsilon_greedy",
-            "stored",
-            doc="Deep SARSA's a′: ε-greedy at update time (the paper) or the action taken in s′",
+            SarsaNextAction,
+            "Deep SARSA's a′: ε-greedy at update time (the paper) or the action taken in s′",
         ),
     )
     grad_clip: float = field(
@@ -258,19 +263,15 @@ class RunFields:
     )
 
     # compute
-    device: str = field(
+    device: Device = field(
         default="auto",
-        metadata=_choice(
-            "auto", "cpu", "cuda", doc="where torch runs (auto: CUDA if torch sees a GPU)"
-        ),
+        metadata=_choice(Device, "where torch runs (auto: CUDA if torch sees a GPU)"),
     )
-    precision: str = field(
+    precision: Precision = field(
         default="fp32",
         metadata=_choice(
-            "fp32",
-            "bf16",
-            "auto",
-            doc="bf16 autocast or fp32; auto: bf16 where the hardware does it (AMX, "
+            Precision,
+            "bf16 autocast or fp32; auto: bf16 where the hardware does it (AMX, "
             "AVX512-BF16, CUDA), fp32 elsewhere",
         ),
     )
@@ -328,12 +329,10 @@ class RunFields:
         default=8,
         metadata=_range(1, 1000, doc="greedy games per evaluation during training", unit="games"),
     )
-    register: str = field(
+    register: Register = field(
         default="final",
         metadata=_choice(
-            "final",
-            "best",
-            doc="the net registered: the final one (the paper) or the best-evaluated snapshot",
+            Register, "the net registered: the final one (the paper) or the best-evaluated snapshot"
         ),
     )
 
@@ -378,9 +377,7 @@ def method_label(algorithm: str, memory: str) -> str:
 
 
 # every method the config allows (algorithm × memory), in the order of its choices
-METHODS = [
-    (algorithm, memory)
-    for algorithm in FIELDS["algorithm"].metadata["choices"]
-    for memory in FIELDS["memory"].metadata["choices"]
+METHODS: list[tuple[Algorithm, Memory]] = [
+    (algorithm, memory) for algorithm in get_args(Algorithm) for memory in get_args(Memory)
 ]
 LABELS = {method: method_label(*method) for method in METHODS}
