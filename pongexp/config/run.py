@@ -54,11 +54,11 @@ MAX_ALE_INT = 2**31 - 1  # ALE takes its settings (frames per episode, no-ops) a
 MAX_THREADS = 1024  # torch takes a C int, then starts that many threads at its first matmul
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class RunFields:
-    """Every knob of one training run; the defaults are the paper's settings. Each field's
-    metadata holds its meaning, unit and range (``_doc``, ``_range``, ``_choice``). Unchecked:
-    ``make_config`` builds a checked ``RunConfig``."""
+    """Every knob of one training run, each given by name; the defaults are the paper's
+    settings. Each field's metadata holds its meaning, unit and range (``_doc``, ``_range``,
+    ``_choice``). Unchecked: ``make_config`` builds a checked ``RunConfig``."""
 
     # identity of the cell
     study: str = field(

@@ -14,9 +14,9 @@ from pongexp.config.run import FIELDS, ConfigError
 from pongexp.config.values import RunConfig, check_study_name, make_config
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class StudyConfig:
-    """A study: a name, the base run values and the grid axes."""
+    """A study: a name, the base run values and the grid axes (each given by name)."""
 
     name: str
     base: dict[str, Any]
@@ -99,7 +99,9 @@ def load_study(path: str | Path) -> StudyConfig:
     cells = math.prod(len(v) for v in axes.values())
     if cells > MAX_CELLS:
         raise ConfigError(f"grid: {cells:,} cells; a study has at most {MAX_CELLS:,}")
-    study = StudyConfig(name, base, axes, dict(data.get("tune", {})), str(p))
+    study = StudyConfig(
+        name=name, base=base, axes=axes, tune=dict(data.get("tune", {})), path=str(p)
+    )
     make_config({**base, "study": name})  # base values alone must be valid
     seen: set[str] = set()
     for cell in study.cells():  # every cell must be valid, and come once

@@ -94,7 +94,7 @@ def plan_check(
     default = {k: getattr(run, k) for k in best.params}
     axes = {"algorithm": [algorithm], "memory": [memory], "seed": list(seeds)}
     studies = {
-        arm: StudyConfig(f"{study.name}-check-{arm}", {**base, **values}, axes, {}, "")
+        arm: StudyConfig(name=f"{study.name}-check-{arm}", base={**base, **values}, axes=axes)
         for arm, values in (("default", {}), ("tuned", best.params))
     }
     for s in studies.values():
