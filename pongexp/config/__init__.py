@@ -6,10 +6,12 @@ A study file (TOML) has three tables:
     [run]    lr = 1e-4 ...             # base RunConfig values (paper defaults otherwise)
     [grid]   algorithm = ["dqn", ...]  # axes: any RunConfig field given as a list
 
-Every error is a ``ConfigError`` whose message is one line naming the key.
+Every error is a ``ConfigError`` whose message is one line naming the key. A field of choices
+has a ``Literal`` type (``Algorithm``, ``Memory``, ``Precision``, ...) that lists them.
 
-``run`` holds ``RunConfig`` and its fields, ``values`` the checks of their values, ``study`` the
-study files; import from ``pongexp.config``.
+``run`` holds the fields (``RunFields``), ``values`` the checks of their values and
+``RunConfig``, ``study`` the study files; each imports only those before it. Import from
+``pongexp.config``.
 """
 
 from pongexp.config.run import (
@@ -18,13 +20,20 @@ from pongexp.config.run import (
     MAX_REPLAY,
     MAX_SEED,
     METHODS,
+    Algorithm,
     ConfigError,
-    RunConfig,
+    Device,
+    Loss,
+    Memory,
+    Precision,
+    Register,
+    SarsaNextAction,
     method_label,
 )
 from pongexp.config.study import MAX_CELLS, StudyConfig, load_study
 from pongexp.config.values import (
     STUDY_NAME,
+    RunConfig,
     check_study_name,
     config_from_params,
     is_count,
@@ -43,8 +52,15 @@ __all__ = [
     "MAX_SEED",
     "METHODS",
     "STUDY_NAME",
+    "Algorithm",
     "ConfigError",
+    "Device",
+    "Loss",
+    "Memory",
+    "Precision",
+    "Register",
     "RunConfig",
+    "SarsaNextAction",
     "StudyConfig",
     "check_study_name",
     "config_from_params",

@@ -1,5 +1,6 @@
-"""A run's configuration: ``RunConfig`` (every knob of one training run, the paper's defaults,
-each field's meaning, unit and range in its metadata), ``FIELDS`` and ``ConfigError``."""
+"""A run's fields: ``RunFields`` (every knob of one training run, the paper's defaults, each
+field's meaning, unit and range in its metadata), ``FIELDS`` and ``ConfigError``. ``RunConfig``
+(these fields with a checked ``replace``) is in ``values``, beside the checks it calls."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ import hashlib
 import json
 import math
 from dataclasses import dataclass, field, fields
-from typing import Any
+from typing import Any, Literal, get_args
 
 
 class ConfigError(ValueError):
@@ -21,8 +22,19 @@ def _doc(doc: str, unit: str = "", values: str = "") -> dict[str, Any]:
     return {"doc": doc, "unit": unit, "values": values}
 
 
-def _choice(*options: str, doc: str = "") -> dict[str, Any]:
-    return {"choices": options, **_doc(doc)}
+def _choice(kind: object, doc: str) -> dict[str, Any]:
+    """A choice field's values: those of its ``Literal`` type ``kind``, in their order."""
+    return {"choices": get_args(kind), **_doc(doc)}
+
+
+# the values of each choice field as a type, so that mypy checks what is compared or passed
+Algorithm = Literal["dqn", "sarsa"]
+Memory = Literal["none", "lstm"]
+Loss = Literal["mse", "huber"]
+SarsaNextAction = Literal["epsilon_greedy", "stored"]
+Device = Literal["auto", "cpu", "cuda"]
+Precision = Literal["fp32", "bf16", "auto"]
+Register = Literal["final", "best"]
 
 
 def _range(
@@ -42,10 +54,11 @@ MAX_ALE_INT = 2**31 - 1  # ALE takes its settings (frames per episode, no-ops) a
 MAX_THREADS = 1024  # torch takes a C int, then starts that many threads at its first matmul
 
 
-@dataclass(frozen=True)
-class RunConfig:
-    """Every knob of one training run; the defaults are the paper's settings. Each field's
-    metadata holds its meaning, unit and range (``_doc``, ``_range``, ``_choice``)."""
+@dataclass(frozen=True, kw_only=True)
+class RunFields:
+    """Every knob of one training run, each given by name; the defaults are the paper's
+    settings. Each field's metadata holds its meaning, unit and range (``_doc``, ``_range``,
+    ``_choice``). Unchecked: ``make_config`` builds a checked ``RunConfig``."""
 
     # identity of the cell
     study: str = field(
@@ -56,19 +69,15 @@ class RunConfig:
             values="letters, digits, _ . - (at most 100)",
         ),
     )
-    algorithm: str = field(
+    algorithm: Algorithm = field(
         default="dqn",
         metadata=_choice(
-            "dqn",
-            "sarsa",
-            doc="the bootstrap action a′ of the TD target: argmax (DQN) or Deep SARSA's",
+            Algorithm, "the bootstrap action a′ of the TD target: argmax (DQN) or Deep SARSA's"
         ),
     )
-    memory: str = field(
+    memory: Memory = field(
         default="none",
-        metadata=_choice(
-            "none", "lstm", doc="the network's core: FC-256 or LSTM-256 (replay of sequences)"
-        ),
+        metadata=_choice(Memory, "the network's core: FC-256 or LSTM-256 (replay of sequences)"),
     )
     seed: int = field(
         default=0,
@@ -170,9 +179,8 @@ class RunConfig:
     lr: float = field(
         default=1e-4, metadata=_range(0.0, 1.0, lo_open=True, doc="Adam's learning rate")
     )
-    loss: str = field(
-        default="mse",
-        metadata=_choice("mse", "huber", doc="TD loss: squared error (the paper) or Huber"),
+    loss: Loss = field(
+        default="mse", metadata=_choice(Loss, "TD loss: squared error (the paper) or Huber")
     )
     batch_size: int = field(
         default=128,
@@ -211,12 +219,11 @@ class RunConfig:
             unit="agent steps",
         ),
     )
-    sarsa_next_action: str = field(
+    sarsa_next_action: SarsaNextAction = field(
         default="epsilon_greedy",
         metadata=_choice(
-            "epsilon_greedy",
-            "stored",
-            doc="Deep SARSA's a′: ε-greedy at update time (the paper) or the action taken in s′",
+            SarsaNextAction,
+            "Deep SARSA's a′: ε-greedy at update time (the paper) or the action taken in s′",
         ),
     )
     grad_clip: float = field(
@@ -256,19 +263,15 @@ class RunConfig:
     )
 
     # compute
-    device: str = field(
+    device: Device = field(
         default="auto",
-        metadata=_choice(
-            "auto", "cpu", "cuda", doc="where torch runs (auto: CUDA if torch sees a GPU)"
-        ),
+        metadata=_choice(Device, "where torch runs (auto: CUDA if torch sees a GPU)"),
     )
-    precision: str = field(
+    precision: Precision = field(
         default="fp32",
         metadata=_choice(
-            "fp32",
-            "bf16",
-            "auto",
-            doc="bf16 autocast or fp32; auto: bf16 where the hardware does it (AMX, "
+            Precision,
+            "bf16 autocast or fp32; auto: bf16 where the hardware does it (AMX, "
             "AVX512-BF16, CUDA), fp32 elsewhere",
         ),
     )
@@ -326,12 +329,10 @@ class RunConfig:
         default=8,
         metadata=_range(1, 1000, doc="greedy games per evaluation during training", unit="games"),
     )
-    register: str = field(
+    register: Register = field(
         default="final",
         metadata=_choice(
-            "final",
-            "best",
-            doc="the net registered: the final one (the paper) or the best-evaluated snapshot",
+            Register, "the net registered: the final one (the paper) or the best-evaluated snapshot"
         ),
     )
 
@@ -365,16 +366,8 @@ class RunConfig:
         """Every field as an MLflow param."""
         return {k: str(v) for k, v in dataclasses.asdict(self).items()}
 
-    def replace(self, **changes: Any) -> RunConfig:
-        """A validated copy with ``changes`` applied, of the same class (a tuning trial's
-        config stays one, keeping its own cell keys)."""
-        from pongexp.config.values import make_config  # values imports this module
 
-        checked = make_config({**dataclasses.asdict(self), **changes})
-        return dataclasses.replace(self, **dataclasses.asdict(checked))
-
-
-FIELDS = {f.name: f for f in fields(RunConfig)}
+FIELDS = {f.name: f for f in fields(RunFields)}
 
 
 def method_label(algorithm: str, memory: str) -> str:
@@ -384,9 +377,7 @@ def method_label(algorithm: str, memory: str) -> str:
 
 
 # every method the config allows (algorithm × memory), in the order of its choices
-METHODS = [
-    (algorithm, memory)
-    for algorithm in FIELDS["algorithm"].metadata["choices"]
-    for memory in FIELDS["memory"].metadata["choices"]
+METHODS: list[tuple[Algorithm, Memory]] = [
+    (algorithm, memory) for algorithm in get_args(Algorithm) for memory in get_args(Memory)
 ]
 LABELS = {method: method_label(*method) for method in METHODS}
