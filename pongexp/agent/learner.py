@@ -7,7 +7,8 @@ how a batch is unrolled (``transition_loss`` vs ``sequence_loss``).
 from __future__ import annotations
 
 import contextlib
-from typing import NamedTuple
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -99,7 +100,7 @@ class Learner:
         self.opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, fused=True)
         self.gen = torch.Generator().manual_seed(cfg.seed + 1)
         self.updates = 0
-        self._compiled: dict[torch.nn.Module, torch.nn.Module] = {}
+        self._compiled: dict[torch.nn.Module, Callable[..., Any]] = {}
         self.sync_target()
 
     def sync_target(self) -> None:

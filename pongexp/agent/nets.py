@@ -42,7 +42,7 @@ class QNetwork(nn.Module):
 
     def __init__(self, obs_shape: tuple[int, int, int], n_actions: int, memory: str = "none"):
         super().__init__()
-        self.obs_shape = tuple(obs_shape)
+        self.obs_shape = (int(obs_shape[0]), int(obs_shape[1]), int(obs_shape[2]))
         self.n_actions = n_actions
         self.memory = memory
         self.torso = conv_torso(obs_shape[0])

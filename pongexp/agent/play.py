@@ -102,7 +102,7 @@ def play(
                     played[e].append((int(steps[e]), int(changes[e]), counts[e].copy()))
                 ret[e] = 0.0
                 steps[e], changes[e], counts[e] = 0, 0, 0
-    if screen is not None:
+    if screen is not None and movie is not None:
         screen.close()
         movie.finish()
     ordered = [results[g % n][g // n] for g in range(games)]

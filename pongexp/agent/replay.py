@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
@@ -252,7 +253,7 @@ class ReplayBuffer:
     def state_dict(self) -> dict:
         """Tensors and plain values only, so ``torch.load(weights_only=True)`` reads it."""
         names = self._ARRAYS + (("h", "c") if self.hidden_size else ())
-        out = {n: torch.from_numpy(getattr(self, n).copy()) for n in names}
+        out: dict[str, Any] = {n: torch.from_numpy(getattr(self, n).copy()) for n in names}
         out["t"] = self.t
         out["rng"] = json.dumps(self.rng.bit_generator.state)
         return out
