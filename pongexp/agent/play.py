@@ -38,6 +38,55 @@ class ActionStats:
         return self.counts.sum(0) / max(int(self.counts.sum()), 1)
 
 
+class _Games:
+    """The games of ``play`` as they end: game ``g`` is played by env ``g % n``, so which
+    games are kept does not depend on how long they last (no bias to short games). Each env
+    keeps its games' rewards and action statistics."""
+
+    def __init__(self, n: int, games: int, n_actions: int):
+        self.n, self.games = n, games
+        self.quota = [len(range(e, games, n)) for e in range(n)]
+        self.rewards: list[list[float]] = [[] for _ in range(n)]
+        self.played: list[list[tuple[int, int, np.ndarray]]] = [[] for _ in range(n)]
+        self.ret = np.zeros(n)
+        self.steps = np.zeros(n, dtype=np.int64)
+        self.changes = np.zeros(n, dtype=np.int64)
+        self.counts = np.zeros((n, n_actions), dtype=np.int64)
+        self.previous = np.full(n, -1)  # compared only within a game (never at its first step)
+
+    def left(self) -> bool:
+        return any(len(r) < q for r, q in zip(self.rewards, self.quota, strict=True))
+
+    def acted(self, chosen: np.ndarray, first: np.ndarray, has_action: np.ndarray) -> None:
+        """Count this step's actions; on the step after a game's end no game acts there."""
+        self.changes += has_action & ~first & (chosen != self.previous)
+        self.steps += has_action
+        self.counts[np.flatnonzero(has_action), chosen[has_action]] += 1
+        self.previous = chosen
+
+    def rewarded(self, rewards: np.ndarray, has_action: np.ndarray, done: np.ndarray) -> None:
+        """Add this step's rewards; keep the games that ended, up to each env's quota."""
+        self.ret += rewards * has_action
+        for e in np.flatnonzero(done):
+            if len(self.rewards[e]) < self.quota[e]:
+                self.rewards[e].append(float(self.ret[e]))
+                self.played[e].append(
+                    (int(self.steps[e]), int(self.changes[e]), self.counts[e].copy())
+                )
+            self.ret[e] = 0.0
+            self.steps[e], self.changes[e], self.counts[e] = 0, 0, 0
+
+    def in_order(self, actions: ActionStats | None) -> np.ndarray:
+        """The rewards in game order; ``actions`` filled with the games' statistics."""
+        n, order = self.n, range(self.games)
+        if actions is not None:
+            games = [self.played[g % n][g // n] for g in order]
+            actions.steps = np.array([p[0] for p in games])
+            actions.changes = np.array([p[1] for p in games])
+            actions.counts = np.array([p[2] for p in games])
+        return np.array([self.rewards[g % n][g // n] for g in order])
+
+
 def play(
     policy,
     env,
@@ -51,20 +100,13 @@ def play(
     """Play ``games`` games; returns (rewards in game order, game 0's ``Movie`` if ``record``).
 
     ``policy(obs[B,K,H,W] uint8, h, c) -> (q, h, c)`` is an ``ExportedPolicy`` (a registered
-    model loads as one, ``registry.load_policy``). Game ``g`` is played by env ``g % num_envs``, so
-    which games are kept does not depend on how long they last (no bias to short games).
+    model loads as one, ``registry.load_policy``). Game ``g`` is played by env ``g % num_envs``.
     An ``ActionStats`` passed as ``actions`` is filled with the games' action statistics.
     ``record`` films game 0 on the env's ``screen()`` twin (a ``PongScreen``), given the same
     seed and actions: what the agent sees, the actions and the random streams are unchanged.
     """
     n = env.num_envs
-    quota = np.array([len(range(e, games, n)) for e in range(n)])
-    results: list[list[float]] = [[] for _ in range(n)]
-    played: list[list[tuple[int, int, np.ndarray]]] = [[] for _ in range(n)]
-    steps = np.zeros(n, dtype=np.int64)
-    changes = np.zeros(n, dtype=np.int64)
-    counts: np.ndarray | None = None
-    previous = np.full(n, -1)  # compared only within a game (never at its first step)
+    played = _Games(n, games, env.n_actions)
     rng = np.random.default_rng(seed)  # exploration's, when epsilon > 0
     frames = env.reset(seed=seed)
     actor = Actor(n, frame_stack, env.frame_shape, hidden=HIDDEN)  # h, c: zeros without memory
@@ -74,44 +116,24 @@ def play(
         q, h, c = policy(obs, *state)
         return q, (h, c)
 
-    ret = np.zeros(n)
     screen = env.screen() if record else None
     movie = None
     if screen is not None:
         movie = Movie(screen.step_ms)
         movie.add(screen.reset(seed), frames[0])
     with torch.inference_mode():
-        while any(len(r) < q for r, q in zip(results, quota, strict=True)):
-            chosen, q = actor.act(frames, q_of, epsilon, rng)
-            first, has_action = actor.first, actor.has_action
-            if counts is None:
-                counts = np.zeros((n, q.shape[1]), dtype=np.int64)
-            # has_action is False on the step after a game's end: it does not act (autoreset)
-            changes += has_action & ~first & (chosen != previous)
-            steps += has_action
-            counts[np.flatnonzero(has_action), chosen[has_action]] += 1
-            previous = chosen
+        while played.left():
+            chosen, _ = actor.act(frames, q_of, epsilon, rng)
+            has_action = actor.has_action
+            played.acted(chosen, actor.first, has_action)
             frames, rew, term, trunc = env.step(chosen)
-            if movie is not None and not results[0]:  # game 0 is still on
+            if movie is not None and not played.rewards[0]:  # game 0 is still on
                 _film(screen, movie, int(chosen[0]), frames[0], float(rew[0]))
-            ret += rew * has_action
-            done = actor.advance(term, trunc)
-            for e in np.flatnonzero(done):
-                if len(results[e]) < quota[e]:
-                    results[e].append(float(ret[e]))
-                    played[e].append((int(steps[e]), int(changes[e]), counts[e].copy()))
-                ret[e] = 0.0
-                steps[e], changes[e], counts[e] = 0, 0, 0
+            played.rewarded(rew, has_action, actor.advance(term, trunc))
     if screen is not None and movie is not None:
         screen.close()
         movie.finish()
-    ordered = [results[g % n][g // n] for g in range(games)]
-    if actions is not None:
-        games_played = [played[g % n][g // n] for g in range(games)]
-        actions.steps = np.array([p[0] for p in games_played])
-        actions.changes = np.array([p[1] for p in games_played])
-        actions.counts = np.array([p[2] for p in games_played])
-    return np.array(ordered), movie
+    return played.in_order(actions), movie
 
 
 def _film(screen, movie: Movie, action: int, view: np.ndarray, reward: float) -> None:
