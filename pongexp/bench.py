@@ -74,12 +74,12 @@ def bench_acting(cfg, num_envs: int, seconds: float) -> float:
     frames = env.reset(seed=0)
     rng = np.random.default_rng(0)
     learner = Learner(
-        cfg, net, QNetwork(net.obs_shape, env.n_actions, cfg.memory), torch.device("cpu")
+        cfg, net, QNetwork(net.obs_shape, env.n_actions, cfg.memory), device=torch.device("cpu")
     )
 
     def step():
         nonlocal frames
-        actions, _ = actor.act(frames, learner.acting_q, 0.1, rng)
+        actions, _ = actor.act(frames, learner.acting_q, epsilon=0.1, rng=rng)
         frames, _, term, trunc = env.step(actions)
         actor.advance(term, trunc)
 
@@ -92,7 +92,7 @@ def bench_forward(cfg, num_envs: int, seconds: float) -> float:
     """Forward passes/s of the acting network on ``num_envs`` stacked observations."""
     shape = (cfg.frame_stack, *PongVecEnv.frame_shape)
     net = QNetwork(shape, 6, cfg.memory)
-    learner = Learner(cfg, net, QNetwork(shape, 6, cfg.memory), torch.device("cpu"))
+    learner = Learner(cfg, net, QNetwork(shape, 6, cfg.memory), device=torch.device("cpu"))
     obs = torch.randint(0, 255, (num_envs, *shape), dtype=torch.uint8)
     state = net.initial_state(num_envs) if net.recurrent else None
 
@@ -106,9 +106,11 @@ def bench_updates(cfg, memory: str, precision: str, seconds: float) -> float:
     cfg = with_memory(cfg, memory).replace(precision=precision)
     shape = (cfg.frame_stack, 80, 64)
     net, tgt = QNetwork(shape, 6, memory), QNetwork(shape, 6, memory)
-    learner = Learner(cfg, net, tgt, torch.device("cpu"))
+    learner = Learner(cfg, net, tgt, device=torch.device("cpu"))
     n = 4
-    buf = ReplayBuffer(n, 4000, (80, 64), cfg.frame_stack, HIDDEN if net.recurrent else 0)
+    buf = ReplayBuffer(
+        n, 4000, (80, 64), cfg.frame_stack, hidden_size=HIDDEN if net.recurrent else 0
+    )
     rng = np.random.default_rng(0)
     for i in range(4000 // n):
         frames = rng.integers(0, 255, (n, 80, 64), dtype=np.uint8)
@@ -116,12 +118,12 @@ def bench_updates(cfg, memory: str, precision: str, seconds: float) -> float:
         st = (np.zeros((n, HIDDEN), np.float32),) * 2 if net.recurrent else None
         buf.add(
             frames,
-            first,
-            rng.integers(0, 6, n),
-            np.zeros(n),
-            np.zeros(n, bool),
-            np.ones(n, bool),
-            st,
+            first=first,
+            actions=rng.integers(0, 6, n),
+            rewards=np.zeros(n),
+            terminated=np.zeros(n, bool),
+            has_action=np.ones(n, bool),
+            state=st,
         )
 
     def upd():

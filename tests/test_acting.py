@@ -28,7 +28,7 @@ def test_an_episode_end_is_followed_by_a_step_without_action_then_a_first_frame(
     ends = [(False, False), (True, False), (False, True), (False, False), (False, False)]
     seen, stacks = [], []
     for step, (end0, end1) in enumerate(ends):
-        actions, _ = actor.act(_frames(step), _stack_q(stacks), 0.0, rng)
+        actions, _ = actor.act(_frames(step), _stack_q(stacks), epsilon=0.0, rng=rng)
         assert actions.tolist() == [1, 1]  # greedy at ε = 0
         seen.append((actor.first.tolist(), actor.has_action.tolist()))
         done = actor.advance(np.array([end0, False]), np.array([False, end1]))
@@ -46,9 +46,9 @@ def test_an_episode_end_is_followed_by_a_step_without_action_then_a_first_frame(
 def test_a_step_without_action_that_reports_an_end_ends_nothing():
     actor = Actor(1, 2, (1, 1))
     rng = np.random.default_rng(0)
-    actor.act(np.zeros((1, 1, 1), np.uint8), _stack_q([]), 0.0, rng)
+    actor.act(np.zeros((1, 1, 1), np.uint8), _stack_q([]), epsilon=0.0, rng=rng)
     assert actor.advance(np.array([True]), np.array([False])).tolist() == [True]
-    actor.act(np.zeros((1, 1, 1), np.uint8), _stack_q([]), 0.0, rng)
+    actor.act(np.zeros((1, 1, 1), np.uint8), _stack_q([]), epsilon=0.0, rng=rng)
     # the autoreset step: whatever it reports, no episode of ours ended on it
     assert actor.advance(np.array([True]), np.array([True])).tolist() == [False]
 
@@ -63,7 +63,7 @@ def test_the_lstm_state_is_carried_and_zeroed_at_each_first_frame_and_stored_as_
     rng = np.random.default_rng(0)
     entered = []
     for step, end0 in enumerate([False, True, False, False]):
-        actor.act(_frames(step), counting, 0.0, rng)
+        actor.act(_frames(step), counting, epsilon=0.0, rng=rng)
         h, c = actor.stored_state()
         entered.append((h[:, 0].tolist(), c[:, 0].tolist()))
         actor.advance(np.array([end0, False]), np.array([False, False]))
@@ -76,10 +76,12 @@ def test_the_lstm_state_is_carried_and_zeroed_at_each_first_frame_and_stored_as_
 def test_epsilon_one_picks_uniform_actions_from_the_actors_generator():
     actor = Actor(2, 1, (1, 1))
     picks = [
-        actor.act(_frames(0), _stack_q([]), 1.0, np.random.default_rng(7))[0].tolist()
+        actor.act(_frames(0), _stack_q([]), epsilon=1.0, rng=np.random.default_rng(7))[0].tolist()
         for _ in range(2)
     ]
     assert picks[0] == picks[1]  # the same generator state, the same choice
     rng = np.random.default_rng(0)
-    drawn = np.concatenate([actor.act(_frames(0), _stack_q([]), 1.0, rng)[0] for _ in range(600)])
+    drawn = np.concatenate(
+        [actor.act(_frames(0), _stack_q([]), epsilon=1.0, rng=rng)[0] for _ in range(600)]
+    )
     assert np.bincount(drawn, minlength=3).min() > 330  # 400 of 1,200 each expected

@@ -87,7 +87,7 @@ class EntryValues(torch.nn.Module):
 def test_sequence_targets_bootstrap_n_steps_ahead_from_the_target_net():
     cfg = make_config({"memory": "lstm", "n_step": 2, "gamma": 0.5, "seq_len": 3, "burn_in": 0})
     net = QNetwork((1, 36, 36), 6, "lstm")
-    learner = Learner(cfg, net, QNetwork((1, 36, 36), 6, "lstm"), torch.device("cpu"))
+    learner = Learner(cfg, net, QNetwork((1, 36, 36), 6, "lstm"), device=torch.device("cpu"))
     learner.target = EntryValues()
     buf = ReplayBuffer(1, 100, (36, 36), 1, hidden_size=256, seed=0)
     episodes_with_known_ends(buf, (36, 36))
@@ -103,10 +103,10 @@ def test_sequence_targets_bootstrap_n_steps_ahead_from_the_target_net():
 def test_epsilon_greedy_keeps_greedy_at_0_is_uniform_at_1_and_leaves_its_input():
     rng = np.random.default_rng(0)
     greedy = np.full(6000, 2)
-    assert (epsilon_greedy(greedy, 0.0, rng, 6) == 2).all()
-    counts = np.bincount(epsilon_greedy(greedy, 1.0, rng, 6), minlength=6)
+    assert (epsilon_greedy(greedy, eps=0.0, rng=rng, n_actions=6) == 2).all()
+    counts = np.bincount(epsilon_greedy(greedy, eps=1.0, rng=rng, n_actions=6), minlength=6)
     assert counts.min() > 850 and counts.max() < 1150  # 1000 each expected
-    changed = (epsilon_greedy(greedy, 0.3, rng, 6) != 2).mean()
+    changed = (epsilon_greedy(greedy, eps=0.3, rng=rng, n_actions=6) != 2).mean()
     assert abs(changed - 0.3 * 5 / 6) < 0.02  # a random pick may repeat the greedy action
     assert (greedy == 2).all()
 
@@ -119,7 +119,7 @@ def _one_update_and_sync(memory: str, compiled: bool):
         {"memory": memory, "compile": compiled, "n_step": 2, "seq_len": 3, "burn_in": 1}
     )
     net = QNetwork((1, 36, 36), 6, memory)
-    learner = Learner(cfg, net, QNetwork((1, 36, 36), 6, memory), torch.device("cpu"))
+    learner = Learner(cfg, net, QNetwork((1, 36, 36), 6, memory), device=torch.device("cpu"))
     buf = ReplayBuffer(1, 100, (36, 36), 1, hidden_size=256 if memory == "lstm" else 0, seed=0)
     episodes_with_known_ends(buf, (36, 36))
     if memory == "lstm":
@@ -174,7 +174,7 @@ def _first_loss(precision: str) -> float:
     torch.manual_seed(0)
     cfg = make_config({"precision": precision, "n_step": 2})
     net = QNetwork((1, 36, 36), 6, "none")
-    learner = Learner(cfg, net, QNetwork((1, 36, 36), 6, "none"), torch.device("cpu"))
+    learner = Learner(cfg, net, QNetwork((1, 36, 36), 6, "none"), device=torch.device("cpu"))
     buf = ReplayBuffer(1, 100, (36, 36), 1, seed=0)
     episodes_with_known_ends(buf, (36, 36))
     return learner.update(buf.sample(8, n_step=2, gamma=0.5), epsilon=0.0)["loss"]

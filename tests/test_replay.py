@@ -45,7 +45,15 @@ def fill(buf, lengths, hidden=0):
             code = (ep * 1000 + st).astype(np.float32)
             h = np.repeat(code[:, None], hidden, 1) * (~first)[:, None]
             state = (h, -h)
-        buf.add(frames, first, actions, rewards, last & has, has, state)
+        buf.add(
+            frames,
+            first=first,
+            actions=actions,
+            rewards=rewards,
+            terminated=last & has,
+            has_action=has,
+            state=state,
+        )
     return steps
 
 
@@ -108,7 +116,7 @@ def test_sequences_respect_episodes_and_use_the_stored_state(burn_in):
     seq_len = 5
     buf = ReplayBuffer(2, 10_000, (2, 2), K, hidden_size=3, seed=2)
     fill(buf, [[3, 9, 2, 12, 5, 8], [1, 7, 6, 1, 10, 4]], hidden=3)
-    b = buf.sample_sequences(3000, burn_in, seq_len)
+    b = buf.sample_sequences(3000, burn_in=burn_in, seq_len=seq_len)
     L = burn_in + seq_len
     assert b.obs.shape[:2] == (L + 1, 3000) and b.mask.shape == (L, 3000)
     g, ep, st = decode(b.obs.numpy()[..., -1, :, :][:, :, None])  # newest frame per step
@@ -170,15 +178,23 @@ def test_n_step_return_of_a_truncated_episode_bootstraps_from_its_last_observati
     # episode 0: three steps with rewards 1, 2, 4, cut by the time limit (never terminal),
     # its last observation (no action), then episode 1 with rewards 100, 100, ...
     for i, (r, first, has) in enumerate([(1, t, t), (2, f, t), (4, f, t), (0, f, f)]):
-        buf.add(np.full((1, 2, 2), i, np.uint8), first, np.array([i]), np.array([r]), f, has)
+        frame = np.full((1, 2, 2), i, np.uint8)
+        buf.add(
+            frame,
+            first=first,
+            actions=np.array([i]),
+            rewards=np.array([r]),
+            terminated=f,
+            has_action=has,
+        )
     for i in range(6):
         buf.add(
             np.full((1, 2, 2), 10 + i, np.uint8),
-            t if i == 0 else f,
-            np.array([0]),
-            np.array([100.0]),
-            f,
-            t,
+            first=t if i == 0 else f,
+            actions=np.array([0]),
+            rewards=np.array([100.0]),
+            terminated=f,
+            has_action=t,
         )
     b = buf.sample(400, n_step=3, gamma=0.5)
     start = b.obs.numpy()[:, 0, 0, 0]
@@ -212,7 +228,15 @@ def test_can_sample_says_exactly_when_an_n_step_transition_or_a_sequence_exists(
                     draw()
         frames = np.zeros((2, 2, 2), np.uint8)
         acts, rew = np.zeros(2, np.int64), np.zeros(2, np.float32)
-        buf.add(frames, np.full(2, t == 0), acts, rew, np.zeros(2, bool), np.ones(2, bool), (z, z))
+        buf.add(
+            frames,
+            first=np.full(2, t == 0),
+            actions=acts,
+            rewards=rew,
+            terminated=np.zeros(2, bool),
+            has_action=np.ones(2, bool),
+            state=(z, z),
+        )
 
 
 @pytest.mark.parametrize("memory, n_step", [("none", 10), ("lstm", 1)])
@@ -247,7 +271,12 @@ def episodes_with_known_ends(buf, shape=(2, 2)):
     plan += [(1, t if i == 0 else f, t, f) for i in range(12)]
     for i, (r, first, has, term) in enumerate(plan):
         buf.add(
-            np.full((1, *shape), i, np.uint8), first, np.array([i % 6]), np.array([r]), term, has
+            np.full((1, *shape), i, np.uint8),
+            first=first,
+            actions=np.array([i % 6]),
+            rewards=np.array([r]),
+            terminated=term,
+            has_action=has,
         )
 
 
@@ -288,7 +317,7 @@ def test_n_step_sequences_match_hand_computed_targets_at_terminal_truncated_and_
 def test_sequences_with_one_step_bootstrap_from_the_next_step():
     buf = ReplayBuffer(2, 10_000, (2, 2), K, hidden_size=3, seed=2)
     fill(buf, [[3, 9, 2, 12, 5, 8], [1, 7, 6, 1, 10, 4]], hidden=3)
-    b = buf.sample_sequences(500, 2, 5, n_step=1, gamma=0.9)
+    b = buf.sample_sequences(500, burn_in=2, seq_len=5, n_step=1, gamma=0.9)
     assert b.obs.shape[0] == 2 + 5 + 1
     assert (b.next_index.numpy() == np.arange(7)[:, None] + 1).all()
     assert torch.allclose(b.discount, torch.full((7, 500), 0.9))

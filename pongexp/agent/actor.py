@@ -22,7 +22,7 @@ QFunction = Callable[[torch.Tensor, LSTMState | None], tuple[torch.Tensor, LSTMS
 
 
 def epsilon_greedy(
-    greedy: np.ndarray, eps: float, rng: np.random.Generator, n_actions: int
+    greedy: np.ndarray, *, eps: float, rng: np.random.Generator, n_actions: int
 ) -> np.ndarray:
     """``greedy`` with each entry replaced, with probability ``eps``, by a uniform action."""
     explore = rng.random(len(greedy)) < eps
@@ -78,7 +78,7 @@ class Actor:
         self.state_in: LSTMState | None = None
 
     def act(
-        self, frames: np.ndarray, q_of: QFunction, epsilon: float, rng: np.random.Generator
+        self, frames: np.ndarray, q_of: QFunction, *, epsilon: float, rng: np.random.Generator
     ) -> tuple[np.ndarray, torch.Tensor]:
         """The actions for this step's ``frames`` (ε-greedy over ``q_of``'s Q-values, drawn
         from ``rng``) and the Q-values; ``first`` and ``has_action`` describe this step until
@@ -87,7 +87,7 @@ class Actor:
         self.state_in = self._carried(self.state)
         q, self.state = q_of(torch.from_numpy(stack).to(self.device), self.state_in)
         greedy = q.argmax(-1).cpu().numpy()
-        return epsilon_greedy(greedy, epsilon, rng, q.shape[-1]), q
+        return epsilon_greedy(greedy, eps=epsilon, rng=rng, n_actions=q.shape[-1]), q
 
     def stored_state(self) -> tuple[np.ndarray, np.ndarray] | None:
         """The LSTM state that entered the last step, [B, hidden] each, as replay stores it."""

@@ -36,7 +36,11 @@ def sample_batch(buffer: ReplayBuffer, cfg: RunConfig) -> Batch | SequenceBatch:
     sequences with burn-in for an LSTM (``batch_size`` counts loss-bearing steps)."""
     if cfg.memory == "lstm":
         return buffer.sample_sequences(
-            max(1, cfg.batch_size // cfg.seq_len), cfg.burn_in, cfg.seq_len, cfg.n_step, cfg.gamma
+            max(1, cfg.batch_size // cfg.seq_len),
+            burn_in=cfg.burn_in,
+            seq_len=cfg.seq_len,
+            n_step=cfg.n_step,
+            gamma=cfg.gamma,
         )
     return buffer.sample(cfg.batch_size, cfg.n_step, cfg.gamma)
 
@@ -53,7 +57,7 @@ class Agent:
         obs_shape = (cfg.frame_stack, *env.frame_shape)
         self.net = QNetwork(obs_shape, env.n_actions, cfg.memory).to(self.device)
         self.target = QNetwork(obs_shape, env.n_actions, cfg.memory).to(self.device)
-        self.learner = Learner(cfg, self.net, self.target, self.device)
+        self.learner = Learner(cfg, self.net, self.target, device=self.device)
         if cfg.precision == "bf16" and not native_bf16(self.device):
             print(
                 f"pongexp: warning: precision bf16 on a {self.device.type.upper()} without bf16 "
@@ -63,7 +67,12 @@ class Agent:
             )
         self.hidden = HIDDEN if self.net.recurrent else 0
         self.buffer = ReplayBuffer(
-            env.num_envs, cfg.replay_size, env.frame_shape, cfg.frame_stack, self.hidden, cfg.seed
+            env.num_envs,
+            cfg.replay_size,
+            env.frame_shape,
+            cfg.frame_stack,
+            hidden_size=self.hidden,
+            seed=cfg.seed,
         )
         self.rng = np.random.default_rng(cfg.seed)  # acting's ε-greedy choices
         self.steps = 0  # agent steps: steps of games that took an action
@@ -94,17 +103,19 @@ class Agent:
         actor = self.actor
         assert actor is not None, "start() first"
         self.epsilon = epsilon_at(self.steps, self.cfg)
-        actions, _ = actor.act(self.frames, self.learner.acting_q, self.epsilon, self.rng)
+        actions, _ = actor.act(
+            self.frames, self.learner.acting_q, epsilon=self.epsilon, rng=self.rng
+        )
         frames, rewards, terminated, truncated = self.env.step(actions)
         acted = actor.has_action  # False on the step after a game's end (autoreset)
         self.buffer.add(
             self.frames,
-            actor.first,
-            actions,
-            rewards,
-            terminated & acted,
-            acted,
-            actor.stored_state(),
+            first=actor.first,
+            actions=actions,
+            rewards=rewards,
+            terminated=terminated & acted,
+            has_action=acted,
+            state=actor.stored_state(),
         )
         self.new_steps = int(acted.sum())
         self.steps += self.new_steps

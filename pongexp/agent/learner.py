@@ -92,7 +92,7 @@ class TDTerms(NamedTuple):
 class Learner:
     """Online and target nets, Adam, and one update step from a replay batch."""
 
-    def __init__(self, cfg: RunConfig, net: QNetwork, target: QNetwork, device: torch.device):
+    def __init__(self, cfg: RunConfig, net: QNetwork, target: QNetwork, *, device: torch.device):
         self.cfg = cfg
         self.net, self.target = net, target
         self.device = device

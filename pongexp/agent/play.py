@@ -91,6 +91,7 @@ def play(
     policy,
     env,
     games: int,
+    *,
     seed: int,
     frame_stack: int = 4,
     epsilon: float = 0.0,
@@ -123,7 +124,7 @@ def play(
         movie.add(screen.reset(seed), frames[0])
     with torch.inference_mode():
         while played.left():
-            chosen, _ = actor.act(frames, q_of, epsilon, rng)
+            chosen, _ = actor.act(frames, q_of, epsilon=epsilon, rng=rng)
             has_action = actor.has_action
             played.acted(chosen, actor.first, has_action)
             frames, rew, term, trunc = env.step(chosen)
@@ -177,7 +178,7 @@ def torch_threads_set(threads: int):
         torch.set_num_threads(before)
 
 
-def play_net(net, env, games: int, seed: int, torch_threads: int = EVAL_THREADS) -> np.ndarray:
+def play_net(net, env, games: int, *, seed: int, torch_threads: int = EVAL_THREADS) -> np.ndarray:
     """Rewards of ``games`` greedy games of a training ``QNetwork`` (a CPU fp32 copy plays)."""
     import copy
 
@@ -185,5 +186,5 @@ def play_net(net, env, games: int, seed: int, torch_threads: int = EVAL_THREADS)
 
     policy = ExportedPolicy(copy.deepcopy(net).cpu().float()).eval()
     with torch_threads_set(torch_threads):
-        rewards, _ = play(policy, env, games, seed, frame_stack=net.obs_shape[0])
+        rewards, _ = play(policy, env, games, seed=seed, frame_stack=net.obs_shape[0])
     return rewards

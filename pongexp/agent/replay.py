@@ -76,6 +76,7 @@ class ReplayBuffer:
         capacity: int,
         frame_shape: tuple[int, int],
         stack: int,
+        *,
         hidden_size: int = 0,
         seed: int = 0,
     ):
@@ -104,6 +105,7 @@ class ReplayBuffer:
     def add(
         self,
         frames: np.ndarray,
+        *,
         first: np.ndarray,
         actions: np.ndarray,
         rewards: np.ndarray,
@@ -213,7 +215,7 @@ class ReplayBuffer:
         )
 
     def sample_sequences(
-        self, n_seq: int, burn_in: int, seq_len: int, n_step: int = 1, gamma: float = 0.99
+        self, n_seq: int, *, burn_in: int, seq_len: int, n_step: int = 1, gamma: float = 0.99
     ) -> SequenceBatch:
         """``n_seq`` sequences of ``burn_in + seq_len`` steps (see the module docstring),
         unrolled ``n_step - 1`` steps further so that every step has its n-step target."""

@@ -183,7 +183,7 @@ class Trainer:
         if self._eval_env is None:  # made on first use, closed at the end of the loop
             self._eval_env = make_env(cfg.replace(num_envs=min(cfg.eval_games, 16)))
             self._made_eval_env = True
-        rewards = play_net(net, self._eval_env, cfg.eval_games, EVAL_SEED + cfg.seed)
+        rewards = play_net(net, self._eval_env, cfg.eval_games, seed=EVAL_SEED + cfg.seed)
         mean = float(rewards.mean())
         self.metrics += [
             MetricRecord("eval_reward_mean", mean, steps, ts),

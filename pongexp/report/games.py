@@ -68,8 +68,8 @@ def evaluate_model(
                 pol.module,
                 env,
                 min(keep or games, games),
-                seed,
-                frame_stack,
+                seed=seed,
+                frame_stack=frame_stack,
                 record=record,
                 actions=actions,
             )

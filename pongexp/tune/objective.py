@@ -77,6 +77,6 @@ def evaluate_net(net, cfg: RunConfig, games: int, seed: int) -> float:
 
     env = PongVecEnv(cfg, min(games, max(cfg.num_envs, 1)))
     try:
-        return float(play_net(net, env, games, seed).mean())
+        return float(play_net(net, env, games, seed=seed).mean())
     finally:
         env.close()
