@@ -6,7 +6,7 @@ from __future__ import annotations
 import subprocess
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from pongexp.config import LABELS, RunConfig
 from pongexp.tracking import cell_lock
@@ -24,6 +24,9 @@ from pongexp.tracking.store import (
 )
 from pongexp.tracking.store_setup import check_writable, init_store
 from pongexp.tracking.ui_views import write_methods_view
+
+# what a cell's run is when a process takes the cell: none yet, unfinished, or done
+CellRun = Literal["new", "resume", "finished"]
 
 
 def cell_tags(cfg: RunConfig) -> dict[str, str]:
@@ -122,7 +125,7 @@ class RunTracker:
             raise TrackingError(f"tracking store {self.uri!r}: {first_line(e)}") from None
         self.extra_tags = extra_tags or {}
         self.run_id: str = ""
-        self.status = "new"
+        self.status: CellRun = "new"
         self.started = False  # whether this process started (or resumed) the run
         self._found = None
         self._last_step: dict[str, int] = {}
@@ -130,7 +133,7 @@ class RunTracker:
         store = str(sqlite.resolve()) if sqlite is not None else self.uri
         self._lock = cell_lock.lock_path(store, cfg.study, cfg.cell_key)
 
-    def find(self) -> str:
+    def find(self) -> CellRun:
         """Take the cell (``cell_lock``: one process trains it at a time, CellBusy when
         another does) and look for its run, writing nothing. Returns "new", "resume" or
         "finished" (then the cell is let go at once)."""
