@@ -130,13 +130,7 @@ def test_tune_check_trains_both_arms_on_fresh_seeds_and_compares_their_tests(sto
     assert again.returncode == 0, again.stderr
     assert "all 2 cells are done" in again.stdout and "played" not in again.stdout
     assert pd.read_csv(out / "check.csv").equals(table)
-    # other seeds after a first check: their cells are trained, and only they are compared
-    other = [a if a != "7,8" else "9" for a in cmd]
-    res = subprocess.run(other, capture_output=True, text=True, timeout=600, env=env)
-    assert res.returncode == 0, res.stdout + res.stderr
-    assert "0 of 1 cells done" in res.stdout and "nothing to do" not in res.stdout
-    table = pd.read_csv(out / "check.csv")
-    assert sorted(zip(table.arm, table.seed, strict=True)) == [("default", 9), ("tuned", 9)]
+    # (a check on other seeds trains only its own cells: the grid's rule, tests/test_grid.py)
 
 
 @pytest.mark.parametrize(
