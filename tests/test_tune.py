@@ -383,8 +383,8 @@ def test_a_running_trial_shows_its_progress_and_last_reported_value(tmp_path):
     study = optuna.create_study(direction="maximize")  # a real in-memory study
     trial = study.ask({"lr": optuna.distributions.FloatDistribution(1e-5, 1e-3, log=True)})
     progress = ProgressAttr(trial, every_s=3600.0)
-    progress(0, [-21.0])  # the first episode is written at once
-    progress(1, [-21.0, -19.0])  # then nothing for an hour
+    progress.on_episode(0, [-21.0])  # the first episode is written at once
+    progress.on_episode(1, [-21.0, -19.0])  # then nothing for an hour
     assert study.trials[0].user_attrs["progress"] == {"episode": 1, "ewma": -21.0}
     trial.report(-20.5, step=150004)
     line = running_line(study.trials[0])
