@@ -47,9 +47,8 @@ class StudyConfig:
 MAX_CELLS = 10_000  # a grid larger than this is a typo, not a study
 
 
-def load_study(path: str | Path) -> StudyConfig:
-    """Load and validate a study TOML file."""
-    p = Path(path)
+def _read_tables(p: Path) -> dict[str, Any]:
+    """The tables of the study file ``p``: [study], [run], [grid] and [tune] at most."""
     if p.is_dir():
         raise ConfigError(f"study file {str(p)!r} is a folder, not a TOML file")
     if not p.is_file():
@@ -70,18 +69,26 @@ def load_study(path: str | Path) -> StudyConfig:
     for table in ("study", "run", "grid", "tune"):
         if not isinstance(data.get(table, {}), dict):
             raise ConfigError(f"{table}: expected a table [{table}], got {data[table]!r}")
-    unknown = set(data.get("study", {})) - {"name"}
+    return data
+
+
+def _study_name(table: dict[str, Any], p: Path) -> str:
+    """The ``[study]`` table's name, else the file's stem; checked as a study name."""
+    unknown = set(table) - {"name"}
     if unknown:
         raise ConfigError(f"study: unknown key {sorted(unknown)[0]!r} (a [study] table has name)")
-    name = data.get("study", {}).get("name", p.stem)
+    name = table.get("name", p.stem)
     if not isinstance(name, str) or not name:
         raise ConfigError("study.name: expected a non-empty string")
     check_study_name(name)
-    base = dict(data.get("run", {}))
-    if "study" in base:
-        raise ConfigError("run.study: a run's study is the file's [study] name")
+    return name
+
+
+def _grid_axes(grid: dict[str, Any], base: dict[str, Any]) -> dict[str, list[Any]]:
+    """The ``[grid]`` table's axes (a single value is an axis of one), each a RunConfig field
+    not set in ``base`` with distinct values; at most ``MAX_CELLS`` cells."""
     axes: dict[str, list[Any]] = {}
-    for key, values in data.get("grid", {}).items():
+    for key, values in grid.items():
         if key not in FIELDS:
             raise ConfigError(f"grid: unknown config key {key!r}")
         if key == "study":  # make_config would set every cell's study to the file's name
@@ -99,13 +106,30 @@ def load_study(path: str | Path) -> StudyConfig:
     cells = math.prod(len(v) for v in axes.values())
     if cells > MAX_CELLS:
         raise ConfigError(f"grid: {cells:,} cells; a study has at most {MAX_CELLS:,}")
+    return axes
+
+
+def _check_cells(study: StudyConfig) -> None:
+    """Every cell of ``study`` is a valid run, and comes once."""
+    seen: set[str] = set()
+    for cell in study.cells():
+        if cell.cell_key in seen:
+            raise ConfigError(f"grid: cell {cell.run_name} comes twice; a cell is run once")
+        seen.add(cell.cell_key)
+
+
+def load_study(path: str | Path) -> StudyConfig:
+    """Load and validate a study TOML file."""
+    p = Path(path)
+    data = _read_tables(p)
+    name = _study_name(data.get("study", {}), p)
+    base = dict(data.get("run", {}))
+    if "study" in base:
+        raise ConfigError("run.study: a run's study is the file's [study] name")
+    axes = _grid_axes(data.get("grid", {}), base)
     study = StudyConfig(
         name=name, base=base, axes=axes, tune=dict(data.get("tune", {})), path=str(p)
     )
     make_config({**base, "study": name})  # base values alone must be valid
-    seen: set[str] = set()
-    for cell in study.cells():  # every cell must be valid, and come once
-        if cell.cell_key in seen:
-            raise ConfigError(f"grid: cell {cell.run_name} comes twice; a cell is run once")
-        seen.add(cell.cell_key)
+    _check_cells(study)
     return study
