@@ -198,16 +198,16 @@ def _parse_dim(study: StudyConfig, name: str, raw: Any) -> ParamSpace:
     return ParamSpace(name, ftype.__name__, low, high, log, step)
 
 
-def parse_tune_table(study: StudyConfig) -> TuneSpec:
-    """Validate ``study.tune`` (the study file's ``[tune]`` table) into a TuneSpec.
+def _parse_space(study: StudyConfig, raw: Any) -> tuple[ParamSpace, ...]:
+    """``tune.space``: a table of dimensions, one per RunConfig field tuned."""
+    if not isinstance(raw, dict) or not raw:
+        raise ConfigError("tune.space: missing or empty (e.g. lr = { low = 1e-5, high = 1e-3 })")
+    return tuple(_parse_dim(study, name, v) for name, v in raw.items())
 
-    Every problem raises ConfigError with one line naming the key, before anything is run."""
-    raw = dict(study.tune)
-    if not raw:
-        raise ConfigError(f"tune: study {study.name!r} has no [tune] table (see studies/tune.toml)")
-    unknown = sorted(set(raw) - _KEYS)
-    if unknown:
-        raise ConfigError(f"tune.{unknown[0]}: unknown key")
+
+def _parse_settings(raw: dict[str, Any]) -> dict[str, Any]:
+    """The integer keys, the objective, the pruner and the seeds of ``raw``, as TuneSpec
+    arguments (``seeds`` sets ``seeds_per_trial``)."""
     kw: dict[str, Any] = {}
     for key, lo in _INT_KEYS.items():
         if key in raw:
@@ -228,32 +228,50 @@ def parse_tune_table(study: StudyConfig) -> TuneSpec:
                 f"{raw['seeds_per_trial']}; give one of them"
             )
         kw["seeds_per_trial"] = len(kw["seeds"])
-    methods = _parse_methods(study, raw.get("methods"))
+    return kw
+
+
+def _parse_budget(raw: dict[str, Any]) -> tuple[tuple[str, int], ...]:
+    """The per-trial ``episodes`` and ``total_steps`` that ``raw`` gives, as (key, value)."""
     budget = []
     for key in ("episodes", "total_steps"):
         if key in raw:
             if not is_int(raw[key]) or raw[key] < 0:
                 raise ConfigError(f"tune.{key}: expected an integer >= 0, got {raw[key]!r}")
             budget.append((key, raw[key]))
-    for algo, mem in methods:  # the trial budget must give a valid run for every method
+    return tuple(budget)
+
+
+def _check_trial_runs(
+    study: StudyConfig,
+    methods: tuple[tuple[str, str], ...],
+    *,
+    budget: tuple[tuple[str, int], ...],
+    objective: str | None,
+) -> None:
+    """The trial budget gives a valid run for every method, with evaluations during
+    training if the objective is ``eval_curve``."""
+    for algo, mem in methods:
         try:
             cfg = study.run_config({"algorithm": algo, "memory": mem, **dict(budget)})
         except ConfigError as e:
             raise _prefixed("tune", e) from None
-        if kw.get("objective") == "eval_curve" and not cfg.eval_every:
+        if objective == "eval_curve" and not cfg.eval_every:
             raise ConfigError(
                 "tune.objective: eval_curve needs evaluations during training "
                 "([run] eval_every > 0 and eval_games)"
             )
-    space_raw = raw.get("space")
-    if not isinstance(space_raw, dict) or not space_raw:
-        raise ConfigError("tune.space: missing or empty (e.g. lr = { low = 1e-5, high = 1e-3 })")
-    space = tuple(_parse_dim(study, name, v) for name, v in space_raw.items())
+
+
+def _parse_enqueue(
+    study: StudyConfig, raw: Any, space: tuple[ParamSpace, ...]
+) -> tuple[tuple[tuple[str, Any], ...], ...]:
+    """``tune.enqueue``: the points tried first, each a table of values inside ``space``."""
+    if not isinstance(raw, list):
+        raise ConfigError(f"tune.enqueue: expected a list of tables, got {raw!r}")
     names = {p.name for p in space}
     enqueue = []
-    if not isinstance(raw.get("enqueue", []), list):
-        raise ConfigError(f"tune.enqueue: expected a list of tables, got {raw['enqueue']!r}")
-    for i, item in enumerate(raw.get("enqueue", [])):
+    for i, item in enumerate(raw):
         if not isinstance(item, dict) or not item:
             raise ConfigError(f"tune.enqueue[{i}]: expected a table of parameter values")
         for name, value in item.items():
@@ -267,4 +285,23 @@ def parse_tune_table(study: StudyConfig) -> TuneSpec:
             except ConfigError as e:
                 raise _prefixed(f"tune.enqueue[{i}].{name}", e) from None
         enqueue.append(tuple(item.items()))
-    return TuneSpec(methods, space, budget=tuple(budget), enqueue=tuple(enqueue), **kw)
+    return tuple(enqueue)
+
+
+def parse_tune_table(study: StudyConfig) -> TuneSpec:
+    """Validate ``study.tune`` (the study file's ``[tune]`` table) into a TuneSpec.
+
+    Every problem raises ConfigError with one line naming the key, before anything is run."""
+    raw = dict(study.tune)
+    if not raw:
+        raise ConfigError(f"tune: study {study.name!r} has no [tune] table (see studies/tune.toml)")
+    unknown = sorted(set(raw) - _KEYS)
+    if unknown:
+        raise ConfigError(f"tune.{unknown[0]}: unknown key")
+    kw = _parse_settings(raw)
+    methods = _parse_methods(study, raw.get("methods"))
+    budget = _parse_budget(raw)
+    _check_trial_runs(study, methods, budget=budget, objective=kw.get("objective"))
+    space = _parse_space(study, raw.get("space"))
+    enqueue = _parse_enqueue(study, raw.get("enqueue", []), space)
+    return TuneSpec(methods, space, budget=budget, enqueue=enqueue, **kw)
