@@ -231,6 +231,64 @@ class _Seeds:
                     reason = f"the process of seed {self.seeds[i]} exited ({p.exitcode})"
                     self.outcomes[i] = ("error", ("RuntimeError", reason))
 
+    def collect(self, messages) -> None:
+        """Handle the children's ``messages`` until each has ended; on the way out (Ctrl-C
+        or SIGTERM included) every child still running is stopped."""
+        try:
+            with stop_signals():  # SIGTERM to the worker: its seeds stop, the trial re-queued
+                while len(self.outcomes) < len(self.procs):
+                    try:
+                        self.handle(*messages.get(timeout=POLL_S))
+                    except queue.Empty:
+                        self.check_dead()
+        except KeyboardInterrupt as e:
+            _stop(self.procs, forward=isinstance(e, Terminated))
+            raise
+        finally:
+            for p in self.procs:
+                p.join(5.0)  # each sent how it ended: it exits
+            _stop(self.procs)
+
+    def results(self, tracking_uri: str) -> list[SeedResult]:
+        """Each seed's result, once the seeds' curves are on the trial; raises as
+        ``train_seeds_at_once`` says when a seed failed or was interrupted, or when pruned."""
+        import optuna
+
+        from pongexp.tune.objective import NoResult
+
+        outcomes, reporter = self.outcomes, self.reporter
+        curves = {
+            str(seed): sorted(c.items())
+            for seed, c in zip(self.seeds, reporter.curves, strict=True)
+        }
+        self.trial.set_user_attr("seed_curves", curves)
+        errors = [p for kind, p in outcomes.values() if kind == "error"]
+        if errors:
+            name, reason = errors[0]
+            self.trial.set_user_attr("error", reason)
+            error = {"TrainingDiverged": TrainingDiverged, "NoResult": NoResult}.get(name)
+            raise (error or RuntimeError)(reason)
+        if any(kind == "interrupted" for kind, _ in outcomes.values()):
+            raise KeyboardInterrupt
+        if reporter.pruned_at is not None:
+            client = mlflow_client(tracking_uri)
+            for kind, payload in outcomes.values():
+                if kind == "done":
+                    _mark_pruned(client, payload["run_id"], reporter.unit, reporter.pruned_at)
+            raise optuna.TrialPruned(f"pruned at {reporter.unit} {reporter.pruned_at}")
+        return [SeedResult(**outcomes[i][1]) for i in range(len(self.procs))]
+
+
+def _start_children(ctx, children: list[tuple[Any, ...]], names: list[str], threads: int) -> list:
+    """Start a ``_child`` process for each tuple of arguments, named ``names``, on
+    ``threads`` OMP threads each."""
+    procs = []
+    with _omp_threads(threads):
+        for args, name in zip(children, names, strict=True):
+            procs.append(ctx.Process(target=_child, args=args, name=name))
+            procs[-1].start()
+    return procs
+
 
 def train_seeds_at_once(
     trial,
@@ -245,55 +303,17 @@ def train_seeds_at_once(
     result; raises ``optuna.TrialPruned`` when pruned, the first failure's TrainingDiverged
     or NoResult (RuntimeError for another) when a seed failed (the others are stopped), and
     KeyboardInterrupt when a seed was interrupted."""
-    import optuna
-
-    from pongexp.tune.objective import NoResult
-
     ctx = multiprocessing.get_context("spawn")
     messages = ctx.Queue()
     stop_step = ctx.Value("q", -1)
     unit = "step" if spec.objective == "eval_curve" else "episode"
     reporter = MeanReporter(trial, len(cfgs), unit)
     parent = os.getpid()
-    procs = []
-    with _omp_threads(max(1, cfgs[0].torch_threads)):
-        for i, cfg in enumerate(cfgs):
-            args = (i, cfg, spec, tracking_uri, tags[i], names[i], messages, stop_step, parent)
-            procs.append(ctx.Process(target=_child, args=args, name=f"{names[i]}"))
-            procs[-1].start()
+    children = [
+        (i, cfg, spec, tracking_uri, tags[i], names[i], messages, stop_step, parent)
+        for i, cfg in enumerate(cfgs)
+    ]
+    procs = _start_children(ctx, children, names, max(1, cfgs[0].torch_threads))
     seeds = _Seeds(trial, procs, [c.seed for c in cfgs], reporter, stop_step)
-    try:
-        with stop_signals():  # SIGTERM to the worker: its seeds stop, the trial re-queued
-            while len(seeds.outcomes) < len(procs):
-                try:
-                    seeds.handle(*messages.get(timeout=POLL_S))
-                except queue.Empty:
-                    seeds.check_dead()
-    except KeyboardInterrupt as e:
-        _stop(procs, forward=isinstance(e, Terminated))
-        raise
-    finally:
-        for p in procs:
-            p.join(5.0)  # each sent how it ended: it exits
-        _stop(procs)
-    outcomes = seeds.outcomes
-    curves = {
-        str(cfg.seed): sorted(c.items()) for cfg, c in zip(cfgs, reporter.curves, strict=True)
-    }
-    trial.set_user_attr("seed_curves", curves)
-    errors = [p for kind, p in outcomes.values() if kind == "error"]
-    if errors:
-        name, reason = errors[0]
-        trial.set_user_attr("error", reason)
-        raise {"TrainingDiverged": TrainingDiverged, "NoResult": NoResult}.get(name, RuntimeError)(
-            reason
-        )
-    if any(kind == "interrupted" for kind, _ in outcomes.values()):
-        raise KeyboardInterrupt
-    if reporter.pruned_at is not None:
-        client = mlflow_client(tracking_uri)
-        for kind, payload in outcomes.values():
-            if kind == "done":
-                _mark_pruned(client, payload["run_id"], unit, reporter.pruned_at)
-        raise optuna.TrialPruned(f"pruned at {unit} {reporter.pruned_at}")
-    return [SeedResult(**outcomes[i][1]) for i in range(len(procs))]
+    seeds.collect(messages)
+    return seeds.results(tracking_uri)
