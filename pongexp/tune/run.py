@@ -15,7 +15,14 @@ from pathlib import Path
 from typing import Any
 
 from pongexp.campaign import workqueue
-from pongexp.campaign.workers import deadline_after, minutes_left, open_stores, spawn, watch
+from pongexp.campaign.workers import (
+    Stores,
+    deadline_after,
+    minutes_left,
+    open_stores,
+    spawn,
+    watch,
+)
 from pongexp.config import ConfigError, StudyConfig
 from pongexp.runtime import interrupted_status
 from pongexp.tune.config import TuneSpec, parse_tune_table
@@ -73,19 +80,45 @@ def tune(
     stores = open_stores(storage, tracking_uri, study.name)
     if archive:
         names = [optuna_study_name(study.name, *m) for m in spec.methods]
-        imported, runs = resume_from(archive, stores.storage, names, stores.tracking_uri)
-        if imported or runs:
-            print(
-                f"{archive}: imported {runs} run(s), "
-                f"the trials of {', '.join(imported) or 'no study'}"
-            )
-    method_studies: dict[tuple[str, str], Any] = {}
-    parents: dict[tuple[str, str], str] = {}
+        _import_archive(archive, stores, names)
+    prepared, todo = _prepare_methods(stores, study, spec, target=target)
+    workers = _workers_that_fit(workers, todo, spec)
+    try:
+        status = _run_workers(
+            study,
+            stores,
+            prepared,
+            target=target,
+            workers=workers,
+            deadline=deadline,
+            archive=archive,
+        )
+    except KeyboardInterrupt as e:
+        print("tuning interrupted: run the same command again to continue", flush=True)
+        return interrupted_status(e)
+    return max(status, _finish(study, spec, prepared, target, export))
+
+
+def _import_archive(archive: str, stores: Stores, names: list[str]) -> None:
+    """Import the runs of ``archive`` and the trials of the Optuna studies ``names`` it holds."""
+    imported, runs = resume_from(archive, stores.storage, names, stores.tracking_uri)
+    if imported or runs:
+        print(
+            f"{archive}: imported {runs} run(s), the trials of {', '.join(imported) or 'no study'}"
+        )
+
+
+def _prepare_methods(
+    stores: Stores, study: StudyConfig, spec: TuneSpec, *, target: int
+) -> tuple[dict, int]:
+    """Each method's Optuna study (published, its dead workers' trials re-queued) and parent
+    run, by method, and how many trials are left to run in all; prints each method's count."""
+    prepared: dict[tuple[str, str], tuple[Any, str]] = {}
     todo_all = 0
     for method in spec.methods:
-        method_study, parents[method] = prepare_method(stores, study, spec, method, target)
+        method_study, parent_id = prepare_method(stores, study, spec, method, target)
         publish(method_study, study, target)  # what a worker on any machine needs
-        method_studies[method] = method_study
+        prepared[method] = method_study, parent_id
         label = "-".join(method)
         recovered = workqueue.recover_dead_local(method_study)
         if recovered:
@@ -97,36 +130,50 @@ def tune(
         todo = max(0, target - counts.finished)
         todo_all += todo
         print(f"{label}: {counts.finished} of {target} trials finished; {todo} to run", flush=True)
-    # no more workers than trials to run, nor than the cores hold trials of `seeds_per_trial`
-    # runs at once: a worker beyond that would still take its share of the cores' threads
+    return prepared, todo_all
+
+
+def _workers_that_fit(asked: int, todo: int, spec: TuneSpec) -> int:
+    """No more workers than trials to run, nor than the cores hold trials of
+    ``seeds_per_trial`` runs at once: a worker beyond that would still take its share of the
+    cores' threads. Prints a note when fewer than asked."""
     fit = max(1, workqueue.usable_cores() // spec.seeds_per_trial)
-    asked, workers = workers, max(1, min(workers, todo_all, fit))
-    if workers < min(asked, todo_all):
+    workers = max(1, min(asked, todo, fit))
+    if workers < min(asked, todo):
         print(
             f"note: {workers} worker(s) of the {asked} asked for: each trial trains its "
             f"{spec.seeds_per_trial} seeds at once on the {workqueue.usable_cores()} core(s)"
         )
-    status = 0
-    try:
-        if workers == 1:
-            run_tune_worker(study, stores, target, deadline=deadline, archive=archive)
-        else:
-            args = ["--study", study.name, "--tune", "--storage", stores.storage_url]
-            args += ["--tracking-uri", stores.tracking_uri, *minutes_left(deadline)]
-            args += ["--archive", archive] if archive else []
-            procs = spawn(workers, args, lambda i: ["--worker-index", str(i)])
-            status = watch(procs, lambda: _progress(method_studies, target))
-            # Each worker logs its method's parent after each trial, from counts that another
-            # worker's last trial can make stale; with every local worker gone they are final.
-            for method, parent_id in parents.items():
-                log_parent(stores.client, parent_id, method_studies[method], target)
-            if archive:
-                prepared = {m: (method_studies[m], parents[m]) for m in spec.methods}
-                keep_archive(study, stores, prepared, archive)
-    except KeyboardInterrupt as e:
-        print("tuning interrupted: run the same command again to continue", flush=True)
-        return interrupted_status(e)
-    return max(status, _finish(study, spec, method_studies, target, export))
+    return workers
+
+
+def _run_workers(
+    study: StudyConfig,
+    stores: Stores,
+    prepared: dict,
+    *,
+    target: int,
+    workers: int,
+    deadline: float | None,
+    archive: str | None,
+) -> int:
+    """Run the trials in this process (one worker), else in ``workers`` worker processes
+    while their progress is shown; returns their exit status (0 in this process)."""
+    if workers == 1:
+        run_tune_worker(study, stores, target, deadline=deadline, archive=archive)
+        return 0
+    args = ["--study", study.name, "--tune", "--storage", stores.storage_url]
+    args += ["--tracking-uri", stores.tracking_uri, *minutes_left(deadline)]
+    args += ["--archive", archive] if archive else []
+    procs = spawn(workers, args, lambda i: ["--worker-index", str(i)])
+    status = watch(procs, lambda: _progress(prepared, target))
+    # Each worker logs its method's parent after each trial, from counts that another
+    # worker's last trial can make stale; with every local worker gone they are final.
+    for method_study, parent_id in prepared.values():
+        log_parent(stores.client, parent_id, method_study, target)
+    if archive:
+        keep_archive(study, stores, prepared, archive)
+    return status
 
 
 def serve_tuning(
@@ -147,9 +194,9 @@ def serve_tuning(
     return run_tune_worker(config, stores, target, threads, worker_index, deadline, archive)
 
 
-def _progress(method_studies: dict, target: int) -> str:
+def _progress(prepared: dict, target: int) -> str:
     lines = []
-    for method, method_study in method_studies.items():
+    for method, (method_study, _) in prepared.items():
         counts = count_trials(method_study)
         lines.append(
             f"{'-'.join(method)}: {counts.finished}/{target} finished ({counts.pruned} pruned), "
@@ -160,11 +207,11 @@ def _progress(method_studies: dict, target: int) -> str:
     return "\n".join(lines)
 
 
-def _finish(study: StudyConfig, spec: TuneSpec, method_studies: dict, target: int, export) -> int:
+def _finish(study: StudyConfig, spec: TuneSpec, prepared: dict, target: int, export) -> int:
     """Print the summary and write the export; returns 0 when every method is done."""
     status = 0
     bests = []
-    for method, method_study in method_studies.items():
+    for method, (method_study, _) in prepared.items():
         counts = count_trials(method_study)
         best = best_trial(method_study)
         line = (
