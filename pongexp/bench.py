@@ -10,6 +10,7 @@
 from __future__ import annotations
 
 import time
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -20,8 +21,11 @@ from pongexp.agent.env import PongVecEnv
 from pongexp.agent.learner import Learner
 from pongexp.agent.nets import HIDDEN, QNetwork
 from pongexp.agent.replay import ReplayBuffer
-from pongexp.config import StudyConfig
+from pongexp.config import RunConfig, StudyConfig
 from pongexp.runtime import native_bf16, resolve_precision
+
+if TYPE_CHECKING:
+    from rich.table import Table
 
 
 def with_memory(cfg, memory: str):
@@ -177,6 +181,77 @@ def _profile_label(label: str, c) -> str:
     )
 
 
+def _add_acting_rows(tab: Table, cfg: RunConfig, *, num_envs: int, seconds: float) -> None:
+    """The raw env's row, then each memory's acting path and its network forward pass."""
+    raw = bench_env_raw(cfg, num_envs, seconds)
+    tab.add_row(f"ale-py vector env, {num_envs} games", f"{raw:,.0f} steps/s", "random actions")
+    env_ms = 1000 * num_envs / raw
+    for mem in ("none", "lstm"):
+        act = bench_acting(with_memory(cfg, mem), num_envs, seconds)
+        tab.add_row(
+            f"acting path ({mem}), {num_envs} games",
+            f"{act:,.0f} steps/s",
+            f"{act / raw:.0%} of raw",
+        )
+        fwd_ms = 1000 / bench_forward(with_memory(cfg, mem), num_envs, seconds / 2)
+        tab.add_row(
+            f"  of which network forward ({mem}, {cfg.precision}), {num_envs} obs",
+            f"{fwd_ms:.2f} ms",
+            f"a raw env step of {num_envs} games: {env_ms:.2f} ms",
+        )
+
+
+def _add_update_rows(tab: Table, cfg: RunConfig, seconds: float) -> dict:
+    """A row of updates/s for each memory and precision; returns them by ``update_key``."""
+    ups: dict = {}
+    for mem in ("none", "lstm"):
+        for prec in ("fp32", "bf16"):
+            rate = bench_updates(cfg, mem, prec, seconds)
+            ups[update_key(with_memory(cfg, mem).replace(precision=prec))] = rate
+            tab.add_row(
+                f"updates ({mem}, {prec}{', compiled' if cfg.compile else ''}), "
+                f"batch {cfg.batch_size}",
+                f"{rate:,.1f} updates/s",
+                f"{1000 / rate:.1f} ms each",
+            )
+    return ups
+
+
+def _profiles(cfg: RunConfig, baseline: StudyConfig | None) -> list[tuple[str, RunConfig]]:
+    """The end-to-end profiles by label: the study's, the baseline's as its file has it, and
+    the paper's."""
+    paper = cfg.replace(num_envs=1, batch_size=128, train_every=1, precision="fp32", compile=False)
+    profiles = [("study profile", cfg)]
+    if baseline is not None:
+        profiles.append((f"baseline {baseline.name}", resolved(baseline.run_config())))
+    profiles.append(("paper profile", paper))
+    return profiles
+
+
+def _add_end_to_end_rows(
+    tab: Table, profiles: list[tuple[str, RunConfig]], *, seconds: float, updates: dict
+) -> None:
+    """A row for each memory and profile; a baseline's row gives the study's figures as
+    ratios of its own. ``updates``: updates/s by ``update_key``, those missing measured."""
+    figures = {}
+    for mem in ("none", "lstm"):
+        for label, c in profiles:
+            c = with_memory(c, mem)
+            sps, bound, serial = bench_end_to_end(c, seconds, updates)
+            figures[label, mem] = sps, bound
+            ratio = ""
+            if label.startswith("baseline"):
+                study_sps, study_bound = figures["study profile", mem]
+                ratio = f"study {study_sps / sps:.2f}x (bound {study_bound / bound:.2f}x)"
+            tab.add_row(
+                _profile_label(label, c),
+                f"{sps:,.0f}",
+                f"{bound:,.0f} (serial {serial:,.0f})",
+                f"{sps / bound:.0%}",
+                ratio,
+            )
+
+
 def run_bench(
     study: StudyConfig,
     overrides: dict,
@@ -200,57 +275,11 @@ def run_bench(
         f"num_envs {cfg.num_envs}"
     )
     tab = Table("measure", "figure", "note")
-    raw = bench_env_raw(cfg, num_envs, seconds)
-    tab.add_row(f"ale-py vector env, {num_envs} games", f"{raw:,.0f} steps/s", "random actions")
-    env_ms = 1000 * num_envs / raw
-    for mem in ("none", "lstm"):
-        act = bench_acting(with_memory(cfg, mem), num_envs, seconds)
-        tab.add_row(
-            f"acting path ({mem}), {num_envs} games",
-            f"{act:,.0f} steps/s",
-            f"{act / raw:.0%} of raw",
-        )
-        fwd_ms = 1000 / bench_forward(with_memory(cfg, mem), num_envs, seconds / 2)
-        tab.add_row(
-            f"  of which network forward ({mem}, {cfg.precision}), {num_envs} obs",
-            f"{fwd_ms:.2f} ms",
-            f"a raw env step of {num_envs} games: {env_ms:.2f} ms",
-        )
-    ups: dict = {}
-    for mem in ("none", "lstm"):
-        for prec in ("fp32", "bf16"):
-            rate = bench_updates(cfg, mem, prec, seconds)
-            ups[update_key(with_memory(cfg, mem).replace(precision=prec))] = rate
-            tab.add_row(
-                f"updates ({mem}, {prec}{', compiled' if cfg.compile else ''}), "
-                f"batch {cfg.batch_size}",
-                f"{rate:,.1f} updates/s",
-                f"{1000 / rate:.1f} ms each",
-            )
+    _add_acting_rows(tab, cfg, num_envs=num_envs, seconds=seconds)
+    updates = _add_update_rows(tab, cfg, seconds)
     con.print(tab)
-    paper = cfg.replace(num_envs=1, batch_size=128, train_every=1, precision="fp32", compile=False)
-    profiles = [("study profile", cfg)]
-    if baseline is not None:
-        profiles.append((f"baseline {baseline.name}", resolved(baseline.run_config())))
-    profiles.append(("paper profile", paper))
     tab = Table("end-to-end profile", "steps/s", "bound", "of bound", "study / baseline")
-    figures = {}
-    for mem in ("none", "lstm"):
-        for label, c in profiles:
-            c = with_memory(c, mem)
-            sps, bound, serial = bench_end_to_end(c, seconds, ups)
-            figures[label, mem] = sps, bound
-            ratio = ""
-            if label.startswith("baseline"):
-                study_sps, study_bound = figures["study profile", mem]
-                ratio = f"study {study_sps / sps:.2f}x (bound {study_bound / bound:.2f}x)"
-            tab.add_row(
-                _profile_label(label, c),
-                f"{sps:,.0f}",
-                f"{bound:,.0f} (serial {serial:,.0f})",
-                f"{sps / bound:.0%}",
-                ratio,
-            )
+    _add_end_to_end_rows(tab, _profiles(cfg, baseline), seconds=seconds, updates=updates)
     con.print(tab)
     con.print(
         "bound = min(acting, updates/s × train_every); serial = both times added, the "
