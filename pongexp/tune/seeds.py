@@ -279,7 +279,9 @@ class _Seeds:
         return [SeedResult(**outcomes[i][1]) for i in range(len(self.procs))]
 
 
-def _start_children(ctx, children: list[tuple[Any, ...]], names: list[str], threads: int) -> list:
+def _start_children(
+    ctx, children: list[tuple[Any, ...]], *, names: list[str], threads: int
+) -> list:
     """Start a ``_child`` process for each tuple of arguments, named ``names``, on
     ``threads`` OMP threads each."""
     procs = []
@@ -313,7 +315,7 @@ def train_seeds_at_once(
         (i, cfg, spec, tracking_uri, tags[i], names[i], messages, stop_step, parent)
         for i, cfg in enumerate(cfgs)
     ]
-    procs = _start_children(ctx, children, names, max(1, cfgs[0].torch_threads))
+    procs = _start_children(ctx, children, names=names, threads=max(1, cfgs[0].torch_threads))
     seeds = _Seeds(trial, procs, [c.seed for c in cfgs], reporter, stop_step)
     seeds.collect(messages)
     return seeds.results(tracking_uri)
