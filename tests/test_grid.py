@@ -16,7 +16,7 @@ from mlflow.tracking import MlflowClient
 from optuna.trial import TrialState
 
 from pongexp.campaign.storage import CONNECTIONS_PER_PROCESS, StorageError, open_storage
-from pongexp.campaign.workqueue import usable_cores, worker_threads
+from pongexp.campaign.workers import usable_cores, worker_threads
 
 pytestmark = pytest.mark.slow
 

@@ -4,7 +4,7 @@ import os
 import subprocess
 import sys
 
-from pongexp.campaign.workqueue import is_alive_here, worker_identity
+from pongexp.campaign.liveness import is_alive_here, worker_identity
 
 
 def test_a_live_worker_is_alive_and_a_finished_one_is_dead():
@@ -13,7 +13,7 @@ def test_a_live_worker_is_alive_and_a_finished_one_is_dead():
         [
             sys.executable,
             "-c",
-            "from pongexp.campaign.workqueue import worker_identity as w; print(w())",
+            "from pongexp.campaign.liveness import worker_identity as w; print(w())",
         ],
         capture_output=True,
         text=True,

@@ -8,11 +8,11 @@ import math
 from collections import Counter
 
 from pongexp.campaign import workqueue
+from pongexp.campaign.liveness import claim
 from pongexp.campaign.storage import StorageError, open_storage, resolve_storage
 from pongexp.campaign.workers import (
     ProgressAttr,
     Served,
-    claim,
     deadline_after,
     failure_reason,
     minutes_left,
@@ -21,6 +21,7 @@ from pongexp.campaign.workers import (
     serve,
     spawn,
     watch,
+    worker_threads,
 )
 from pongexp.config import StudyConfig, make_config
 from pongexp.runtime import interrupted_status
@@ -207,7 +208,7 @@ def launch(
     # the cores' threads from those that train
     asked, workers = workers, max(1, min(workers, count["waiting"]))
     fewer = f" ({count['waiting']} cell(s) waiting; {asked} asked for)" if workers < asked else ""
-    threads, _ = workqueue.worker_threads(workers)
+    threads, _ = worker_threads(workers)
     print(
         f"{study.name}: {done} of {total} cells done, {queued} queued now; "
         f"starting {workers} worker(s) of {threads} torch thread(s){fewer}",

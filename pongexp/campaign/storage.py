@@ -14,9 +14,9 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+from pongexp.campaign.liveness import GRACE_S, HEARTBEAT_S
+
 DEFAULT_STORAGE = "journal:optuna.journal"
-HEARTBEAT_S = 20
-GRACE_S = 60
 # the most connections one process holds to a PostgreSQL queue: no pool, so one for its
 # requests and one for the heartbeat thread, and none while idle
 CONNECTIONS_PER_PROCESS = 2

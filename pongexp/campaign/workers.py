@@ -3,13 +3,14 @@
 A campaign is a set of cells (grid cells, tuning trials) on an Optuna queue (``workqueue``).
 Each command first checks both stores (``open_stores``); a worker takes one trial at a time
 (``serve``) and runs its cell (``run_cell``); ``grid`` and ``tune`` start N local workers as
-``pongexp worker`` processes, show where they stand and stop them on Ctrl-C (``spawn``,
-``watch``, ``stop``).
+``pongexp worker`` processes, each with its share of the cores, show where they stand and
+stop them on Ctrl-C (``spawn``, ``watch``, ``stop``).
 """
 
 from __future__ import annotations
 
 import math
+import os
 import subprocess
 import sys
 import time
@@ -17,7 +18,6 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
-from pongexp.campaign import workqueue
 from pongexp.campaign.storage import check_storage, open_storage, resolve_storage
 from pongexp.config import ConfigError
 from pongexp.runtime import StopTraining, Terminated, stop_signals
@@ -149,12 +149,6 @@ class ProgressAttr:
         self.trial.set_user_attr("progress", progress)
 
 
-def claim(trial) -> None:
-    """Record on ``trial`` who runs it (host, pid, start time), so a dead worker is found."""
-    for key, value in workqueue.worker_identity().items():
-        trial.set_user_attr(key, value)
-
-
 def failure_reason(error: BaseException) -> str:
     """The one-line reason a trial failed, as its ``error`` attribute holds it."""
     return f"{type(error).__name__}: {error}"[:500]
@@ -176,10 +170,23 @@ def run_cell(trial, runner):
 
 
 # --- local workers ---------------------------------------------------------------------------
+def usable_cores() -> int:
+    """The cores this process may run on (its CPU affinity, as ``nproc`` counts them)."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
+def worker_threads(workers: int) -> tuple[int, dict[str, str]]:
+    """Torch threads per local worker process (cores // workers, at least 1: one each for
+    one worker per core) and the environment to start it with, so OpenMP does not
+    oversubscribe the cores."""
+    threads = max(1, usable_cores() // workers)
+    return threads, {**os.environ, "OMP_NUM_THREADS": str(threads)}
+
+
 def spawn(workers: int, args: list[str], per_worker: Callable[[int], list[str]] | None = None):
     """Start ``workers`` local ``pongexp worker ARGS`` processes, each with ``cores / workers``
     torch threads; ``per_worker(i)`` adds the arguments of worker i."""
-    threads, env = workqueue.worker_threads(workers)
+    threads, env = worker_threads(workers)
     base = [sys.executable, "-m", "pongexp.cli", "worker", *args, "--threads", str(threads)]
     return [
         subprocess.Popen([*base, *(per_worker(i) if per_worker else [])], env=env)

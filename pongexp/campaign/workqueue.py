@@ -2,58 +2,22 @@
 
 Each cell is an enqueued Optuna trial whose user attributes hold the cell key and its full
 RunConfig as JSON, so a worker needs only the storage URL and the study name (the storage:
-``campaign.storage``). Workers take trials with ``Study.optimize(n_trials=1)``, which pops a
-waiting trial atomically, runs the heartbeat on RDB storages and fails stale trials. On a
-journal, a worker that died is found by host and pid and its cell re-queued; on PostgreSQL,
-heartbeats mark its trial failed and Optuna re-queues it.
+``storage``). Workers take trials with ``Study.optimize(n_trials=1)``, which pops a waiting
+trial atomically. This module holds the cells' states and progress, enqueueing, and the
+recovery of cells whose worker died (told from a live one by ``liveness``).
 """
 
 from __future__ import annotations
 
 import json
-import os
-import socket
 from dataclasses import dataclass, field
 
+from pongexp.campaign.liveness import is_alive_here
 from pongexp.config import is_count, is_real
-from pongexp.tracking.cell_lock import process_start
 
 # user attribute of an enqueued trial holding the params it was enqueued with (Optuna keeps
 # them only in a private system attribute)
 QUEUED_PARAMS = "queued_params"
-
-
-def usable_cores() -> int:
-    """The cores this process may run on (its CPU affinity, as ``nproc`` counts them)."""
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
-
-
-def worker_threads(workers: int) -> tuple[int, dict[str, str]]:
-    """Torch threads per local worker process (cores // workers, at least 1: one each for
-    one worker per core) and the environment to start it with, so OpenMP does not
-    oversubscribe the cores."""
-    threads = max(1, usable_cores() // workers)
-    return threads, {**os.environ, "OMP_NUM_THREADS": str(threads)}
-
-
-def worker_identity() -> dict[str, str]:
-    """Host, pid and process start time: enough to tell later whether this worker is alive."""
-    pid = os.getpid()
-    # written in this order, one attribute at a time: "pid" last, so a reader that sees it
-    # also sees the start time it is checked against
-    return {"host": socket.gethostname(), "pid_start": process_start(pid), "pid": str(pid)}
-
-
-def is_alive_here(attrs: dict) -> bool | None:
-    """Whether the worker recorded in ``attrs`` is alive; None if it ran on another host."""
-    if attrs.get("host") != socket.gethostname() or not attrs.get("pid"):
-        return None
-    if "pid_start" not in attrs:  # its worker is still writing who it is
-        return None
-    if not str(attrs["pid"]).isdigit():  # not written by a worker of ours
-        return None
-    pid = int(attrs["pid"])
-    return process_start(pid) != "" and process_start(pid) == attrs.get("pid_start", "")
 
 
 @dataclass
@@ -237,6 +201,7 @@ def record_done(study, cells: list[tuple[str, str, dict, float, str]]) -> int:
 
 
 def has_waiting(study) -> bool:
+    """Whether a trial of ``study`` waits to be taken."""
     from optuna.trial import TrialState
 
     return bool(study.get_trials(deepcopy=False, states=(TrialState.WAITING,)))

@@ -15,7 +15,14 @@ from pathlib import Path
 from typing import Any
 
 from pongexp.campaign import workqueue
-from pongexp.campaign.workers import deadline_after, minutes_left, open_stores, spawn, watch
+from pongexp.campaign.workers import (
+    deadline_after,
+    minutes_left,
+    open_stores,
+    spawn,
+    usable_cores,
+    watch,
+)
 from pongexp.config import ConfigError, StudyConfig
 from pongexp.runtime import interrupted_status
 from pongexp.tune.config import TuneSpec, parse_tune_table
@@ -99,12 +106,12 @@ def tune(
         print(f"{label}: {counts.finished} of {target} trials finished; {todo} to run", flush=True)
     # no more workers than trials to run, nor than the cores hold trials of `seeds_per_trial`
     # runs at once: a worker beyond that would still take its share of the cores' threads
-    fit = max(1, workqueue.usable_cores() // spec.seeds_per_trial)
+    fit = max(1, usable_cores() // spec.seeds_per_trial)
     asked, workers = workers, max(1, min(workers, todo_all, fit))
     if workers < min(asked, todo_all):
         print(
             f"note: {workers} worker(s) of the {asked} asked for: each trial trains its "
-            f"{spec.seeds_per_trial} seeds at once on the {workqueue.usable_cores()} core(s)"
+            f"{spec.seeds_per_trial} seeds at once on the {usable_cores()} core(s)"
         )
     status = 0
     try:

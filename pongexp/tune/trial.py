@@ -21,7 +21,8 @@ from dataclasses import dataclass
 from typing import Any
 
 from pongexp.campaign import workqueue
-from pongexp.campaign.workers import ProgressAttr, Stores, claim, failure_reason, run_cell
+from pongexp.campaign.liveness import claim
+from pongexp.campaign.workers import ProgressAttr, Stores, failure_reason, run_cell
 from pongexp.config import ConfigError, RunConfig, StudyConfig
 from pongexp.runtime import StopTraining
 from pongexp.tracking.run import RunTracker
