@@ -15,6 +15,7 @@ import os
 from pathlib import Path
 
 from pongexp.campaign.liveness import GRACE_S, HEARTBEAT_S
+from pongexp.tracking.store import first_line, sqlite_path
 
 DEFAULT_STORAGE = "journal:optuna.journal"
 # the most connections one process holds to a PostgreSQL queue: no pool, so one for its
@@ -77,18 +78,16 @@ def open_storage(url: str | None = None, read_only: bool = False):
     except StorageError:
         raise
     except Exception as e:  # noqa: BLE001 - any failure here means "storage unusable"
-        first = (str(e).strip().splitlines() or [type(e).__name__])[0]
-        raise StorageError(f"storage {url!r} is not reachable: {first[:200]}") from None
+        raise StorageError(f"storage {url!r} is not reachable: {first_line(e)}") from None
 
 
 def in_memory_sqlite(url: str) -> bool:
-    """Whether ``url`` is an in-memory SQLite database: ``sqlite://``, ``sqlite:///:memory:``
-    (with any driver, ``sqlite+pysqlite://``), or ``mode=memory``."""
+    """Whether ``url`` is an in-memory SQLite database (``sqlite://``, ``sqlite:///:memory:``,
+    ``mode=memory``; with any driver, ``sqlite+pysqlite://``): one with no file to it."""
     scheme, _, rest = url.partition("://")
     if scheme.split("+", 1)[0] != "sqlite":
         return False
-    path = rest.removeprefix("/").split("?", 1)[0]
-    return path in ("", ":memory:") or "mode=memory" in rest
+    return sqlite_path(f"sqlite:///{rest.removeprefix('/')}") is None
 
 
 def _journal_path(url: str, read_only: bool = False) -> Path:
@@ -115,23 +114,17 @@ def check_storage(url: str | None = None) -> None:
         return
     if "://" not in url:
         raise StorageError(f"storage {url!r}: use journal:PATH or postgresql://...")
-    if url.startswith("sqlite:///") and not Path(url[len("sqlite:///") :]).parent.is_dir():
-        folder = str(Path(url[len("sqlite:///") :]).parent)
-        raise StorageError(f"storage {url!r}: folder {folder!r} does not exist")
+    path = sqlite_path(url)
+    if path is not None and not path.parent.is_dir():
+        raise StorageError(f"storage {url!r}: folder {str(path.parent)!r} does not exist")
     if url.startswith("sqlite"):
         return
-    import sqlalchemy as sa
+    from pongexp.tracking.store_setup import ping_database
 
     try:
-        eng = sa.create_engine(url, connect_args={"connect_timeout": 10})
-        try:
-            with eng.connect():
-                pass
-        finally:
-            eng.dispose()
+        ping_database(url, timeout=10)
     except Exception as e:  # noqa: BLE001 - any failure here means "storage unusable"
-        first = (str(e).strip().splitlines() or [type(e).__name__])[0]
-        raise StorageError(f"storage {url!r} is not reachable: {first[:200]}") from None
+        raise StorageError(f"storage {url!r} is not reachable: {first_line(e)}") from None
 
 
 class RepairingLock:
@@ -229,7 +222,8 @@ def _require_schema(url: str, engine_kwargs: dict) -> None:
     ``pongexp grid`` created the tables failed the grid on PostgreSQL (a duplicate type)."""
     import sqlalchemy as sa
 
-    if url.startswith("sqlite:///") and not Path(url[len("sqlite:///") :]).is_file():
+    path = sqlite_path(url)  # open_storage refused an in-memory one
+    if path is not None and not path.is_file():
         raise StorageError(f"storage {url!r}: the file does not exist (nothing queued yet)")
     eng = sa.create_engine(url, **engine_kwargs)
     try:

@@ -36,7 +36,7 @@ def init_store(uri: str | None = None) -> str:
         if uri.startswith(("http:", "https:")):
             _ping_server(uri)  # MLflow itself retries an unreachable server for minutes
         elif not uri.startswith("sqlite:"):
-            _ping_database(uri)  # MLflow itself retries a dead database for many seconds
+            ping_database(uri)  # MLflow itself retries a dead database for many seconds
         if uri.startswith("sqlite:") and not existed:
             _create_sqlite_store(sqlite_path(uri))
         if uri.startswith("sqlite:"):  # another client may be creating or migrating it now
@@ -218,10 +218,11 @@ def _ping_server(uri: str, timeout: float = 10.0) -> None:
         raise ConnectionError(f"no answer within {timeout:.0f} s ({reason})") from None
 
 
-def _ping_database(uri: str) -> None:
+def ping_database(uri: str, timeout: int = 5) -> None:
+    """Raise unless the database at ``uri`` takes a connection within ``timeout`` seconds."""
     import sqlalchemy
 
-    engine = sqlalchemy.create_engine(uri, connect_args={"connect_timeout": 5})
+    engine = sqlalchemy.create_engine(uri, connect_args={"connect_timeout": timeout})
     try:
         with engine.connect():
             pass
