@@ -96,7 +96,7 @@ def _train(cfg, env=None, eval_env=None) -> dict:
 
 def _archived_games(archive: Path) -> dict:
     from pongexp.agent.play import env_for, play
-    from pongexp.tracking.registry import load_policy_folder
+    from pongexp.tracking.policy_load import load_policy_folder
 
     out = {}
     for model in sorted(archive.glob("runs/*-s0-*/model")):

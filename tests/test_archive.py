@@ -24,7 +24,7 @@ from pongexp.archive.read import IMPORTED_FROM, ArchiveError
 from pongexp.config import load_study
 from pongexp.report import build as rep
 from pongexp.runner import train
-from pongexp.tracking.registry import load_policy
+from pongexp.tracking.policy_load import load_policy
 
 # one worker builds the module fixture once (make test: --dist loadgroup)
 pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("archive")]

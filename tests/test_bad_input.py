@@ -279,7 +279,8 @@ def test_registered_model_loads_as_exported_policy_without_unpickling(store):
     from pongexp.agent.nets import ExportedPolicy, QNetwork
     from pongexp.config import make_config
     from pongexp.tracking.policy_files import WEIGHTS_FILE
-    from pongexp.tracking.registry import load_policy, log_policy
+    from pongexp.tracking.policy_load import load_policy
+    from pongexp.tracking.registry import log_policy
     from pongexp.tracking.run import RunTracker
 
     cfg = make_config({"study": "fmt", "memory": "lstm", "episodes": 1})

@@ -11,7 +11,7 @@ from pongexp.agent.trainer import Trainer
 from pongexp.config import make_config
 from pongexp.runner import Runner
 from pongexp.tracking import checkpoint
-from pongexp.tracking.registry import load_policy
+from pongexp.tracking.policy_load import load_policy
 from pongexp.tracking.run import RunTracker
 
 METHODS = [("dqn", "none"), ("dqn", "lstm"), ("sarsa", "none"), ("sarsa", "lstm")]

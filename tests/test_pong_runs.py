@@ -73,7 +73,7 @@ def test_short_pong_run_is_a_complete_mlflow_run(store, algorithm, memory):
     assert mv.tags["pongexp.study"] == "demo" and mv.tags["pongexp.seed"] == "0"
     assert mv.tags["pongexp.run_id"] == res.run_id
     # the registered model loads and plays without the training code's classes
-    from pongexp.tracking.registry import load_policy
+    from pongexp.tracking.policy_load import load_policy
 
     pol = load_policy(f"models:/{cfg.registered_model_name}/{mv.version}", store)
     assert pol.meta["memory"] == memory

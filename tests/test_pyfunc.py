@@ -22,7 +22,8 @@ from mlflow.tracking import MlflowClient
 
 from pongexp.agent.nets import QNetwork
 from pongexp.config import make_config
-from pongexp.tracking.registry import load_policy, log_policy, policy_meta
+from pongexp.tracking.policy_load import load_policy
+from pongexp.tracking.registry import log_policy, policy_meta
 from pongexp.tracking.run import RunTracker
 
 BATCH = 5

@@ -2,7 +2,7 @@
 
 Every JSON file is read bounded and checked field by field, no path in it may leave the
 archive or a run's folder (``..``, absolute paths), a symlink anywhere in it is refused, and
-nothing is unpickled (the model's weights are checked by ``registry.load_policy``).
+nothing is unpickled (the model's weights are checked by ``policy_load.load_policy``).
 """
 
 from __future__ import annotations
@@ -286,7 +286,7 @@ def _check_model(folder: Path, label: str) -> None:
     """The model folder holds a pongexp MLmodel (whose python_function flavor, if any, is
     pongexp's own) and a policy that loads without unpickling."""
     from pongexp.tracking.policy_files import FLAVOR_NAME, ModelLoadError
-    from pongexp.tracking.registry import load_policy
+    from pongexp.tracking.policy_load import load_policy
 
     for name in MODEL_FILES:
         _file(folder, f"model/{name}", label)

@@ -51,7 +51,7 @@ def evaluate_model(
     restored afterwards. ``actions`` (optional) is filled with the games' action statistics."""
     from pongexp.config import ConfigError
     from pongexp.tracking.policy_files import ModelLoadError
-    from pongexp.tracking.registry import load_policy
+    from pongexp.tracking.policy_load import load_policy
 
     pol = load_policy(model_uri, tracking_uri)
     try:  # the settings come from the model's files: name the model, not a bare key

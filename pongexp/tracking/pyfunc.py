@@ -3,7 +3,7 @@
 model folder, never a pickled ``python_model``.
 
 A policy's ``MLmodel`` names this module as the flavor's ``loader_module``; MLflow calls
-``_load_pyfunc(model folder)``, which loads the folder as ``registry.load_policy`` does (weights
+``_load_pyfunc(model folder)``, which loads the folder as ``policy_load.load_policy`` does (weights
 read with ``torch.load(weights_only=True)``) and wraps it in ``PolicyModel``. Its input is a dict
 of named arrays: ``obs`` uint8 [B, stack, H, W] (and with the LSTM ``h``, ``c`` float32
 [B, 256], zeros at a game's start); its output ``q`` float32 [B, actions], ``action`` int64 [B]
@@ -123,6 +123,6 @@ class PolicyModel:
 def _load_pyfunc(path: str, model_config: dict[str, Any] | None = None) -> PolicyModel:
     """MLflow's entry point: the policy in the model folder ``path`` (nothing unpickled; a
     pickled or damaged weights file is a one-line ``ModelLoadError``)."""
-    from pongexp.tracking.registry import load_policy_folder
+    from pongexp.tracking.policy_load import load_policy_folder
 
     return PolicyModel(load_policy_folder(path))

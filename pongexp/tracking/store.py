@@ -4,8 +4,8 @@ All calls go through an ``MlflowClient`` made for an explicit URI, with explicit
 several runs can be tracked from one process, and nothing sets or reads MLflow's global
 tracking URI or "active run". Opening a store (checks, creation, migration, writability) is
 ``store_setup``'s, the UI's pages ``ui_views``', a cell's run ``run``'s, checkpoints
-``checkpoint``'s, the registry ``registry``'s; all stand on this module, which imports none of
-them.
+``checkpoint``'s, the registry ``registry``'s, loading a policy ``policy_load``'s; all stand on
+this module, which imports none of them.
 """
 
 from __future__ import annotations
