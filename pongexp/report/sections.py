@@ -1,0 +1,142 @@
+"""What the report says, section by section: each one's title, text, table and figure, in
+report order (``files`` writes them as report.md and report.html)."""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import pandas as pd
+
+from pongexp.report.build import Report
+
+
+class Section(NamedTuple):
+    """One section of report.md and report.html: a title, a text, a table and / or a figure."""
+
+    title: str
+    text: str
+    table: pd.DataFrame | None = None
+    figure: str | None = None
+
+
+def sections(report: Report) -> list[Section]:
+    """The sections in report order: training, test games, the paper, models and seeds."""
+    return [
+        *_training_sections(report),
+        *_test_sections(report),
+        *_paper_sections(report),
+        *_model_sections(report),
+    ]
+
+
+def _training_sections(report: Report) -> list[Section]:
+    """Table 1 per run and per method, Table 2's curves, every run's curves."""
+    return [
+        Section(
+            "Table 1: training steps and time", "Per run, from the MLflow runs.", report.table1
+        ),
+        Section(
+            "Table 1 (mean over seeds)",
+            "Per method, the mean of its seeds' runs.",
+            report.table1_mean,
+        ),
+        Section(
+            "Table 2: training reward (EWMA)",
+            "Mean over seeds; the band spans the seeds.",
+            figure="fig_training.png",
+        ),
+        Section(
+            "Every run, by agent step",
+            "Per method and seed: the evaluations during training (mean of the greedy games) "
+            "and the EWMA of the training reward.",
+            figure="fig_runs.png",
+        ),
+    ]
+
+
+def _test_sections(report: Report) -> list[Section]:
+    """Table 3's test rewards, Table 4's tests, the bootstrap CIs."""
+    t4 = report.table4
+    return [
+        Section(
+            "Table 3: test rewards",
+            f"{report.games} greedy test games per model.",
+            figure="fig_test_hist.png",
+        ),
+        Section(
+            "Table 4: one-sided Mann-Whitney U tests",
+            "Direction by sample mean (the paper's rule); test games pooled over seeds. Reject at "
+            f"Bonferroni {0.05 / max(len(t4), 1):.4f} and with Holm's step-down.",
+            t4,
+        ),
+        Section(
+            "Mean and IQM with 95% bootstrap CIs",
+            "ci: resampling the games within each seed's model (scipy.stats.bootstrap, "
+            "percentile), how sure the figure is for these trained models. seed_ci: resampling "
+            "the seeds, then each drawn seed's games (two-stage, percentile), what another set "
+            "of seeds could give; empty with one seed, coarse with few.",
+            report.ci,
+        ),
+    ]
+
+
+def _paper_sections(report: Report) -> list[Section]:
+    """The paper's Table 1, test means and Table 4 beside the study's."""
+    return [
+        Section(
+            "Beside the paper: its Table 1 and test means",
+            "The paper's figures (one seed per method, 100 test games, hours on one GTX 1650 "
+            "Ti) beside the study's: the mean and IQM of the pooled test games with their 95% "
+            "CIs over games (ci) and over seeds (seed_ci); agent steps, wall hours and the "
+            "hours the steps take at the run's median rate (without pauses), as means over "
+            "seeds (where they ran: Table 1).",
+            report.paper,
+        ),
+        Section(
+            "Beside the paper: its Table 4 again",
+            "The paper's one-sided tests (method 1 stochastically less than method 2), each run "
+            "again on the study's pooled test games in the paper's direction, rejected at "
+            f"Bonferroni {0.05 / max(len(report.paper_tests), 1):.4f}; same_verdict: whether "
+            "the study agrees. prob_improvement: P(method 2 > method 1) + 0.5 P(tie) over test "
+            "games; seed_prob_improvement: the same over the seeds' mean rewards.",
+            report.paper_tests,
+        ),
+    ]
+
+
+def _model_sections(report: Report) -> list[Section]:
+    """Each model's games, the probabilities of improvement, the actions, per-seed tests."""
+    return [
+        Section(
+            "Each model's test games",
+            "One row per registered model (method and seed): the mean of its games with a 95% "
+            "percentile-bootstrap CI, the IQM, the lowest and the highest game; how far the "
+            "seeds of one method lie apart.",
+            report.per_model,
+        ),
+        Section(
+            "Probability of improvement",
+            "P(row > column) + 0.5 P(tie) over test games.",
+            report.poi.reset_index(names="method"),
+        ),
+        Section(
+            "Probability of improvement between seeds",
+            "P(row's seed mean > column's) + 0.5 P(tie) over every pair of one seed of each "
+            "method (n × m pairs for n and m seeds); 1 means every seed of the row beat every "
+            "seed of the column. What the seeds say when there are too few of them for a test.",
+            report.seed_poi.reset_index(names="method"),
+        ),
+        Section(
+            "How smoothly the agents play",
+            "Action changes per step of the test games (mean over games; the range of the "
+            "per-seed means) and the share of each action: the paper's proposed future work.",
+            report.actions,
+            "fig_actions.png",
+        ),
+        Section(
+            "Tests on per-seed means",
+            "One value per seed and method, so the conclusion does "
+            "not rest on one model per method.",
+            report.per_seed,
+        ),
+    ]
