@@ -3,6 +3,7 @@ and the MLflow run that holds its files."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -72,32 +73,11 @@ def build(
         raise ReportError(f"no registered models are tagged with study {study!r}")
     t1, t1m = training_table(client, models)  # the runs' metrics checked before any game
     curves = run_curves(client, models)
-    for i, m in enumerate(models, 1):
-        test_rewards(client, m, games=games, seed=seed, uri=uri, replay=replay)
-        how = "cached" if m.eval_seconds is None else f"played in {m.eval_seconds:.1f} s"
-        progress(
-            f"[{i}/{len(models)}] {m.method} seed {m.seed} (v{m.version}): "
-            f"{len(m.rewards)} games {how}, mean {m.rewards.mean():+.2f}"
-        )
+    _test_games(client, models, games=games, seed=seed, uri=uri, replay=replay, progress=progress)
     progress(write_scores(client, models, games=games, seed=seed))
     write_methods_view(client, experiment_id(client, study, uri))  # the UI's page sorts by them
-    samples = {
-        meth: np.concatenate([m.rewards for m in models if m.method == meth])
-        for meth in dict.fromkeys(m.method for m in models)
-    }
-    notes = []
-    if len(samples) < 2:
-        notes.append(f"Only {len(samples)} method has models: the pairwise tests are skipped.")
-    table4 = stats.pairwise_tests(samples)
-    seeds = {
-        meth: np.array([m.rewards.mean() for m in models if m.method == meth]) for meth in samples
-    }
-    fewest = min(len(v) for v in seeds.values())
-    per_seed = stats.per_seed_tests(seeds) if fewest >= 5 else stats.pairwise_tests({})
-    if fewest < 5:
-        notes.append(
-            f"Tests on per-seed means need >= 5 seeds per method (fewest: {fewest}); skipped."
-        )
+    samples, seeds = _samples(models)
+    table4, per_seed, notes = _tests(samples, seeds)
     ci = confidence_table(models)
     if all(m.game == "pong" for m in models):
         paper, retests = beside_the_paper(ci, t1m), paper_tests(samples, seeds)
@@ -111,21 +91,12 @@ def build(
         "fig_test_hist.png": plot_histograms(samples),
         "fig_actions.png": plot_actions(actions),
     }
-    movies = {}
+    movies: dict[str, ShownGame] = {}
     if gifs:
-        from pongexp.report.games import record_game
-
-        for meth in samples:
-            m = next(x for x in models if x.method == meth)  # its lowest seed's model
-            shown = record_game(client, m, games=games, seed=seed, uri=uri)
-            movies[f"game_{meth.replace('+', '_').lower()}.gif"] = shown
-            if shown.reward != m.rewards[0]:
-                notes.append(
-                    f"{shown.caption}; its test game 0 in the games above scored "
-                    f"{m.rewards[0]:+.0f}: they were played on another machine, whose float "
-                    "rounding can change a greedy action."
-                )
-            progress(f"{shown.caption}: GIF of {len(shown.gif) / 1e6:.2f} MB in {shown.artifact}")
+        movies, film_notes = _filmed_games(
+            client, models, games=games, seed=seed, uri=uri, progress=progress
+        )
+        notes += film_notes
     return Report(
         study=study,
         games=games,
@@ -145,6 +116,85 @@ def build(
         figures=figures,
         gifs=movies,
     )
+
+
+def _test_games(
+    client,
+    models: list[ModelEntry],
+    *,
+    games: int,
+    seed: int,
+    uri: str,
+    replay: bool,
+    progress: Callable[[str], object],
+) -> None:
+    """Each model's ``games`` test games, played or read from its run's cache, one line each."""
+    for i, m in enumerate(models, 1):
+        test_rewards(client, m, games=games, seed=seed, uri=uri, replay=replay)
+        how = "cached" if m.eval_seconds is None else f"played in {m.eval_seconds:.1f} s"
+        progress(
+            f"[{i}/{len(models)}] {m.method} seed {m.seed} (v{m.version}): "
+            f"{len(m.rewards)} games {how}, mean {m.rewards.mean():+.2f}"
+        )
+
+
+def _samples(models: list[ModelEntry]) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """Per method in the models' order: its test games pooled over seeds, and each seed's
+    mean reward."""
+    samples = {
+        meth: np.concatenate([m.rewards for m in models if m.method == meth])
+        for meth in dict.fromkeys(m.method for m in models)
+    }
+    seeds = {
+        meth: np.array([m.rewards.mean() for m in models if m.method == meth]) for meth in samples
+    }
+    return samples, seeds
+
+
+def _tests(
+    samples: dict[str, np.ndarray], seeds: dict[str, np.ndarray]
+) -> tuple[pd.DataFrame, pd.DataFrame, list[str]]:
+    """Table 4 on the pooled test games, the tests on per-seed means (5 seeds per method or
+    more), and a note for each that was skipped."""
+    notes = []
+    if len(samples) < 2:
+        notes.append(f"Only {len(samples)} method has models: the pairwise tests are skipped.")
+    table4 = stats.pairwise_tests(samples)
+    fewest = min(len(v) for v in seeds.values())
+    per_seed = stats.per_seed_tests(seeds) if fewest >= 5 else stats.pairwise_tests({})
+    if fewest < 5:
+        notes.append(
+            f"Tests on per-seed means need >= 5 seeds per method (fewest: {fewest}); skipped."
+        )
+    return table4, per_seed, notes
+
+
+def _filmed_games(
+    client,
+    models: list[ModelEntry],
+    *,
+    games: int,
+    seed: int,
+    uri: str,
+    progress: Callable[[str], object],
+) -> tuple[dict[str, ShownGame], list[str]]:
+    """Test game 0 of each method's lowest seed, filmed, by GIF name; a note for each that
+    scored otherwise than in the test games (played on another machine)."""
+    from pongexp.report.games import record_game
+
+    movies, notes = {}, []
+    for meth in dict.fromkeys(m.method for m in models):
+        m = next(x for x in models if x.method == meth)  # its lowest seed's model
+        shown = record_game(client, m, games=games, seed=seed, uri=uri)
+        movies[f"game_{meth.replace('+', '_').lower()}.gif"] = shown
+        if shown.reward != m.rewards[0]:
+            notes.append(
+                f"{shown.caption}; its test game 0 in the games above scored "
+                f"{m.rewards[0]:+.0f}: they were played on another machine, whose float "
+                "rounding can change a greedy action."
+            )
+        progress(f"{shown.caption}: GIF of {len(shown.gif) / 1e6:.2f} MB in {shown.artifact}")
+    return movies, notes
 
 
 def log_report_run(report: Report, out: Path, *, tracking_uri: str | None) -> str:
