@@ -158,6 +158,7 @@ def check_run_folder(name: object, label: str) -> str:
 
 
 def _read_run(root: Path, name: str, study: str) -> ArchivedRun:
+    """The run in ``runs/NAME`` of the archive at ``root``, every file of it checked."""
     folder = root / "runs" / name
     label = f"archive run {name!r}"
     if folder.is_symlink() or not folder.is_dir():
@@ -174,6 +175,31 @@ def _read_run(root: Path, name: str, study: str) -> ArchivedRun:
     if not isinstance(run_name, str) or name != f"{run_name}-{source}":
         raise ArchiveError(f"{label}: run_name {str(run_name)[:60]!r} does not match its folder")
     params = _str_map(run.get("params"), f"{label}: params", MAX_PARAM_CHARS)
+    tags, kind = _run_tags(run, run_name=run_name, study=study, label=label)
+    metrics = _read_metrics(folder, label)
+    evals = _eval_files(run, folder, params.get("game", "pong"), label)
+    model_name, model_tags = _run_model(run, folder, kind=kind, tags=tags, study=study, label=label)
+    return ArchivedRun(
+        folder,
+        source,
+        run_name,
+        run["status"],
+        _int(run.get("start_time"), f"{label}: start_time"),
+        None
+        if run["status"] == "RUNNING" and run.get("end_time") is None
+        else _int(run.get("end_time"), f"{label}: end_time"),
+        params,
+        tags,
+        metrics,
+        evals,
+        model_name,
+        model_tags,
+        kind,
+    )
+
+
+def _run_tags(run: dict, *, run_name: str, study: str, label: str) -> tuple[dict[str, str], str]:
+    """The run's tags, checked (its study, name, cell and parent), and its ``archive_kind``."""
     tags = _str_map(run.get("tags"), f"{label}: tags", MAX_TAG_CHARS)
     kind = archive_kind(run.get("status"), tags)
     if kind is None:
@@ -189,6 +215,11 @@ def _read_run(root: Path, name: str, study: str) -> ArchivedRun:
     parent = tags.get(PARENT_RUN)
     if parent is not None and (kind == "parent" or not RUN_ID.fullmatch(parent)):
         raise ArchiveError(f"{label}: {PARENT_RUN} {parent[:60]!r} is not a trial's parent")
+    return tags, kind
+
+
+def _read_metrics(folder: Path, label: str) -> dict[str, list[list]]:
+    """The run's ``metrics.json``: per metric name, its [step, timestamp, value] records."""
     metrics = read_json(
         _file(folder, "metrics.json", label),
         f"{label}: metrics.json",
@@ -218,6 +249,11 @@ def _read_run(root: Path, name: str, study: str) -> ArchivedRun:
                     f"{label}: metric {key!r} at step {row[0]} holds a value that is not a "
                     "finite number (NaN, an infinity, or beyond a float's range)"
                 )
+    return metrics
+
+
+def _eval_files(run: dict, folder: Path, game: str, label: str) -> list[str]:
+    """The run's ``artifacts``: its cached test games on ``game``, each file checked."""
     evals = run.get("artifacts", [])
     if (
         not isinstance(evals, list)
@@ -229,39 +265,31 @@ def _read_run(root: Path, name: str, study: str) -> ArchivedRun:
         path = _file(folder, rel, label)
         if not EVAL_FILE.fullmatch(rel):
             raise ArchiveError(f"{label}: artifact {rel!r} is not eval/test_rewards-G*-S*.json")
-        check_eval_file(path, rel, params.get("game", "pong"), label)
+        check_eval_file(path, rel, game, label)
+    return evals
+
+
+def _run_model(
+    run: dict, folder: Path, *, kind: str, tags: dict[str, str], study: str, label: str
+) -> tuple[str | None, dict[str, str]]:
+    """The name and tags of the run's registered model (None and no tags: it has none), its
+    folder checked; only a finished training run has one, the model of its method."""
     model = run.get("model")
-    model_name, model_tags = None, {}
-    if model is not None and kind != "cell":
+    if model is None:
+        return None, {}
+    if kind != "cell":
         raise ArchiveError(f"{label}: only a finished training run has a model")
-    if model is not None:
-        if not isinstance(model, dict) or not re.fullmatch(
-            r"pong-[a-z]{1,20}-[a-z]{1,20}", str(model.get("name"))
-        ):
-            raise ArchiveError(f"{label}: model is not {{name: pong-ALGORITHM-MEMORY, tags}}")
-        model_name = model["name"]
-        if model_name != f"pong-{tags.get(f'{TAG}algorithm')}-{tags.get(f'{TAG}memory')}":
-            raise ArchiveError(f"{label}: model {model_name!r} is not the model of its method")
-        model_tags = _str_map(model.get("tags", {}), f"{label}: model tags", MAX_TAG_CHARS)
-        _cell_tags(model_tags, study, f"{label}: model tags")
-        _check_model(folder, label)
-    return ArchivedRun(
-        folder,
-        source,
-        run_name,
-        run["status"],
-        _int(run.get("start_time"), f"{label}: start_time"),
-        None
-        if run["status"] == "RUNNING" and run.get("end_time") is None
-        else _int(run.get("end_time"), f"{label}: end_time"),
-        params,
-        tags,
-        metrics,
-        evals,
-        model_name,
-        model_tags,
-        kind,
-    )
+    if not isinstance(model, dict) or not re.fullmatch(
+        r"pong-[a-z]{1,20}-[a-z]{1,20}", str(model.get("name"))
+    ):
+        raise ArchiveError(f"{label}: model is not {{name: pong-ALGORITHM-MEMORY, tags}}")
+    model_name = model["name"]
+    if model_name != f"pong-{tags.get(f'{TAG}algorithm')}-{tags.get(f'{TAG}memory')}":
+        raise ArchiveError(f"{label}: model {model_name!r} is not the model of its method")
+    model_tags = _str_map(model.get("tags", {}), f"{label}: model tags", MAX_TAG_CHARS)
+    _cell_tags(model_tags, study, f"{label}: model tags")
+    _check_model(folder, label)
+    return model_name, model_tags
 
 
 def check_eval_file(path: Path, rel: str, game: str, label: str) -> None:
