@@ -160,20 +160,7 @@ def export_study(
     ``archive`` (created if missing; runs already in it are rewritten, runs only in it are
     kept). Returns how many runs were written."""
     root = Path(archive)
-    if root.exists() and not root.is_dir():
-        raise ArchiveError(f"archive {str(root)!r} is not a folder")
-    if not root.parent.is_dir():
-        raise ArchiveError(f"archive {str(root)!r}: folder {str(root.parent)!r} does not exist")
-    if root.is_dir():  # a symlink would be written through, and import refuses it
-        no_symlinks(root)
-    kept: list[str] = []
-    if (root / "manifest.json").exists():
-        manifest = read_manifest(root)
-        if manifest["study"] != study:
-            raise ArchiveError(
-                f"archive {str(root)!r} holds study {manifest['study']!r}, not {study!r}"
-            )
-        kept = [name for name in manifest["runs"] if (root / "runs" / name).is_dir()]
+    kept = _kept_folders(root, study)
     uri = init_store(tracking_uri)
     client = mlflow_client(uri)
     exp = client.get_experiment_by_name(study)
@@ -195,14 +182,7 @@ def export_study(
         remove_stale_staging(root / "runs")
         for i, run in enumerate(runs, 1):
             folder = names[run.info.run_id]
-            prefix = f".{folder}{STAGING}{os.getpid()}-"
-            staging = Path(tempfile.mkdtemp(prefix=prefix, dir=root / "runs"))
-            try:
-                _export_run(client, uri, run, staging, sources)
-                shutil.rmtree(root / "runs" / folder, ignore_errors=True)
-                staging.rename(root / "runs" / folder)
-            finally:
-                shutil.rmtree(staging, ignore_errors=True)
+            _write_run_folder(client, uri, run, root / "runs" / folder, sources)
             folders.append(folder)
             progress(
                 f"[{i}/{len(runs)}] {run.info.run_name}: run {run.info.run_id} -> runs/{folder}"
@@ -225,6 +205,39 @@ def export_study(
         why = e.strerror or type(e).__name__
         raise ArchiveError(f"archive {str(root)!r} cannot be written: {why}; {done}") from None
     return len(runs)
+
+
+def _kept_folders(root: Path, study: str) -> list[str]:
+    """The run folders of the archive at ``root`` that an export into it keeps (those its
+    manifest lists; none for a new archive), once it is checked to be ``study``'s."""
+    if root.exists() and not root.is_dir():
+        raise ArchiveError(f"archive {str(root)!r} is not a folder")
+    if not root.parent.is_dir():
+        raise ArchiveError(f"archive {str(root)!r}: folder {str(root.parent)!r} does not exist")
+    if root.is_dir():  # a symlink would be written through, and import refuses it
+        no_symlinks(root)
+    if not (root / "manifest.json").exists():
+        return []
+    manifest = read_manifest(root)
+    if manifest["study"] != study:
+        raise ArchiveError(
+            f"archive {str(root)!r} holds study {manifest['study']!r}, not {study!r}"
+        )
+    return [name for name in manifest["runs"] if (root / "runs" / name).is_dir()]
+
+
+def _write_run_folder(client, uri: str, run, folder: Path, sources: dict[str, str]) -> None:
+    """Write ``run`` (``_export_run``) into a staging folder beside ``folder``, which then
+    takes its place: a run folder is never half written (a killed export leaves the staging
+    folder, which the next export removes)."""
+    prefix = f".{folder.name}{STAGING}{os.getpid()}-"
+    staging = Path(tempfile.mkdtemp(prefix=prefix, dir=folder.parent))
+    try:
+        _export_run(client, uri, run, staging, sources)
+        shutil.rmtree(folder, ignore_errors=True)
+        staging.rename(folder)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
 
 
 STAGING = ".staging-"  # runs/.FOLDER.staging-PID-XXXXXXXX: a run folder PID is writing
