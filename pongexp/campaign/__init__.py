@@ -1,1 +1,1 @@
-"""Grids on a crash-safe queue: the queue, the workers, the grid."""
+"""Grids on a crash-safe queue: its storage, the queue, worker liveness, the workers, the grid."""

@@ -1,1 +1,2 @@
-"""The MLflow boundary: stores, a cell's run, checkpoints, the registry, untrusted files."""
+"""The MLflow boundary: stores, a cell's run, checkpoints, the registry, loading policies, untrusted
+files."""
