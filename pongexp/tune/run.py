@@ -16,7 +16,6 @@ from typing import Any
 
 from pongexp.campaign import workqueue
 from pongexp.campaign.workers import (
-    Stores,
     deadline_after,
     minutes_left,
     open_stores,
@@ -87,8 +86,33 @@ def tune(
                 f"{archive}: imported {runs} run(s), "
                 f"the trials of {', '.join(imported) or 'no study'}"
             )
-    method_studies, parents, todo = _prepare_methods(stores, study, spec, target=target)
-    workers = _local_workers(workers, todo, spec.seeds_per_trial)
+    method_studies: dict[tuple[str, str], Any] = {}
+    parents: dict[tuple[str, str], str] = {}
+    todo_all = 0
+    for method in spec.methods:
+        method_study, parents[method] = prepare_method(stores, study, spec, method, target)
+        publish(method_study, study, target)  # what a worker on any machine needs
+        method_studies[method] = method_study
+        label = "-".join(method)
+        recovered = workqueue.recover_dead_local(method_study)
+        if recovered:
+            print(
+                f"{label}: re-queued {len(recovered)} trial(s) of dead workers: "
+                f"{', '.join(recovered)}"
+            )
+        counts = count_trials(method_study)
+        todo = max(0, target - counts.finished)
+        todo_all += todo
+        print(f"{label}: {counts.finished} of {target} trials finished; {todo} to run", flush=True)
+    # no more workers than trials to run, nor than the cores hold trials of `seeds_per_trial`
+    # runs at once: a worker beyond that would still take its share of the cores' threads
+    fit = max(1, usable_cores() // spec.seeds_per_trial)
+    asked, workers = workers, max(1, min(workers, todo_all, fit))
+    if workers < min(asked, todo_all):
+        print(
+            f"note: {workers} worker(s) of the {asked} asked for: each trial trains its "
+            f"{spec.seeds_per_trial} seeds at once on the {usable_cores()} core(s)"
+        )
     status = 0
     try:
         if workers == 1:
@@ -110,47 +134,6 @@ def tune(
         print("tuning interrupted: run the same command again to continue", flush=True)
         return interrupted_status(e)
     return max(status, _finish(study, spec, method_studies, target, export))
-
-
-def _prepare_methods(
-    stores: Stores, study: StudyConfig, spec: TuneSpec, *, target: int
-) -> tuple[dict[tuple[str, str], Any], dict[tuple[str, str], str], int]:
-    """Each method's Optuna study and parent run, prepared and published, its dead workers'
-    trials re-queued, one line each on where it stands. Returns (the studies, the parent
-    runs' ids, by method; how many trials are left to run in all)."""
-    method_studies: dict[tuple[str, str], Any] = {}
-    parents: dict[tuple[str, str], str] = {}
-    todo_all = 0
-    for method in spec.methods:
-        method_study, parents[method] = prepare_method(stores, study, spec, method, target)
-        publish(method_study, study, target)  # what a worker on any machine needs
-        method_studies[method] = method_study
-        label = "-".join(method)
-        recovered = workqueue.recover_dead_local(method_study)
-        if recovered:
-            print(
-                f"{label}: re-queued {len(recovered)} trial(s) of dead workers: "
-                f"{', '.join(recovered)}"
-            )
-        counts = count_trials(method_study)
-        todo = max(0, target - counts.finished)
-        todo_all += todo
-        print(f"{label}: {counts.finished} of {target} trials finished; {todo} to run", flush=True)
-    return method_studies, parents, todo_all
-
-
-def _local_workers(asked: int, todo: int, seeds_per_trial: int) -> int:
-    """No more workers than trials to run, nor than the cores hold trials of
-    ``seeds_per_trial`` runs at once: a worker beyond that would still take its share of the
-    cores' threads (said in a note)."""
-    fit = max(1, usable_cores() // seeds_per_trial)
-    workers = max(1, min(asked, todo, fit))
-    if workers < min(asked, todo):
-        print(
-            f"note: {workers} worker(s) of the {asked} asked for: each trial trains its "
-            f"{seeds_per_trial} seeds at once on the {usable_cores()} core(s)"
-        )
-    return workers
 
 
 def serve_tuning(
