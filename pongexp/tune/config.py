@@ -208,19 +208,6 @@ def parse_tune_table(study: StudyConfig) -> TuneSpec:
     unknown = sorted(set(raw) - _KEYS)
     if unknown:
         raise ConfigError(f"tune.{unknown[0]}: unknown key")
-    kw = _parse_settings(raw)
-    methods = _parse_methods(study, raw.get("methods"))
-    budget = _parse_budget(study, raw, methods=methods, objective=kw.get("objective"))
-    space_raw = raw.get("space")
-    if not isinstance(space_raw, dict) or not space_raw:
-        raise ConfigError("tune.space: missing or empty (e.g. lr = { low = 1e-5, high = 1e-3 })")
-    space = tuple(_parse_dim(study, name, v) for name, v in space_raw.items())
-    enqueue = _parse_enqueue(study, raw, space)
-    return TuneSpec(methods, space, budget=budget, enqueue=enqueue, **kw)
-
-
-def _parse_settings(raw: dict[str, Any]) -> dict[str, Any]:
-    """The integer keys, the objective and pruner, the seeds (and their count), checked."""
     kw: dict[str, Any] = {}
     for key, lo in _INT_KEYS.items():
         if key in raw:
@@ -241,18 +228,7 @@ def _parse_settings(raw: dict[str, Any]) -> dict[str, Any]:
                 f"{raw['seeds_per_trial']}; give one of them"
             )
         kw["seeds_per_trial"] = len(kw["seeds"])
-    return kw
-
-
-def _parse_budget(
-    study: StudyConfig,
-    raw: dict[str, Any],
-    *,
-    methods: tuple[tuple[str, str], ...],
-    objective: str | None,
-) -> tuple[tuple[str, int], ...]:
-    """The per-trial ``episodes`` / ``total_steps``, checked to give a valid run of every
-    method (with evaluations during training for the ``eval_curve`` objective)."""
+    methods = _parse_methods(study, raw.get("methods"))
     budget = []
     for key in ("episodes", "total_steps"):
         if key in raw:
@@ -264,19 +240,15 @@ def _parse_budget(
             cfg = study.run_config({"algorithm": algo, "memory": mem, **dict(budget)})
         except ConfigError as e:
             raise _prefixed("tune", e) from None
-        if objective == "eval_curve" and not cfg.eval_every:
+        if kw.get("objective") == "eval_curve" and not cfg.eval_every:
             raise ConfigError(
                 "tune.objective: eval_curve needs evaluations during training "
                 "([run] eval_every > 0 and eval_games)"
             )
-    return tuple(budget)
-
-
-def _parse_enqueue(
-    study: StudyConfig, raw: dict[str, Any], space: tuple[ParamSpace, ...]
-) -> tuple[tuple[tuple[str, Any], ...], ...]:
-    """The points tried first (``enqueue``): each a table of values inside ``space`` that
-    give a valid run."""
+    space_raw = raw.get("space")
+    if not isinstance(space_raw, dict) or not space_raw:
+        raise ConfigError("tune.space: missing or empty (e.g. lr = { low = 1e-5, high = 1e-3 })")
+    space = tuple(_parse_dim(study, name, v) for name, v in space_raw.items())
     names = {p.name for p in space}
     enqueue = []
     if not isinstance(raw.get("enqueue", []), list):
@@ -295,4 +267,4 @@ def _parse_enqueue(
             except ConfigError as e:
                 raise _prefixed(f"tune.enqueue[{i}].{name}", e) from None
         enqueue.append(tuple(item.items()))
-    return tuple(enqueue)
+    return TuneSpec(methods, space, budget=tuple(budget), enqueue=tuple(enqueue), **kw)
