@@ -101,7 +101,7 @@ def play(
     """Play ``games`` games; returns (rewards in game order, game 0's ``Movie`` if ``record``).
 
     ``policy(obs[B,K,H,W] uint8, h, c) -> (q, h, c)`` is an ``ExportedPolicy`` (a registered
-    model loads as one, ``registry.load_policy``). Game ``g`` is played by env ``g % num_envs``.
+    model loads as one, ``policy_load.load_policy``). Game ``g`` is played by env ``g % num_envs``.
     An ``ActionStats`` passed as ``actions`` is filled with the games' action statistics.
     ``record`` films game 0 on the env's ``screen()`` twin (a ``PongScreen``), given the same
     seed and actions: what the agent sees, the actions and the random streams are unchanged.

@@ -21,6 +21,7 @@ from pongexp.campaign.workers import (
     minutes_left,
     open_stores,
     spawn,
+    usable_cores,
     watch,
 )
 from pongexp.config import ConfigError, StudyConfig
@@ -137,12 +138,12 @@ def _workers_that_fit(asked: int, todo: int, spec: TuneSpec) -> int:
     """No more workers than trials to run, nor than the cores hold trials of
     ``seeds_per_trial`` runs at once: a worker beyond that would still take its share of the
     cores' threads. Prints a note when fewer than asked."""
-    fit = max(1, workqueue.usable_cores() // spec.seeds_per_trial)
+    fit = max(1, usable_cores() // spec.seeds_per_trial)
     workers = max(1, min(asked, todo, fit))
     if workers < min(asked, todo):
         print(
             f"note: {workers} worker(s) of the {asked} asked for: each trial trains its "
-            f"{spec.seeds_per_trial} seeds at once on the {workqueue.usable_cores()} core(s)"
+            f"{spec.seeds_per_trial} seeds at once on the {usable_cores()} core(s)"
         )
     return workers
 
