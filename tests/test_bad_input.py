@@ -256,6 +256,7 @@ def _register_crafted(uri: str, folder: Path, study: str) -> None:
         c.set_model_version_tag("pong-dqn-none", mv.version, k, v)
 
 
+@pytest.mark.slow  # a report command each (~11 CPU-s); the evaluate test stays fast-tier
 @pytest.mark.parametrize(
     "make", [old_format_model, new_format_model, foreign_loader_model, pickled_python_model]
 )
@@ -510,6 +511,7 @@ def test_evaluate_of_a_hostile_checkpoint_runs_no_code(interrupted_run, cli_env,
     assert not marker.exists()
 
 
+@pytest.mark.slow  # two evaluate commands on a store (~15 CPU-s)
 def test_evaluate_of_a_run_without_checkpoint_or_of_no_run_is_one_line(store, cli_env, tmp_path):
     from mlflow.tracking import MlflowClient
 
@@ -755,6 +757,7 @@ def test_disk_full_during_a_checkpoint_is_one_line_and_keeps_the_last(small_disk
     assert _episodes_logged(MlflowClient(uri, uri), tracker.run_id) == [0, 1, 2]
 
 
+@pytest.mark.slow  # a grid worker process
 def test_a_cell_that_cannot_run_fails_the_worker_and_status_says_why(cli_env, tmp_path):
     """A queued cell whose config is refused (here a seed queued before today's bound): the
     worker exits non-zero and ``grid --status`` shows the reason."""

@@ -14,6 +14,7 @@ E2E = S + r"[\d,]+" + S + r"[\d,]+ \(serial [\d,]+\)" + S + r"\d+%"  # steps/s, 
 RATIO = S + r"study [\d.]+x \(bound [\d.]+x\)"
 
 
+@pytest.mark.slow  # every measurement, real Pong among them
 def test_bench_prints_every_figure_for_the_fast_profile_beside_its_baseline(capsys, monkeypatch):
     # the fast profile's 10-step returns once crashed bench's end-to-end run (learning from step 0)
     monkeypatch.setenv("COLUMNS", "250")  # one table row per line

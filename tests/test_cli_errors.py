@@ -61,6 +61,7 @@ def test_corrupted_checkpoint_is_a_clear_error(tmp_path):
         read_checkpoint(bad)
 
 
+@pytest.mark.slow  # trains on real Pong
 def test_corrupted_checkpoint_in_a_run_stops_the_resume(cli_env, tmp_path):
     common = [
         "train",

@@ -50,6 +50,7 @@ def fit(make_env, algorithm, memory, steps, **kw):
     return rewards.mean()
 
 
+@pytest.mark.slow  # 2,500 steps of learning per method
 @pytest.mark.parametrize("algorithm, memory", METHODS)
 def test_every_method_solves_a_fully_observable_task(algorithm, memory):
     # optimum 5 per game, uniform random 5/3
@@ -61,6 +62,7 @@ def test_every_method_solves_a_fully_observable_task(algorithm, memory):
 MEMORY_CASES = [("dqn", "lstm", 1), ("sarsa", "lstm", 3), ("sarsa", "none", 1), ("dqn", "none", 3)]
 
 
+@pytest.mark.slow  # 8,000 steps of learning per case
 @pytest.mark.parametrize("algorithm, memory, n_step", MEMORY_CASES)
 def test_only_lstm_methods_solve_a_task_that_needs_memory(algorithm, memory, n_step):
     # the cue leaves the 4-frame stack 4 steps before the question: memoryless -> 0, perfect -> +1
@@ -102,6 +104,7 @@ def test_the_final_net_is_evaluated_once_even_when_the_last_step_is_off_the_grid
     assert len(set(steps)) == len(steps)  # no step evaluated twice
 
 
+@pytest.mark.slow  # 2,500 steps of learning per case
 @pytest.mark.parametrize("register", ["best", "final"])
 def test_evaluations_are_logged_by_step_and_best_registers_the_best_snapshot(store, register):
     # learn CueEnv, then break the net at the very end (all Q = 0: always action 0, 5/3 per

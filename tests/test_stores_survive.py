@@ -19,6 +19,7 @@ from pongexp.tracking.store_setup import init_store
 DEMO = str(REPO / "studies" / "demo.toml")
 
 
+@pytest.mark.slow  # a signal to a train command while it migrates its store
 @pytest.mark.parametrize(
     "sig", [signal.SIGINT, signal.SIGTERM, signal.SIGKILL], ids=["SIGINT", "SIGTERM", "SIGKILL"]
 )
@@ -120,6 +121,7 @@ def _store_on(disk) -> str:
     return uri
 
 
+@pytest.mark.slow  # three commands: one makes the store, then train and report on it
 def test_a_read_only_store_is_one_line_before_train_or_report_work(small_disk, cli_env, tmp_path):
     # train once printed five stacked tracebacks; report failed only after its games
     uri = _store_on(small_disk)

@@ -13,6 +13,7 @@ import urllib.request
 from pathlib import Path
 
 import numpy as np
+import pytest
 from backends import free_port
 from conftest import ctrl_c_as_from_a_terminal, headless_chromium
 from envs import registered_cue_runs
@@ -20,6 +21,8 @@ from envs import registered_cue_runs
 from pongexp.report.models import find_models
 from pongexp.report.scores import write_scores
 from pongexp.tracking.store import EXPERIMENT_KIND, experiment_id, mlflow_client
+
+pytestmark = pytest.mark.slow  # each test starts the MLflow UI (15-30 s on a quiet machine)
 
 # where the methods test leaves its screenshot besides its own folder (docs/ for the one the
 # docs show: PONGEXP_SCREENSHOTS=docs)
