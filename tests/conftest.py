@@ -50,6 +50,21 @@ def pytest_terminal_summary(terminalreporter):
         )
 
 
+@pytest.fixture(autouse=True)
+def _real_pong_only_in_slow_tests(request, monkeypatch):
+    """An ALE emulator (real Pong) started by a test not marked ``slow`` fails it: such a
+    test belongs out of `make test-fast`. The commands a test starts as processes of their own
+    are not watched."""
+    if "slow" in request.keywords:
+        return
+    from ale_py import vector_env
+
+    def refused(*args, **kwargs):
+        pytest.fail("this test plays real Pong (ale-py): mark it pytest.mark.slow", pytrace=False)
+
+    monkeypatch.setattr(vector_env, "AtariVectorEnv", refused)
+
+
 def bf16_in_hardware(monkeypatch, present: bool) -> None:
     """Make this CPU look as if it had (or lacked) bf16 arithmetic, for ``precision = "auto"``."""
     from pongexp.runtime import CPU_BF16_CHECKS

@@ -65,6 +65,9 @@ def test_a_baseline_with_other_sequences_gets_its_own_update_figure(capsys, monk
 
     monkeypatch.setattr(bench, "bench_updates", spy)
     monkeypatch.setattr(bench, "bench_train", lambda cfg, steps, rate: (1.0, 0))
+    # and no real Pong: the emulator's figures are the test above's
+    monkeypatch.setattr(bench, "bench_env_raw", lambda cfg, num_envs, seconds: 100.0)
+    monkeypatch.setattr(bench, "bench_acting", lambda cfg, num_envs, seconds: 50.0)
     bf16_in_hardware(monkeypatch, present)
     p = "bf16" if present else "fp32"
     study = load_study(str(REPO / "studies" / "fast.toml"))

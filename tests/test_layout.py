@@ -4,6 +4,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 PACKAGE = Path(__file__).resolve().parent.parent / "pongexp"
 MAX_LINES = 400
 
@@ -28,3 +30,12 @@ def test_the_import_contract_holds_and_catches_an_upward_import(tmp_path):
     bad = subprocess.run([str(lint)], cwd=tmp_path, capture_output=True, text=True, env=env)
     assert bad.returncode != 0
     assert "pongexp.agent is not allowed to import pongexp.tracking" in bad.stdout, bad.stdout
+
+
+def test_a_test_not_marked_slow_cannot_play_real_pong():
+    # conftest refuses the emulator outside the tests marked slow: `make test-fast` stays fast
+    from pongexp.agent.env import PongVecEnv
+    from pongexp.config import make_config
+
+    with pytest.raises(pytest.fail.Exception, match="mark it pytest.mark.slow"):
+        PongVecEnv(make_config({}), 1)
