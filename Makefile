@@ -22,7 +22,7 @@ STORAGE ?= $(or $(PONGEXP_STORAGE),journal:optuna.journal)
 export MLFLOW_TRACKING_URI := $(TRACKING_URI)
 export PONGEXP_STORAGE := $(STORAGE)
 
-.PHONY: setup grid archive demo tune tune-report report ui dashboard bench test lint clean
+.PHONY: setup grid archive demo tune tune-report report ui dashboard bench test test-fast lint clean
 
 setup: $(VENV)/.done
 
@@ -91,6 +91,11 @@ lint: setup
 PYTEST_ARGS ?= -n 2 --dist loadgroup
 test: lint
 	$(BIN)/pytest -q $(PYTEST_ARGS)
+
+# the edit-test loop: the suite without the tests marked slow (learning, real Pong, grids,
+# servers) or postgres, in about 3 minutes on 2 cores; `make test` still runs everything
+test-fast: lint
+	$(BIN)/pytest -q $(PYTEST_ARGS) -m "not slow and not postgres"
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache
