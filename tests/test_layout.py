@@ -1,4 +1,5 @@
-"""The package layout: modules small enough to read, the layering as pyproject.toml states it."""
+"""The package layout: modules small enough to read, the layering as pyproject.toml states it;
+the suite's tiers: no real Pong in a test not marked slow."""
 
 import subprocess
 import sys
