@@ -14,6 +14,7 @@ E2E = S + r"[\d,]+" + S + r"[\d,]+ \(serial [\d,]+\)" + S + r"\d+%"  # steps/s, 
 RATIO = S + r"study [\d.]+x \(bound [\d.]+x\)"
 
 
+@pytest.mark.slow  # every measurement, real Pong among them
 def test_bench_prints_every_figure_for_the_fast_profile_beside_its_baseline(capsys, monkeypatch):
     # the fast profile's 10-step returns once crashed bench's end-to-end run (learning from step 0)
     monkeypatch.setenv("COLUMNS", "250")  # one table row per line
@@ -64,6 +65,9 @@ def test_a_baseline_with_other_sequences_gets_its_own_update_figure(capsys, monk
 
     monkeypatch.setattr(bench, "bench_updates", spy)
     monkeypatch.setattr(bench, "bench_train", lambda cfg, steps, rate: (1.0, 0))
+    # and no real Pong: the emulator's figures are the test above's
+    monkeypatch.setattr(bench, "bench_env_raw", lambda cfg, num_envs, seconds: 100.0)
+    monkeypatch.setattr(bench, "bench_acting", lambda cfg, num_envs, seconds: 50.0)
     bf16_in_hardware(monkeypatch, present)
     p = "bf16" if present else "fp32"
     study = load_study(str(REPO / "studies" / "fast.toml"))

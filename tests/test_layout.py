@@ -1,8 +1,11 @@
-"""The package layout: modules small enough to read, the layering as pyproject.toml states it."""
+"""The package layout: modules small enough to read, the layering as pyproject.toml states it;
+the suite's tiers: no real Pong in a test not marked slow."""
 
 import subprocess
 import sys
 from pathlib import Path
+
+import pytest
 
 PACKAGE = Path(__file__).resolve().parent.parent / "pongexp"
 MAX_LINES = 400
@@ -33,3 +36,12 @@ def test_the_import_contract_holds_and_catches_an_upward_import(tmp_path):
     assert bad.returncode != 0
     assert "pongexp.agent is not allowed to import pongexp.tracking" in bad.stdout, bad.stdout
     assert "pongexp.config.run is not allowed to import pongexp.config.values" in bad.stdout
+
+
+def test_a_test_not_marked_slow_cannot_play_real_pong():
+    # conftest refuses the emulator outside the tests marked slow: `make test-fast` stays fast
+    from pongexp.agent.env import PongVecEnv
+    from pongexp.config import make_config
+
+    with pytest.raises(pytest.fail.Exception, match="mark it pytest.mark.slow"):
+        PongVecEnv(make_config({}), 1)
