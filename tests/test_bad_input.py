@@ -73,24 +73,44 @@ def old_format_model(folder: Path, marker: Path) -> Path:
     return folder
 
 
-def new_format_model(folder: Path, marker: Path) -> Path:
-    """A model folder in today's format (policy.json + weights.pt) whose weights.pt is a
-    hostile pickle, with a matching checksum."""
-    hostile_pickle(folder / "weights.pt", marker)
-    digest = hashlib.sha256((folder / "weights.pt").read_bytes()).hexdigest()
+def hand_made_model(
+    folder: Path,
+    *,
+    shape: tuple[int, int, int] = (4, 80, 64),
+    actions: int = 6,
+    meta: dict | None = None,
+    weights=None,
+) -> Path:
+    """A model folder in today's format (policy.json + weights.pt + a pongexp MLmodel) written
+    by hand, as anyone could: random weights of a net of ``shape`` and ``actions``, or
+    ``weights(path)`` writes weights.pt (a hostile pickle); the checksum always matches."""
+    from pongexp.agent.nets import QNetwork
+
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / "weights.pt"
+    if weights is None:
+        torch.save(QNetwork(shape, actions, "none").state_dict(), path)
+    else:
+        weights(path)
     policy = {
         "format": "pongexp-policy",
         "format_version": 1,
         "memory": "none",
-        "obs_shape": [4, 80, 64],
-        "n_actions": 6,
+        "obs_shape": list(shape),
+        "n_actions": actions,
         "weights": "weights.pt",
-        "weights_sha256": digest,
-        "meta": {"study": "evil", "game": "pong"},
+        "weights_sha256": hashlib.sha256(path.read_bytes()).hexdigest(),
+        "meta": meta if meta is not None else {"study": "other", "game": "pong"},
     }
     (folder / "policy.json").write_text(json.dumps(policy))
     (folder / "MLmodel").write_text("flavors:\n  pongexp:\n    format: pongexp-policy\n")
     return folder
+
+
+def new_format_model(folder: Path, marker: Path) -> Path:
+    """A model folder in today's format whose weights.pt is a hostile pickle."""
+    meta = {"study": "evil", "game": "pong"}
+    return hand_made_model(folder, meta=meta, weights=lambda p: hostile_pickle(p, marker))
 
 
 def policy_folder(folder: Path) -> Path:
@@ -216,23 +236,8 @@ def test_a_model_that_does_not_fit_the_env_is_one_line_before_any_game(
 ):
     # once a traceback (mat1 and mat2 shapes), an 18-action model playing 6-action Pong, or a
     # Pong model playing Breakout until a time-out
-    from pongexp.agent.nets import QNetwork
-
-    folder = tmp_path / "model"
-    folder.mkdir()
-    torch.save(QNetwork(tuple(shape), actions, "none").state_dict(), folder / "weights.pt")
-    policy = {
-        "format": "pongexp-policy",
-        "format_version": 1,
-        "memory": "none",
-        "obs_shape": shape,
-        "n_actions": actions,
-        "weights": "weights.pt",
-        "weights_sha256": hashlib.sha256((folder / "weights.pt").read_bytes()).hexdigest(),
-        "meta": {"study": "other", "game": game},
-    }
-    (folder / "policy.json").write_text(json.dumps(policy))
-    (folder / "MLmodel").write_text("flavors:\n  pongexp:\n    format: pongexp-policy\n")
+    meta = {"study": "other", "game": game}
+    folder = hand_made_model(tmp_path / "model", shape=tuple(shape), actions=actions, meta=meta)
     out = run(["evaluate", str(folder), "--games", "1"], cli_env, tmp_path, timeout=120)
     one_line_error(out, "cannot play model")
 

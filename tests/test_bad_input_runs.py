@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 from conftest import run_pongexp as run
 from mlflow.tracking import MlflowClient
-from test_bad_input import one_line_error
+from test_bad_input import hand_made_model, one_line_error
 
 from pongexp.agent.callbacks import Hooks
 from pongexp.archive.export import export_study
@@ -272,27 +272,7 @@ def test_a_model_whose_env_settings_no_env_takes_is_one_line_before_any_game(
     cli_env, tmp_path, meta, needle
 ):
     # once: imported fine, then evaluate and report crashed in ALE; the line names the model
-    import hashlib
-
-    import torch
-
-    from pongexp.agent.nets import QNetwork
-
-    folder = tmp_path / "model"
-    folder.mkdir()
-    torch.save(QNetwork((4, 80, 64), 6, "none").state_dict(), folder / "weights.pt")
-    policy = {
-        "format": "pongexp-policy",
-        "format_version": 1,
-        "memory": "none",
-        "obs_shape": [4, 80, 64],
-        "n_actions": 6,
-        "weights": "weights.pt",
-        "weights_sha256": hashlib.sha256((folder / "weights.pt").read_bytes()).hexdigest(),
-        "meta": {"study": "other", "game": "pong", **meta},
-    }
-    (folder / "policy.json").write_text(json.dumps(policy))
-    (folder / "MLmodel").write_text("flavors:\n  pongexp:\n    format: pongexp-policy\n")
+    folder = hand_made_model(tmp_path / "model", meta={"study": "other", "game": "pong", **meta})
     out = run(["evaluate", str(folder), "--games", "1"], cli_env, tmp_path, timeout=120)
     one_line_error(out, f"cannot load model {str(folder)!r}: policy.json meta {needle}")
 
