@@ -44,9 +44,11 @@ def objective(trial: optuna.Trial) -> float:
     return value
 
 
-def test_tune_report_writes_the_study_as_it_is_in_the_storage(tmp_path):
+def _knobs_study(tmp_path, text: str = STUDY):
+    """The study file ``text`` and its dqn-none tuning study in a new journal, as ``pongexp
+    tune`` names it: (study file, storage URL, Optuna study)."""
     study_file = tmp_path / "knobs.toml"
-    study_file.write_text(STUDY)
+    study_file.write_text(text)
     url = f"journal:{tmp_path / 'optuna.journal'}"
     study = optuna.create_study(
         study_name=optuna_study_name("knobs", "dqn", "none"),
@@ -54,6 +56,11 @@ def test_tune_report_writes_the_study_as_it_is_in_the_storage(tmp_path):
         direction="maximize",
         sampler=optuna.samplers.RandomSampler(seed=0),
     )
+    return study_file, url, study
+
+
+def test_tune_report_writes_the_study_as_it_is_in_the_storage(tmp_path):
+    study_file, url, study = _knobs_study(tmp_path)
     study.enqueue_trial({"lr": 1e-4, "eps_end": 0.02})
     study.optimize(objective, n_trials=12)
     stopped = study.ask({"lr": optuna.distributions.FloatDistribution(1e-5, 1e-2, log=True)})
@@ -116,19 +123,8 @@ def test_tune_report_of_two_seeds_per_trial_shows_each_seed_and_their_mean(tmp_p
     from pongexp.tune.report import seed_curves, write_tune_report
     from pongexp.tune.seeds import MeanReporter
 
-    study_file = tmp_path / "knobs.toml"
-    study_file.write_text(
-        STUDY.replace(
-            'objective = "eval_curve"', "seeds = [100, 101]\n" + 'objective = "eval_curve"'
-        )
-    )
-    url = f"journal:{tmp_path / 'optuna.journal'}"
-    study = optuna.create_study(
-        study_name=optuna_study_name("knobs", "dqn", "none"),
-        storage=open_storage(url),
-        direction="maximize",
-        sampler=optuna.samplers.RandomSampler(seed=0),
-    )
+    two = 'seeds = [100, 101]\nobjective = "eval_curve"'
+    study_file, url, study = _knobs_study(tmp_path, STUDY.replace('objective = "eval_curve"', two))
 
     def two_seeds(trial: optuna.Trial) -> float:
         lr = trial.suggest_float("lr", 1e-5, 1e-2, log=True)  # objective's peak, unreported
