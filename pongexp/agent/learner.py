@@ -131,15 +131,12 @@ class Learner:
             self._compiled[net] = torch.compile(net, dynamic=False)
         return self._compiled[net](*args)
 
-    def transition_loss(self, b: Batch, epsilon: float) -> TDTerms:
-        """The TD loss of a batch of n-step transitions (memory = "none")."""
+    def _bootstrap_actions(
+        self, q_next: torch.Tensor, b: Batch | SequenceBatch, epsilon: float
+    ) -> torch.Tensor:
+        """a' of each sample by the algorithm's rule (``next_actions``)."""
         cfg = self.cfg
-        with self._autocast():
-            q = self._forward(self.net, b.obs)  # [B, A]
-            with torch.no_grad():
-                q_next = self._forward(self.target, b.next_obs).float()  # Q_target(s_{t+m})
-        q_sa = q.float().gather(1, b.actions.unsqueeze(1)).squeeze(1)
-        a_next = next_actions(
+        return next_actions(
             q_next,
             cfg.algorithm,
             epsilon=epsilon,
@@ -148,6 +145,16 @@ class Learner:
             stored_valid=b.next_valid,
             rule=cfg.sarsa_next_action,
         )
+
+    def transition_loss(self, b: Batch, epsilon: float) -> TDTerms:
+        """The TD loss of a batch of n-step transitions (memory = "none")."""
+        cfg = self.cfg
+        with self._autocast():
+            q = self._forward(self.net, b.obs)  # [B, A]
+            with torch.no_grad():
+                q_next = self._forward(self.target, b.next_obs).float()  # Q_target(s_{t+m})
+        q_sa = q.float().gather(1, b.actions.unsqueeze(1)).squeeze(1)
+        a_next = self._bootstrap_actions(q_next, b, epsilon)
         # y = R + γ^m (1 - terminal) Q_target(s_{t+m}, a')
         y = td_targets(q_next, a_next, rewards=b.rewards, terminated=b.terminated, gamma=b.discount)
         return TDTerms(td_loss(q_sa, y, kind=cfg.loss), q_sa, q_next, y)
@@ -163,15 +170,7 @@ class Learner:
         q_sa = q.float().gather(-1, b.actions.unsqueeze(-1)).squeeze(-1)
         index = b.next_index.unsqueeze(-1).expand(-1, -1, q_t.shape[-1])
         q_next = q_t.gather(0, index).float()  # Q_target at step t + m of each step t
-        a_next = next_actions(
-            q_next,
-            cfg.algorithm,
-            epsilon=epsilon,
-            generator=self.gen,
-            stored=b.next_actions,
-            stored_valid=b.next_valid,
-            rule=cfg.sarsa_next_action,
-        )
+        a_next = self._bootstrap_actions(q_next, b, epsilon)
         # y = R + γ^m (1 - terminal) Q_target(s_{t+m}, a'), the loss only where b.mask
         y = td_targets(q_next, a_next, rewards=b.rewards, terminated=b.terminated, gamma=b.discount)
         return TDTerms(td_loss(q_sa, y, mask=b.mask, kind=cfg.loss), q_sa, q_next, y)
