@@ -17,6 +17,11 @@ from typing import Any, Literal
 import numpy as np
 import pandas as pd
 
+# the fewest seeds per method that the report tests on: with 5 against 5 the smallest exact
+# one-sided Mann-Whitney p is 1/252 = 0.004, under the Bonferroni threshold 0.05/6 of four
+# methods; with 4 it is 1/70 = 0.014, above it
+MIN_SEEDS = 5
+
 PAIRWISE_COLUMNS: list[str] = [
     "a",
     "b",
@@ -326,9 +331,8 @@ def probability_of_improvement(x: Any, y: Any) -> float:
 def per_seed_tests(per_seed_means: Mapping[str, Any], alpha: float = 0.05) -> pd.DataFrame:
     """``pairwise_tests`` on per-seed mean rewards (one value per seed per method).
 
-    Needs 5 or more seeds per method to be meaningful: with 4 seeds the smallest exact one-sided
-    p-value is 1/70 = 0.014, above the Bonferroni threshold 0.05/6 for four methods.
-    Returns an empty frame (``PAIRWISE_COLUMNS``) if any method has fewer than 2 values.
+    Needs ``MIN_SEEDS`` or more seeds per method to be meaningful. Returns an empty frame
+    (``PAIRWISE_COLUMNS``) if any method has fewer than 2 values.
     """
     if any(np.asarray(v).size < 2 for v in per_seed_means.values()):
         return pairwise_tests({}, alpha)

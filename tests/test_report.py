@@ -88,6 +88,13 @@ def test_report_files_tables_and_html(models, tmp_path):
         assert row.iqm == pytest.approx(scipy.stats.trim_mean(m.rewards, 0.25))
         assert (row.min, row.max) == (m.rewards.min(), m.rewards.max())
         assert row.min <= row.mean_ci_low <= row.mean <= row.mean_ci_high <= row.max
+    # at a glance: the paper's mean, the pooled mean (no CI over one seed), the model's mean
+    assert list(r.glance["method"]) == list(r.ci["method"])
+    for row, c in zip(r.glance.to_dict("records"), r.ci.itertuples(), strict=True):
+        assert row["mean [95% CI over seeds]"] == f"{c.mean:+.2f}"
+        assert row["each seed's model"] == f"{c.mean:+.2f}"  # one seed: its model's mean
+    assert r.glance["paper: mean (1 seed)"].iloc[0] == "-18.18"
+    assert r.paper_tests["seed_p"].isna().all()  # one seed each: no test on seeds
     # between seeds (one each here): 1 where the row's seed mean is higher, 0.5 on a tie
     means = dict(zip(r.per_model["method"], r.per_model["mean"], strict=True))
     for a in means:
@@ -108,6 +115,7 @@ def test_report_files_tables_and_html(models, tmp_path):
     for name in (
         "report.md",
         "report.html",
+        "glance.csv",
         "table1.csv",
         "table4.csv",
         "ci.csv",
@@ -139,7 +147,8 @@ def test_report_files_tables_and_html(models, tmp_path):
     html = (out / "report.html").read_text()
     assert html.count("data:image/gif;base64,") == 4 and r.gifs["game_dqn.gif"].caption in html
     md = (out / "report.md").read_text()
-    assert "Table 4" in md and "Table 1" in md and "Every run, by agent step" in md
+    assert md.index("## At a glance") < md.index("## Table 1") and "Table 4" in md
+    assert "Every run, by agent step" in md
     assert "Each model's test games" in md and "between seeds" in md
     assert "Beside the paper: its Table 1 and test means" in md and "Table 4 again" in md
     # the per-run figure's curves: each episode at the agent steps it ended at, and the

@@ -8,6 +8,7 @@ import pytest
 from scipy import stats as sps
 
 from pongexp.report.paper import PAPER_RUNS, PAPER_TESTS, beside_the_paper, paper_tests
+from pongexp.report.tables import glance_table
 from pongexp.stats import (
     PAIRWISE_COLUMNS,
     bonferroni,
@@ -106,6 +107,38 @@ def test_the_papers_tests_run_again_in_the_papers_direction():
     assert row.p > 0.99 and not row.reject and not row.same_verdict
 
 
+def test_the_papers_tests_on_seeds_run_from_five_seeds_per_method():
+    games, three = _paper_samples()
+    assert paper_tests(games, three)["seed_p"].isna().all()  # 3 seeds each: not run
+    assert paper_tests(games, three)["seed_reject"].isna().all()
+    # five seeds each; DQN's all below DQN+LSTM's (p = 1/252), DQN+LSTM's and SARSA's interleaved
+    five = {
+        "DQN": np.array([-20.0, -19.5, -19.0, -18.5, -18.0]),
+        "DQN+LSTM": np.array([-17.0, -16.1, -15.2, -14.3, -13.4]),
+        "SARSA": np.array([-16.5, -15.6, -14.7, -13.8, -12.9]),
+        "SARSA+LSTM": np.array([-12.0, -11.0, -10.0, -9.0, -8.0]),
+    }
+    df = paper_tests(games, five).set_index(["method_1", "method_2"])
+    for (one, two), row in df.iterrows():
+        ref = sps.mannwhitneyu(five[one], five[two], alternative="less").pvalue
+        assert row.seed_p == pytest.approx(ref)
+        assert row.seed_reject == (ref < 0.05 / 6)
+        assert row.p == pytest.approx(
+            sps.mannwhitneyu(games[one], games[two], alternative="less").pvalue
+        )
+    assert df.loc[("DQN", "DQN+LSTM"), "seed_p"] == pytest.approx(1 / 252)
+    assert df.loc[("DQN", "DQN+LSTM"), "seed_reject"]
+    assert not df.loc[("SARSA", "DQN+LSTM"), "seed_reject"]
+    # one method with four seeds: its pairs are not tested on seeds, the others are
+    four = {**five, "SARSA": five["SARSA"][:4]}
+    df = paper_tests(games, four).set_index(["method_1", "method_2"])
+    assert (
+        np.isnan(df.loc[("DQN", "SARSA"), "seed_p"])
+        and df.loc[("DQN", "SARSA"), "seed_reject"] is None
+    )
+    assert df.loc[("DQN", "DQN+LSTM"), "seed_p"] == pytest.approx(1 / 252)
+
+
 def test_the_papers_tests_keep_the_pairs_the_study_has():
     games, seeds = _paper_samples()
     three = {m: games[m] for m in ("DQN", "SARSA", "SARSA+LSTM")}
@@ -156,6 +189,57 @@ def test_beside_the_paper_puts_each_methods_figures_beside_the_studys():
     assert df.loc["SARSA+LSTM", "hours_at_median_rate"] == 3.0
     assert df.loc["SARSA+LSTM", "mean_seed_ci_low"] == -6
     assert df.loc["SARSA+LSTM", "iqm_seed_ci_high"] == 5
+
+
+def test_the_glance_table_puts_the_papers_mean_beside_the_seeds():
+    ci = pd.DataFrame(
+        [
+            {
+                "method": "DQN",
+                "mean": -1.28,
+                "mean_seed_ci_low": -11.644,
+                "mean_seed_ci_high": 11.307,
+                "iqm": -2.647,
+                "iqm_seed_ci_low": -11.62,
+                "iqm_seed_ci_high": 11.714,
+            },
+            {
+                "method": "SARSA+GRU",
+                "mean": 3.0,
+                "mean_seed_ci_low": np.nan,
+                "mean_seed_ci_high": np.nan,
+                "iqm": 2.5,
+                "iqm_seed_ci_low": np.nan,
+                "iqm_seed_ci_high": np.nan,
+            },
+        ]
+    )
+    per_model = pd.DataFrame(
+        {
+            "method": ["DQN", "SARSA+GRU", "DQN", "DQN"],
+            "seed": [2, 0, 0, 1],
+            "mean": [-3.64, 3.0, 11.47, -11.67],
+        }
+    )
+    paper = {m: run[2] for m, run in PAPER_RUNS.items()}
+    df = glance_table(ci, per_model, paper)
+    assert df.to_dict("records") == [
+        {
+            "method": "DQN",
+            "paper: mean (1 seed)": "-18.18",
+            "mean [95% CI over seeds]": "-1.28 [-11.64, +11.31]",
+            "IQM [95% CI over seeds]": "-2.65 [-11.62, +11.71]",
+            "each seed's model": "+11.47, -11.67, -3.64",  # in seed order
+        },
+        {
+            "method": "SARSA+GRU",  # the paper did not run it; one seed: no CI over seeds
+            "paper: mean (1 seed)": "",
+            "mean [95% CI over seeds]": "+3.00",
+            "IQM [95% CI over seeds]": "+2.50",
+            "each seed's model": "+3.00",
+        },
+    ]
+    assert "paper: mean (1 seed)" not in glance_table(ci, per_model, {}).columns  # not Pong
 
 
 def test_mann_whitney_equal_means_picks_x():

@@ -14,11 +14,12 @@ from pongexp import stats
 from pongexp.report.figures import plot_actions, plot_histograms, plot_runs, plot_training
 from pongexp.report.games import ShownGame
 from pongexp.report.models import ModelEntry, ReportError, find_models, test_rewards
-from pongexp.report.paper import beside_the_paper, paper_tests
+from pongexp.report.paper import PAPER_RUNS, beside_the_paper, paper_tests
 from pongexp.report.scores import write_scores
 from pongexp.report.tables import (
     action_table,
     confidence_table,
+    glance_table,
     improvement_matrix,
     model_table,
     run_curves,
@@ -36,6 +37,7 @@ class Report:
     study: str
     games: int
     models: list[ModelEntry]
+    glance: pd.DataFrame
     table1: pd.DataFrame
     table1_mean: pd.DataFrame
     table4: pd.DataFrame
@@ -79,10 +81,12 @@ def build(
     samples, seeds = _samples(models)
     table4, per_seed, notes = _tests(samples, seeds)
     ci = confidence_table(models)
+    per_model = model_table(models)
     if all(m.game == "pong" for m in models):
         paper, retests = beside_the_paper(ci, t1m), paper_tests(samples, seeds)
+        paper_means = {m: run[2] for m, run in PAPER_RUNS.items() if m in samples}
     else:
-        paper, retests = pd.DataFrame(), pd.DataFrame()
+        paper, retests, paper_means = pd.DataFrame(), pd.DataFrame(), {}
         notes.append("The study is not on Pong: the paper's figures are left out.")
     actions = action_table(models)
     figures = {
@@ -101,11 +105,12 @@ def build(
         study=study,
         games=games,
         models=models,
+        glance=glance_table(ci, per_model, paper_means),
         table1=t1,
         table1_mean=t1m,
         table4=table4,
         ci=ci,
-        per_model=model_table(models),
+        per_model=per_model,
         poi=improvement_matrix(samples),
         seed_poi=improvement_matrix(seeds),
         per_seed=per_seed,
@@ -154,17 +159,19 @@ def _samples(models: list[ModelEntry]) -> tuple[dict[str, np.ndarray], dict[str,
 def _tests(
     samples: dict[str, np.ndarray], seeds: dict[str, np.ndarray]
 ) -> tuple[pd.DataFrame, pd.DataFrame, list[str]]:
-    """Table 4 on the pooled test games, the tests on per-seed means (5 seeds per method or
-    more), and a note for each that was skipped."""
+    """Table 4 on the pooled test games, the tests on per-seed means (``stats.MIN_SEEDS``
+    seeds per method or more), and a note for each that was skipped."""
     notes = []
     if len(samples) < 2:
         notes.append(f"Only {len(samples)} method has models: the pairwise tests are skipped.")
     table4 = stats.pairwise_tests(samples)
     fewest = min(len(v) for v in seeds.values())
-    per_seed = stats.per_seed_tests(seeds) if fewest >= 5 else stats.pairwise_tests({})
-    if fewest < 5:
+    enough = fewest >= stats.MIN_SEEDS
+    per_seed = stats.per_seed_tests(seeds) if enough else stats.pairwise_tests({})
+    if not enough:
         notes.append(
-            f"Tests on per-seed means need >= 5 seeds per method (fewest: {fewest}); skipped."
+            f"Tests on per-seed means need >= {stats.MIN_SEEDS} seeds per method "
+            f"(fewest: {fewest}); skipped."
         )
     return table4, per_seed, notes
 

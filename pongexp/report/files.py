@@ -43,8 +43,11 @@ def markdown_table(df: pd.DataFrame) -> str:
 
 
 def _fmt(v) -> str:
-    """A cell: yes / no, counts of 10,000 and more with separators (seeds and versions below
-    that stay as they are), floats to 3 decimals or 3 significant digits when small."""
+    """A cell: empty for None (a test not run), yes / no, counts of 10,000 and more with
+    separators (seeds and versions below that stay as they are), floats to 3 decimals or 3
+    significant digits when small."""
+    if v is None:
+        return ""
     if isinstance(v, (bool, np.bool_)):
         return "yes" if v else "no"
     if isinstance(v, (int, np.integer)):
@@ -127,6 +130,7 @@ def _write_data(report: Report, out: Path) -> list[Path]:
     (all but seed_prob_improvement.csv)."""
     files = []
     for name, df in (
+        ("glance.csv", report.glance),
         ("table1.csv", report.table1),
         ("table1_mean.csv", report.table1_mean),
         ("table4.csv", report.table4),
@@ -171,7 +175,7 @@ def _pages(report: Report) -> tuple[list[str], list[str]]:
         md += ["", "## One test game per method", "", GAMES_TEXT, ""]
         html.append(f"<h2>One test game per method</h2><p>{GAMES_TEXT}</p><div class='gifs'>")
         for name, shown in report.gifs.items():
-            md += [f"![{shown.caption}]({name})", "", f"{shown.caption} ({name})", ""]
+            md += [f"![{shown.method}]({name})", "", f"{shown.caption} ({name})", ""]
             html.append(
                 f"<figure><img class='game' alt='{shown.caption}' "
                 f"src='data:image/gif;base64,{base64.b64encode(shown.gif).decode()}'>"
@@ -231,6 +235,7 @@ def _terminal_tables(report: Report) -> dict[str, tuple[pd.DataFrame, list[str] 
     """The tables the terminal shows, by title, each with the columns that decide (None: all
     of them); the CSVs and report.html hold all of them."""
     return {
+        "At a glance (glance.csv)": (report.glance, None),
         "Table 4: one-sided Mann-Whitney U (all columns: table4.csv)": (
             report.table4,
             [
@@ -275,7 +280,17 @@ def _terminal_tables(report: Report) -> dict[str, tuple[pd.DataFrame, list[str] 
         ),
         "The paper's Table 4 again (all columns: paper_tests.csv)": (
             report.paper_tests,
-            ["method_1", "method_2", "paper_p", "p", "paper_reject", "reject", "same_verdict"],
+            [
+                "method_1",
+                "method_2",
+                "paper_p",
+                "p",
+                "paper_reject",
+                "reject",
+                "same_verdict",
+                "seed_p",
+                "seed_reject",
+            ],
         ),
         "Action changes per step (all columns: actions.csv)": (
             report.actions,

@@ -66,15 +66,18 @@ def beside_the_paper(ci: pd.DataFrame, table1_mean: pd.DataFrame) -> pd.DataFram
 def paper_tests(
     samples: dict[str, np.ndarray], seeds: dict[str, np.ndarray], alpha: float = 0.05
 ) -> pd.DataFrame:
-    """The paper's Table 4 rows whose two methods the study has, each tested again on the
-    study's pooled test games in the paper's direction (method 1 stochastically less than
-    method 2), rejected at Bonferroni ``alpha`` over the rows tested; with the probability that
-    method 2 beats method 1 over games and over the seeds' means (what the seeds say)."""
+    """The paper's Table 4 rows whose two methods the study has, each tested again in the
+    paper's direction (method 1 stochastically less than method 2) on the study's pooled test
+    games and, where both methods have ``stats.MIN_SEEDS`` seeds or more, on the seeds' mean
+    rewards (``seed_p``; NaN with fewer), each rejected at Bonferroni ``alpha`` over the rows
+    tested; with the probability that method 2 beats method 1 over games and over seeds."""
     rows = [t for t in PAPER_TESTS if t[0] in samples and t[1] in samples]
     threshold = alpha / max(len(rows), 1)
     out = []
     for one, two, paper_p, paper_reject in rows:
         p = stats.mann_whitney_less(samples[one], samples[two])
+        enough = min(len(seeds[one]), len(seeds[two])) >= stats.MIN_SEEDS
+        seed_p = stats.mann_whitney_less(seeds[one], seeds[two]) if enough else float("nan")
         out.append(
             {
                 "method_1": one,
@@ -86,6 +89,8 @@ def paper_tests(
                 "p": p,
                 "reject": p < threshold,
                 "same_verdict": (p < threshold) == paper_reject,
+                "seed_p": seed_p,
+                "seed_reject": seed_p < threshold if enough else None,
                 "prob_improvement": stats.probability_of_improvement(samples[two], samples[one]),
                 "seed_prob_improvement": stats.probability_of_improvement(seeds[two], seeds[one]),
             }
@@ -100,6 +105,8 @@ def paper_tests(
         "p",
         "reject",
         "same_verdict",
+        "seed_p",
+        "seed_reject",
         "prob_improvement",
         "seed_prob_improvement",
     ]

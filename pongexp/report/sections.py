@@ -20,8 +20,17 @@ class Section(NamedTuple):
 
 
 def sections(report: Report) -> list[Section]:
-    """The sections in report order: training, test games, the paper, models and seeds."""
+    """The sections in report order: at a glance, training, test games, the paper, models and
+    seeds."""
     return [
+        Section(
+            "At a glance",
+            "Per method: the paper's test mean (one model) beside the study's mean and IQM of "
+            "the pooled test games, each with its 95% CI over seeds (what another set of seeds "
+            "could give), and each seed's model's mean, in seed order (figures: ci.csv, "
+            "per_model.csv).",
+            report.glance,
+        ),
         *_training_sections(report),
         *_test_sections(report),
         *_paper_sections(report),
@@ -97,8 +106,10 @@ def _paper_sections(report: Report) -> list[Section]:
             "The paper's one-sided tests (method 1 stochastically less than method 2), each run "
             "again on the study's pooled test games in the paper's direction, rejected at "
             f"Bonferroni {0.05 / max(len(report.paper_tests), 1):.4f}; same_verdict: whether "
-            "the study agrees. prob_improvement: P(method 2 > method 1) + 0.5 P(tie) over test "
-            "games; seed_prob_improvement: the same over the seeds' mean rewards.",
+            "the study agrees. seed_p, seed_reject: the same test on the seeds' mean rewards "
+            "(one value per model; empty with fewer than 5 seeds per method). "
+            "prob_improvement: P(method 2 > method 1) + 0.5 P(tie) over test games; "
+            "seed_prob_improvement: the same over the seeds' mean rewards.",
             report.paper_tests,
         ),
     ]

@@ -1,6 +1,6 @@
 """The report's tables from its models: Table 1 (training), the runs' curves behind Table 2
 and the per-run figure, bootstrap CIs per method and per model, how smoothly each method
-plays, the probability of improvement."""
+plays, the probability of improvement, and the findings at a glance."""
 
 from __future__ import annotations
 
@@ -133,6 +133,37 @@ def model_table(models: list[ModelEntry], *, n_resamples: int = 2000) -> pd.Data
                 "max": float(m.rewards.max()),
             }
         )
+    return pd.DataFrame(rows)
+
+
+def glance_table(
+    ci: pd.DataFrame, per_model: pd.DataFrame, paper_means: dict[str, float]
+) -> pd.DataFrame:
+    """One row per method that a reader takes in at a glance: the paper's test mean (where
+    ``paper_means`` has the method), the mean and IQM of the pooled test games each with its
+    95% CI over seeds (``confidence_table``'s seed_ci; none with one seed), and each seed's
+    model's mean, in seed order. Cells are text, signed to 2 decimals: the figures themselves
+    are in ci.csv and per_model.csv."""
+
+    def signed(v: float) -> str:
+        return f"{v:+.2f}"
+
+    def with_ci(row, st: str) -> str:
+        lo, hi = getattr(row, f"{st}_seed_ci_low"), getattr(row, f"{st}_seed_ci_high")
+        point = signed(getattr(row, st))
+        return point if np.isnan(lo) else f"{point} [{signed(lo)}, {signed(hi)}]"
+
+    rows = []
+    for row in ci.itertuples():
+        seeds = per_model[per_model.method == row.method].sort_values("seed")
+        out = {"method": row.method}
+        if paper_means:
+            paper = paper_means.get(row.method)
+            out["paper: mean (1 seed)"] = "" if paper is None else signed(paper)
+        out["mean [95% CI over seeds]"] = with_ci(row, "mean")
+        out["IQM [95% CI over seeds]"] = with_ci(row, "iqm")
+        out["each seed's model"] = ", ".join(map(signed, seeds["mean"]))
+        rows.append(out)
     return pd.DataFrame(rows)
 
 
