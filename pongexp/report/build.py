@@ -82,12 +82,7 @@ def build(
     table4, per_seed, notes = _tests(samples, seeds)
     ci = confidence_table(models)
     per_model = model_table(models)
-    if all(m.game == "pong" for m in models):
-        paper, retests = beside_the_paper(ci, t1m), paper_tests(samples, seeds)
-        paper_means = {m: run[2] for m, run in PAPER_RUNS.items() if m in samples}
-    else:
-        paper, retests, paper_means = pd.DataFrame(), pd.DataFrame(), {}
-        notes.append("The study is not on Pong: the paper's figures are left out.")
+    paper, retests, paper_means = _the_paper(models, ci, t1m, samples, seeds, notes)
     actions = action_table(models)
     figures = {
         "fig_training.png": plot_training(curves, ewma_alpha),
@@ -121,6 +116,23 @@ def build(
         figures=figures,
         gifs=movies,
     )
+
+
+def _the_paper(
+    models: list[ModelEntry],
+    ci: pd.DataFrame,
+    table1_mean: pd.DataFrame,
+    samples: dict[str, np.ndarray],
+    seeds: dict[str, np.ndarray],
+    notes: list[str],
+) -> tuple[pd.DataFrame, pd.DataFrame, dict[str, float]]:
+    """For a study on Pong: the paper's figures beside the study's, its tests run again, and
+    its test mean per method; empty (and a note) for a study on another game."""
+    if not all(m.game == "pong" for m in models):
+        notes.append("The study is not on Pong: the paper's figures are left out.")
+        return pd.DataFrame(), pd.DataFrame(), {}
+    paper_means = {m: run[2] for m, run in PAPER_RUNS.items() if m in samples}
+    return beside_the_paper(ci, table1_mean), paper_tests(samples, seeds), paper_means
 
 
 def _test_games(
