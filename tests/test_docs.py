@@ -127,32 +127,28 @@ def findings() -> str:
     return (REPO / "README.md").read_text().split("\n## Findings\n", 1)[1].split("\n## ", 1)[0]
 
 
-def test_the_readme_findings_table_quotes_the_published_report():
-    # every figure of a method's row is the one in results/fast, to two decimals
-    rows = {
-        line.split("|")[1].strip(): line
+def test_the_readme_findings_table_is_the_published_reports_glance():
+    # the table's rows are those of results/fast/glance.csv, cell for cell, methods by label
+    rows = [
+        [cell.strip() for cell in line.strip("|").split("|")]
         for line in findings().splitlines()
         if line.startswith("| ") and not line.startswith(("| method", "| ---"))
-    }
-    paper = pd.read_csv(REPO / "results/fast/paper.csv").set_index("method")
-    per_model = pd.read_csv(REPO / "results/fast/per_model.csv")
-    assert set(rows) == set(FINDINGS_ROWS.values())
-    for method, label in FINDINGS_ROWS.items():
-        r = paper.loc[method]
-        figures = [r.paper_mean, *r[[c for c in paper.columns if c.startswith(("mean", "iqm"))]]]
-        figures += list(per_model[per_model.method == method].sort_values("seed")["mean"])
-        assert len(figures) == 14
-        for v in figures:
-            assert f"{v:+.2f}" in rows[label], (label, v)
-        steps = f"{r.steps:,.0f}, {r.wall_hours:.2f}, {r.hours_at_median_rate:.2f}"
-        assert steps in rows[label], (label, steps)
+    ]
+    glance = pd.read_csv(REPO / "results/fast/glance.csv", dtype=str, keep_default_na=False)
+    expected = [[FINDINGS_ROWS[r[0]], *r[1:]] for r in glance.itertuples(index=False)]
+    assert len(expected) == 4 and rows == expected
+    header = next(line for line in findings().splitlines() if line.startswith("| method"))
+    assert [c.strip() for c in header.strip("|").split("|")] == list(glance.columns)
 
 
 def test_every_p_value_the_findings_quote_is_one_of_the_report():
     tests = pd.concat(
-        [pd.read_csv(REPO / f"results/fast/{name}.csv") for name in ("table4", "paper_tests")]
+        [
+            pd.read_csv(REPO / f"results/fast/{name}.csv")
+            for name in ("table4", "paper_tests", "per_seed_tests")
+        ]
     )
-    known = [v for c in ("p", "paper_p") for v in tests[c].dropna()]
+    known = [v for c in ("p", "paper_p", "seed_p") if c in tests for v in tests[c].dropna()]
     quoted = re.findall(r"p\s+=\s+([0-9.]+(?:e-\d+)?)", findings())
     assert len(quoted) >= 8
     for text in quoted:
