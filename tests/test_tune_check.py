@@ -1,20 +1,24 @@
-"""`pongexp tune-check`: tuned values against the defaults on fresh seeds (real Pong, stores)."""
+"""`pongexp tune-check`: tuned values against the defaults on fresh seeds, or against a study's
+own runs (real Pong, stores); the check's tests against scipy."""
 
 from __future__ import annotations
 
 import os
+import re
 import subprocess
+from types import SimpleNamespace
 
+import numpy as np
 import optuna
 import pandas as pd
 import pytest
 from conftest import pongexp_cmd
 from mlflow.tracking import MlflowClient
+from scipy import stats as sps
 
 from pongexp.campaign.storage import open_storage
+from pongexp.tune.check import check_tests
 from pongexp.tune.study import optuna_study_name
-
-pytestmark = pytest.mark.slow
 
 # one short Pong episode per run (1,000 frames), so a check of 2 arms x 2 seeds takes seconds
 STUDY = """
@@ -93,6 +97,7 @@ def check_cmd(study_file, url, store, out, *extra):
     ]
 
 
+@pytest.mark.slow
 def test_tune_check_trains_both_arms_on_fresh_seeds_and_compares_their_tests(store, tmp_path):
     study_file, url = tuned_study(tmp_path)
     out = tmp_path / "check"
@@ -133,6 +138,7 @@ def test_tune_check_trains_both_arms_on_fresh_seeds_and_compares_their_tests(sto
     # (a check on other seeds trains only its own cells: the grid's rule, tests/test_grid.py)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "extra, needle",
     [
@@ -152,3 +158,147 @@ def test_tune_check_bad_input_is_one_line_before_any_run(store, tmp_path, extra,
     assert res.returncode == 2
     assert res.stderr.strip().splitlines() == [f"error: {needle}"]
     assert not (tmp_path / "check").exists()
+
+
+def base_study(tmp_path, name: str = "base", **changes) -> str:
+    """A study file of DQN and DQN+LSTM on seeds 7 and 8 whose [run] is the tuning study's (the
+    check's default arm), with ``changes`` to [run]."""
+    head, rest = STUDY.split("[run]\n", 1)
+    run, _ = rest.split("[grid]", 1)
+    for key, value in changes.items():
+        run = re.sub(rf"^{key} = .*$", f"{key} = {value!r}", run, flags=re.M)
+    text = f'[study]\nname = "{name}"\n[run]\n{run}'
+    text += '[grid]\nalgorithm = ["dqn"]\nmemory = ["none", "lstm"]\nseed = [7, 8]\n'
+    path = tmp_path / f"{name}.toml"
+    path.write_text(text)
+    return str(path)
+
+
+@pytest.mark.slow
+def test_tune_check_against_a_studys_runs_trains_only_the_tuned_arm(store, tmp_path):
+    study_file, url = tuned_study(tmp_path)
+    base = base_study(tmp_path)
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    out = tmp_path / "check"
+    cmd = check_cmd(study_file, url, store, out, "--against", base, "--beside", "dqn-lstm")
+    # the base study's runs are not in this store yet: the tuned arm trains, then one line
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=900, env=env)
+    assert res.returncode == 2 and res.stderr.strip().splitlines() == [
+        "error: study 'base' has no registered dqn-none model of seed 7 in this store: "
+        "import its archive first (pongexp import DIR)"
+    ]
+    grid = [*pongexp_cmd(), "grid", base, "--storage", url, "--tracking-uri", store]
+    res = subprocess.run(grid, capture_output=True, text=True, timeout=900, env=env)
+    assert res.returncode == 0, res.stdout + res.stderr
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=900, env=env)
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert "all 2 cells are done" in res.stdout  # the tuned arm was kept, not trained again
+    client = MlflowClient(store, store)
+    assert client.get_experiment_by_name("knob-check-default") is None  # not trained again
+    tuned = client.search_runs([client.get_experiment_by_name("knob-check-tuned").experiment_id])
+    assert sorted(r.info.run_name for r in tuned) == ["dqn-none-s7", "dqn-none-s8"]
+    base_runs = client.search_runs([client.get_experiment_by_name("base").experiment_id])
+    base_models = {
+        (r.data.tags["pongexp.method"], int(r.data.params["seed"])): r.info.run_id
+        for r in base_runs
+    }
+    table = pd.read_csv(out / "check.csv")
+    assert list(dict.fromkeys(table.arm)) == ["default", "tuned", "DQN+LSTM"]
+    for arm, method in (("default", "DQN"), ("DQN+LSTM", "DQN+LSTM")):  # the base study's models
+        for row in table[table.arm == arm].itertuples():
+            name, version = row.model.split("/")
+            run_id = client.get_model_version(name, version).run_id
+            assert run_id == base_models[(method, row.seed)]
+    rewards = pd.read_csv(out / "check.csv")
+    assert (rewards.games == 3).all()
+    tests = pd.read_csv(out / "check_tests.csv")
+    assert sorted(zip(tests.a, tests.b, strict=True)) == sorted(
+        [("default", "tuned"), ("default", "DQN+LSTM"), ("tuned", "DQN+LSTM")]
+    )
+    assert tests.seed_p.isna().all()  # two seeds an arm: no test on seeds
+    page = (out / "check.md").read_text()
+    assert "Default: lr=0.0001, eps_end=0.02 (the runs of study base)" in page
+    assert "DQN+LSTM: the runs of study base." in page and "| p (seeds) |" in page
+    assert "default: the runs of study base" in res.stdout
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    "against, extra, needle",
+    [
+        (
+            {"lr": 2e-4},
+            [],
+            "--against: the dqn-none runs of study 'other' are not the default arm's: lr differ",
+        ),
+        ({}, ["--seeds", "7,9"], "--against: study 'other' has no run of dqn-none on seed 9"),
+        (
+            {},
+            ["--beside", "sarsa-lstm"],
+            "--against: study 'other' has no run of sarsa-lstm on seed 7",
+        ),
+        ({}, ["--beside", "dqn-none"], "--beside: dqn-none is the default arm already"),
+        (
+            {},
+            ["--beside", "dqn-gru"],
+            "--beside: 'dqn-gru' is not a method "
+            "(one of dqn-none, dqn-lstm, sarsa-none, sarsa-lstm)",
+        ),
+        (
+            None,
+            ["--beside", "dqn-lstm"],
+            "--beside: names methods of the --against study; give --against",
+        ),
+    ],
+)
+def test_tune_check_against_a_study_refuses_runs_that_are_not_the_default_arms(
+    store, tmp_path, against, extra, needle
+):
+    study_file, url = tuned_study(tmp_path)
+    if against is not None:
+        extra = ["--against", base_study(tmp_path, "other", **against), *extra]
+    res = subprocess.run(
+        check_cmd(study_file, url, store, tmp_path / "check", *extra),
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert res.returncode == 2
+    assert res.stderr.strip().splitlines() == [f"error: {needle}"]
+    assert not (tmp_path / "check").exists()
+
+
+def test_the_checks_tests_on_games_and_on_seeds_match_scipy():
+    rng = np.random.default_rng(3)
+    centre = {"default": -5.0, "tuned": 2.0, "DQN+LSTM": 2.5}
+    models = [
+        SimpleNamespace(method=arm, seed=s, rewards=rng.normal(c + s, 3.0, 20).round())
+        for arm, c in centre.items()
+        for s in range(5)
+    ]
+    games = {a: np.concatenate([m.rewards for m in models if m.method == a]) for a in centre}
+    seeds = {a: np.array([m.rewards.mean() for m in models if m.method == a]) for a in centre}
+    tests = check_tests(models).set_index(["a", "b"])
+    assert list(tests.index) == [
+        ("default", "tuned"),
+        ("default", "DQN+LSTM"),
+        ("tuned", "DQN+LSTM"),
+    ]
+    for (a, b), r in tests.iterrows():
+        better, worse = (a, b) if games[a].mean() >= games[b].mean() else (b, a)
+        assert (r.better, r.worse) == (better, worse)
+        ref = sps.mannwhitneyu(games[better], games[worse], alternative="greater").pvalue
+        assert r.p == pytest.approx(ref)
+        seed_ref = sps.mannwhitneyu(seeds[better], seeds[worse], alternative="greater").pvalue
+        assert r.seed_p == pytest.approx(seed_ref)
+        wins = (seeds[better][:, None] > seeds[worse][None, :]).mean()
+        ties = (seeds[better][:, None] == seeds[worse][None, :]).mean()
+        assert r.seed_prob_improvement == pytest.approx(wins + 0.5 * ties)
+    # default's five seeds all below tuned's: 1/252, under Bonferroni 0.05/3; tuned and
+    # DQN+LSTM interleaved: not rejected
+    assert tests.loc[("default", "tuned"), "seed_p"] == pytest.approx(1 / 252)
+    assert tests.loc[("default", "tuned"), "seed_reject_bonferroni"]
+    assert not tests.loc[("tuned", "DQN+LSTM"), "seed_reject_holm"]
+    four = [m for m in models if m.seed < 4]
+    assert check_tests(four)["seed_p"].isna().all()
+    assert check_tests(four)["seed_reject_holm"].isna().all()

@@ -201,23 +201,43 @@ def tune_check(
         int | None, typer.Option(min=1, help="agent steps per run (default: the [tune] budget)")
     ] = None,
     games: Annotated[int, typer.Option(min=1, max=MAX_GAMES, help="test games per model")] = 100,
+    against: Annotated[
+        str | None,
+        typer.Option(help="study file whose runs are the default arm (not trained again)"),
+    ] = None,
+    beside: Annotated[
+        str | None,
+        typer.Option(help="methods of the --against study as arms beside, e.g. dqn-lstm"),
+    ] = None,
     workers: WorkersOpt = 1,
     out: Annotated[str | None, typer.Option(help="output folder (default results/STUDY)")] = None,
     storage: StorageOpt = None,
     tracking_uri: UriOpt = None,
 ) -> None:
-    """Train the best trial's values and the defaults on fresh seeds and compare their tests."""
+    """Train the best trial's values and the defaults on fresh seeds (or take the defaults'
+    runs from --against) and compare their tests."""
     from pathlib import Path
 
     from pongexp.campaign import grid as g
     from pongexp.report.files import check_out
-    from pongexp.tune.check import gather, parse_seeds, plan_check, write_check
+    from pongexp.tune.check import gather, parse_methods, parse_seeds, plan_check, write_check
     from pongexp.tune.study import format_params
 
     spec = load_study(study)
     folder = Path(out or f"results/{spec.name}")
     check_out(folder)
-    plan = plan_check(spec, parse_seeds(seeds), storage, method, steps)
+    plan = plan_check(
+        spec,
+        parse_seeds(seeds),
+        storage,
+        method,
+        steps,
+        against=load_study(against) if against else None,
+        beside=parse_methods(beside) if beside else None,
+    )
+    for arm in plan.arms:
+        if not arm.trained:
+            typer.echo(f"{arm.name}: the runs of study {arm.study}")
     for arm, grid_study in plan.studies.items():
         typer.echo(f"{arm}: {format_params(getattr(plan, arm))}")
         status = g.launch(grid_study, workers, storage, tracking_uri)
