@@ -17,7 +17,8 @@ from mlflow.tracking import MlflowClient
 from scipy import stats as sps
 
 from pongexp.campaign.storage import open_storage
-from pongexp.tune.check import check_tests
+from pongexp.config import ConfigError, load_study
+from pongexp.tune.check import check_tests, parse_methods, plan_check
 from pongexp.tune.study import optuna_study_name
 
 # one short Pong episode per run (1,000 frames), so a check of 2 arms x 2 seeds takes seconds
@@ -98,10 +99,43 @@ def check_cmd(study_file, url, store, out, *extra):
 
 
 @pytest.mark.slow
-def test_tune_check_trains_both_arms_on_fresh_seeds_and_compares_their_tests(store, tmp_path):
+@pytest.mark.parametrize(
+    "extra, needle",
+    [
+        (["--seeds", "0,7"], "--seeds: [0] trained the tuning trials; pick fresh seeds"),
+        (["--seeds", "7,x"], "--seeds: '7,x' is not a comma-separated list of integers"),
+        (["--method", "sarsa-lstm"], "--method: 'sarsa-lstm' is not tuned here (one of dqn-none)"),
+    ],
+)
+def test_tune_check_bad_input_is_one_line_before_any_run(store, tmp_path, extra, needle):
     study_file, url = tuned_study(tmp_path)
-    out = tmp_path / "check"
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    res = subprocess.run(
+        check_cmd(study_file, url, store, tmp_path / "check", *extra),
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert res.returncode == 2
+    assert res.stderr.strip().splitlines() == [f"error: {needle}"]
+    assert not (tmp_path / "check").exists()
+
+
+def base_study(tmp_path, name: str = "base", **changes) -> str:
+    """A study file of DQN and DQN+LSTM on seeds 7 and 8 whose [run] is the tuning study's (the
+    check's default arm), with ``changes`` to [run]."""
+    head, rest = STUDY.split("[run]\n", 1)
+    run, _ = rest.split("[grid]", 1)
+    for key, value in changes.items():
+        run = re.sub(rf"^{key} = .*$", f"{key} = {value!r}", run, flags=re.M)
+    text = f'[study]\nname = "{name}"\n[run]\n{run}'
+    text += '[grid]\nalgorithm = ["dqn"]\nmemory = ["none", "lstm"]\nseed = [7, 8]\n'
+    path = tmp_path / f"{name}.toml"
+    path.write_text(text)
+    return str(path)
+
+
+def check_both_arms_on_fresh_seeds(study_file, url, store, out, env) -> None:
+    """The check without --against trains the default arm and compares both arms' tests."""
     cmd = check_cmd(study_file, url, store, out)
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=900, env=env)
     assert res.returncode == 0, res.stdout + res.stderr
@@ -139,43 +173,9 @@ def test_tune_check_trains_both_arms_on_fresh_seeds_and_compares_their_tests(sto
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize(
-    "extra, needle",
-    [
-        (["--seeds", "0,7"], "--seeds: [0] trained the tuning trials; pick fresh seeds"),
-        (["--seeds", "7,x"], "--seeds: '7,x' is not a comma-separated list of integers"),
-        (["--method", "sarsa-lstm"], "--method: 'sarsa-lstm' is not tuned here (one of dqn-none)"),
-    ],
-)
-def test_tune_check_bad_input_is_one_line_before_any_run(store, tmp_path, extra, needle):
-    study_file, url = tuned_study(tmp_path)
-    res = subprocess.run(
-        check_cmd(study_file, url, store, tmp_path / "check", *extra),
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
-    assert res.returncode == 2
-    assert res.stderr.strip().splitlines() == [f"error: {needle}"]
-    assert not (tmp_path / "check").exists()
-
-
-def base_study(tmp_path, name: str = "base", **changes) -> str:
-    """A study file of DQN and DQN+LSTM on seeds 7 and 8 whose [run] is the tuning study's (the
-    check's default arm), with ``changes`` to [run]."""
-    head, rest = STUDY.split("[run]\n", 1)
-    run, _ = rest.split("[grid]", 1)
-    for key, value in changes.items():
-        run = re.sub(rf"^{key} = .*$", f"{key} = {value!r}", run, flags=re.M)
-    text = f'[study]\nname = "{name}"\n[run]\n{run}'
-    text += '[grid]\nalgorithm = ["dqn"]\nmemory = ["none", "lstm"]\nseed = [7, 8]\n'
-    path = tmp_path / f"{name}.toml"
-    path.write_text(text)
-    return str(path)
-
-
-@pytest.mark.slow
-def test_tune_check_against_a_studys_runs_trains_only_the_tuned_arm(store, tmp_path):
+def test_tune_check_against_a_studys_runs_and_on_fresh_seeds(store, tmp_path):
+    """Against a study's runs only the tuned arm trains (and is kept when the study's models
+    are missing); the plain check then trains the default arm beside the same tuned runs."""
     study_file, url = tuned_study(tmp_path)
     base = base_study(tmp_path)
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
@@ -220,6 +220,7 @@ def test_tune_check_against_a_studys_runs_trains_only_the_tuned_arm(store, tmp_p
     assert "Default: lr=0.0001, eps_end=0.02 (the runs of study base)" in page
     assert "DQN+LSTM: the runs of study base." in page and "| p (seeds) |" in page
     assert "default: the runs of study base" in res.stdout
+    check_both_arms_on_fresh_seeds(study_file, url, store, tmp_path / "plain", env)
 
 
 @pytest.mark.slow
@@ -230,19 +231,6 @@ def test_tune_check_against_a_studys_runs_trains_only_the_tuned_arm(store, tmp_p
             {"lr": 2e-4},
             [],
             "--against: the dqn-none runs of study 'other' are not the default arm's: lr differ",
-        ),
-        ({}, ["--seeds", "7,9"], "--against: study 'other' has no run of dqn-none on seed 9"),
-        (
-            {},
-            ["--beside", "sarsa-lstm"],
-            "--against: study 'other' has no run of sarsa-lstm on seed 7",
-        ),
-        ({}, ["--beside", "dqn-none"], "--beside: dqn-none is the default arm already"),
-        (
-            {},
-            ["--beside", "dqn-gru"],
-            "--beside: 'dqn-gru' is not a method "
-            "(one of dqn-none, dqn-lstm, sarsa-none, sarsa-lstm)",
         ),
         (
             None,
@@ -266,6 +254,30 @@ def test_tune_check_against_a_study_refuses_runs_that_are_not_the_default_arms(
     assert res.returncode == 2
     assert res.stderr.strip().splitlines() == [f"error: {needle}"]
     assert not (tmp_path / "check").exists()
+
+
+@pytest.mark.parametrize(
+    "seeds, beside, needle",
+    [
+        ([7, 9], "", "--against: study 'other' has no run of dqn-none on seed 9"),
+        ([7, 8], "sarsa-lstm", "--against: study 'other' has no run of sarsa-lstm on seed 7"),
+        ([7, 8], "dqn-none", "--beside: dqn-none is the default arm already"),
+        (
+            [7, 8],
+            "dqn-gru",
+            "--beside: 'dqn-gru' is not a method "
+            "(one of dqn-none, dqn-lstm, sarsa-none, sarsa-lstm)",
+        ),
+    ],
+)
+def test_a_check_against_a_study_needs_its_runs_of_every_arm(tmp_path, seeds, beside, needle):
+    study_file, url = tuned_study(tmp_path)
+    against = load_study(base_study(tmp_path, "other"))
+    with pytest.raises(ConfigError) as err:
+        plan_check(
+            load_study(study_file), seeds, url, against=against, beside=parse_methods(beside)
+        )
+    assert str(err.value) == needle
 
 
 def test_the_checks_tests_on_games_and_on_seeds_match_scipy():
