@@ -100,15 +100,31 @@ def check_cmd(study_file, url, store, out, *extra):
 
 @pytest.mark.slow
 @pytest.mark.parametrize(
-    "extra, needle",
+    "against, extra, needle",
     [
-        (["--seeds", "0,7"], "--seeds: [0] trained the tuning trials; pick fresh seeds"),
-        (["--seeds", "7,x"], "--seeds: '7,x' is not a comma-separated list of integers"),
-        (["--method", "sarsa-lstm"], "--method: 'sarsa-lstm' is not tuned here (one of dqn-none)"),
+        (None, ["--seeds", "0,7"], "--seeds: [0] trained the tuning trials; pick fresh seeds"),
+        (None, ["--seeds", "7,x"], "--seeds: '7,x' is not a comma-separated list of integers"),
+        (
+            None,
+            ["--method", "sarsa-lstm"],
+            "--method: 'sarsa-lstm' is not tuned here (one of dqn-none)",
+        ),
+        (
+            None,
+            ["--beside", "dqn-lstm"],
+            "--beside: names methods of the --against study; give --against",
+        ),
+        (
+            {"lr": 2e-4},
+            [],
+            "--against: the dqn-none runs of study 'other' are not the default arm's: lr differ",
+        ),
     ],
 )
-def test_tune_check_bad_input_is_one_line_before_any_run(store, tmp_path, extra, needle):
+def test_tune_check_bad_input_is_one_line_before_any_run(store, tmp_path, against, extra, needle):
     study_file, url = tuned_study(tmp_path)
+    if against is not None:  # a study whose runs are not the default arm's
+        extra = ["--against", base_study(tmp_path, "other", **against), *extra]
     res = subprocess.run(
         check_cmd(study_file, url, store, tmp_path / "check", *extra),
         capture_output=True,
@@ -221,39 +237,6 @@ def test_tune_check_against_a_studys_runs_and_on_fresh_seeds(store, tmp_path):
     assert "DQN+LSTM: the runs of study base." in page and "| p (seeds) |" in page
     assert "default: the runs of study base" in res.stdout
     check_both_arms_on_fresh_seeds(study_file, url, store, tmp_path / "plain", env)
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize(
-    "against, extra, needle",
-    [
-        (
-            {"lr": 2e-4},
-            [],
-            "--against: the dqn-none runs of study 'other' are not the default arm's: lr differ",
-        ),
-        (
-            None,
-            ["--beside", "dqn-lstm"],
-            "--beside: names methods of the --against study; give --against",
-        ),
-    ],
-)
-def test_tune_check_against_a_study_refuses_runs_that_are_not_the_default_arms(
-    store, tmp_path, against, extra, needle
-):
-    study_file, url = tuned_study(tmp_path)
-    if against is not None:
-        extra = ["--against", base_study(tmp_path, "other", **against), *extra]
-    res = subprocess.run(
-        check_cmd(study_file, url, store, tmp_path / "check", *extra),
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
-    assert res.returncode == 2
-    assert res.stderr.strip().splitlines() == [f"error: {needle}"]
-    assert not (tmp_path / "check").exists()
 
 
 @pytest.mark.parametrize(
