@@ -21,6 +21,7 @@ from pongexp.report.tables import (
     confidence_table,
     glance_table,
     improvement_matrix,
+    method_samples,
     model_table,
     run_curves,
     training_table,
@@ -78,7 +79,7 @@ def build(
     _test_games(client, models, games=games, seed=seed, uri=uri, replay=replay, progress=progress)
     progress(write_scores(client, models, games=games, seed=seed))
     write_methods_view(client, experiment_id(client, study, uri))  # the UI's page sorts by them
-    samples, seeds = _samples(models)
+    samples, seeds = method_samples(models)
     table4, per_seed, notes = _tests(samples, seeds)
     ci = confidence_table(models)
     per_model = model_table(models)
@@ -153,19 +154,6 @@ def _test_games(
             f"[{i}/{len(models)}] {m.method} seed {m.seed} (v{m.version}): "
             f"{len(m.rewards)} games {how}, mean {m.rewards.mean():+.2f}"
         )
-
-
-def _samples(models: list[ModelEntry]) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
-    """Per method in the models' order: its test games pooled over seeds, and each seed's
-    mean reward."""
-    samples = {
-        meth: np.concatenate([m.rewards for m in models if m.method == meth])
-        for meth in dict.fromkeys(m.method for m in models)
-    }
-    seeds = {
-        meth: np.array([m.rewards.mean() for m in models if m.method == meth]) for meth in samples
-    }
-    return samples, seeds
 
 
 def _tests(

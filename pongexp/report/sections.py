@@ -7,6 +7,7 @@ from typing import NamedTuple
 
 import pandas as pd
 
+from pongexp import stats
 from pongexp.report.build import Report
 
 
@@ -107,7 +108,7 @@ def _paper_sections(report: Report) -> list[Section]:
             "again on the study's pooled test games in the paper's direction, rejected at "
             f"Bonferroni {0.05 / max(len(report.paper_tests), 1):.4f}; same_verdict: whether "
             "the study agrees. seed_p, seed_reject: the same test on the seeds' mean rewards "
-            "(one value per model; empty with fewer than 5 seeds per method). "
+            f"(one value per model; empty with fewer than {stats.MIN_SEEDS} seeds per method). "
             "prob_improvement: P(method 2 > method 1) + 0.5 P(tie) over test games; "
             "seed_prob_improvement: the same over the seeds' mean rewards.",
             report.paper_tests,

@@ -136,6 +136,21 @@ def model_table(models: list[ModelEntry], *, n_resamples: int = 2000) -> pd.Data
     return pd.DataFrame(rows)
 
 
+def method_samples(
+    models: list[ModelEntry],
+) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """Per method in the models' order: its test games pooled over seeds, and each seed's
+    mean reward."""
+    samples = {
+        meth: np.concatenate([m.rewards for m in models if m.method == meth])
+        for meth in dict.fromkeys(m.method for m in models)
+    }
+    seeds = {
+        meth: np.array([m.rewards.mean() for m in models if m.method == meth]) for meth in samples
+    }
+    return samples, seeds
+
+
 def glance_table(
     ci: pd.DataFrame, per_model: pd.DataFrame, paper_means: dict[str, float]
 ) -> pd.DataFrame:

@@ -177,10 +177,11 @@ def gather(plan: CheckPlan, *, games: int, seed: int, tracking_uri: str | None, 
     uri = init_store(tracking_uri)
     client = mlflow_client(uri)
     seeds = sorted({c.seed for s in plan.studies.values() for c in s.cells()})
+    registered = {study: find_models(client, study) for study in {a.study for a in plan.arms}}
     models, missing = [], []
     for arm in plan.arms:
         label = LABELS[arm.method]
-        found = [m for m in find_models(client, arm.study) if m.method == label]
+        found = [m for m in registered[arm.study] if m.method == label]
         for want in seeds:  # an earlier check's other seeds are not this one's
             mine = [m for m in found if m.seed == want]
             if not mine:
@@ -211,9 +212,9 @@ def check_tests(models, alpha: float = 0.05) -> pd.DataFrame:
     test games, then the same one-sided test over the seeds' mean rewards in the games'
     direction (``seed_p``, Bonferroni and Holm over the pairs; NaN and None with fewer than
     ``stats.MIN_SEEDS`` seeds in an arm) and P(better > worse) over the seeds."""
-    names = list(dict.fromkeys(m.method for m in models))
-    pooled = {a: np.concatenate([m.rewards for m in models if m.method == a]) for a in names}
-    seeds = {a: np.array([m.rewards.mean() for m in models if m.method == a]) for a in names}
+    from pongexp.report.tables import method_samples
+
+    pooled, seeds = method_samples(models)
     table = stats.pairwise_tests(pooled, alpha)
     pairs = list(zip(table["better"], table["worse"], strict=True))
     enough = min(len(v) for v in seeds.values()) >= stats.MIN_SEEDS
