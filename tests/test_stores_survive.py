@@ -30,7 +30,7 @@ def test_a_signal_while_a_new_store_is_created_leaves_no_half_store(sig, cli_env
     proc = subprocess.Popen(
         args,
         cwd=tmp_path,
-        env=cli_env,
+        env={**cli_env, "PONGEXP_CACHE_DIR": str(tmp_path / "cache")},  # no template: migrated
         stderr=subprocess.PIPE,
         text=True,
         preexec_fn=ctrl_c_as_from_a_terminal,

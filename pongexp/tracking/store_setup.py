@@ -84,11 +84,13 @@ CREATING = ".creating-"  # ``.NAME.creating-PID``: a store being created beside 
 
 
 def _create_sqlite_store(path: Path) -> None:
-    """Create and migrate a new SQLite store all at once: into a temporary file beside
-    ``path``, linked into place only when complete. Ctrl-C and SIGTERM wait for it; a process
+    """Create and migrate a new SQLite store all at once (a copy of the cached template
+    where there is one: ``store_template``): into a temporary file beside ``path``, linked
+    into place only when complete. Ctrl-C and SIGTERM wait for it; a process
     killed meanwhile leaves no store behind, only its temporary file, removed by the next
     creation. If another process put a store there first, that one is kept."""
     from pongexp.tracking.cell_lock import process_start
+    from pongexp.tracking.store_template import copy_template, keep_template
 
     for stale in path.parent.glob(f".{path.name}{CREATING}*"):
         pid = stale.name.rsplit("-", 1)[1]
@@ -99,7 +101,9 @@ def _create_sqlite_store(path: Path) -> None:
     try:  # a signal waits for the block (raised in the middle of the migration, it could
         # also land in a garbage collector's callback, where Python drops it)
         with stop_signals(), uninterrupted():
-            mlflow_client(f"sqlite:///{tmp}").search_experiments(max_results=1)
+            if not copy_template(tmp):
+                mlflow_client(f"sqlite:///{tmp}").search_experiments(max_results=1)
+                keep_template(tmp)
             if path.exists() and path.stat().st_size == 0:  # an empty file holds nothing
                 os.replace(tmp, path)
             else:
