@@ -12,7 +12,12 @@ from collections.abc import Callable
 from pathlib import Path
 
 import pytest
-import torch
+
+# two test processes share the cores with the commands they start: a command's OpenMP threads
+# that spin while they wait (the default) take the cores from the rest, and a grid of one
+# worker on 2 torch threads took 5x as long beside a busy core; set before torch loads OpenMP
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+import torch  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).parent))
 torch.set_num_threads(1)
@@ -75,9 +80,9 @@ def bf16_in_hardware(monkeypatch, present: bool) -> None:
 
 @pytest.fixture(scope="session", autouse=True)
 def _temporary_files_in_the_suite(tmp_path_factory):
-    """The temporary files of the code under test (cell locks, MLflow's database init locks),
-    in this process and the commands it starts, go to the suite's own folder, not the host's
-    temporary folder; torch inductor's compile cache stays where it was, shared across runs."""
+    """The temporary files of the code under test (cell locks, MLflow's database init locks)
+    and its cache, in this process and the commands it starts, go to the suite's own folder,
+    not the host's; torch inductor's compile cache stays where it was, shared across runs."""
     # codecache fixes its precompiled headers' folder when imported, the rest of the cache is
     # looked up at each compile
     import torch._inductor.codecache  # noqa: F401
@@ -87,25 +92,20 @@ def _temporary_files_in_the_suite(tmp_path_factory):
     folder = str(tmp_path_factory.mktemp("tmp"))
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("TMPDIR", folder)
+        # new SQLite stores' template (store_template): made once per test process
+        mp.setenv("PONGEXP_CACHE_DIR", str(tmp_path_factory.mktemp("cache")))
         mp.setattr(tempfile, "tempdir", folder)
         yield
 
 
 @pytest.fixture(scope="session")
-def empty_store(tmp_path_factory) -> Callable[[Path], str]:
-    """``empty_store(folder)``: a new, empty MLflow SQLite store ``folder/mlflow.db``, its URI.
-
-    Each is a copy of one store migrated once per test process: migrating a new database costs
-    4-7 s, dozens of times over in the suite. (The grid tests start from nothing, and so test
-    a store's creation.)"""
+def empty_store() -> Callable[[Path], str]:
+    """``empty_store(folder)``: a new, empty MLflow SQLite store ``folder/mlflow.db``, its URI
+    (a copy of the suite's migrated template after the first: ``store_template``)."""
     from pongexp.tracking.store_setup import init_store
-
-    template = tmp_path_factory.mktemp("migrated") / "mlflow.db"
-    init_store(f"sqlite:///{template}")
 
     def make(folder: Path) -> str:
         folder.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(template, folder / "mlflow.db")
         return init_store(f"sqlite:///{folder / 'mlflow.db'}")
 
     return make

@@ -162,7 +162,7 @@ def test_kill_9_of_a_worker_and_sigterm_to_the_grid_then_grid_again_finishes(bac
                 cell = r.data.tags["pongexp.cell"]
                 if cell in running and c.get_metric_history(r.info.run_id, "episode_reward"):
                     started[cell] = (running[cell], r.info.run_id)
-        time.sleep(0.3)
+        time.sleep(1.0)  # each look reads both stores: CPU the workers need
     assert len(started) == 2, "the two workers reached no checkpoint"
     victim, other = sorted(started)
     os.kill(started[victim][0], signal.SIGKILL)

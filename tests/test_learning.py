@@ -51,11 +51,15 @@ def fit(make_env, algorithm, memory, steps, **kw):
     return rewards.mean()
 
 
-@pytest.mark.slow  # 2,500 steps of learning per method
+@pytest.mark.slow  # up to 2,500 steps of learning per method
 @pytest.mark.parametrize("algorithm, memory", METHODS)
 def test_every_method_solves_a_fully_observable_task(algorithm, memory):
-    # optimum 5 per game, uniform random 5/3
-    assert fit(lambda: CueEnv(4), algorithm, memory, 2500, train_every=2) >= 4.5
+    # optimum 5 per game, uniform random 5/3; trained until its last 40 games average 4.7
+    # (about where ε has decayed), then scored greedily on games of their own
+    score = fit(
+        lambda: CueEnv(4), algorithm, memory, 2500, train_every=2, stop_reward=4.7, stop_window=40
+    )
+    assert score >= 4.5
 
 
 # Each algorithm on each side of the task, each side with 1-step and with 3-step returns
@@ -63,11 +67,21 @@ def test_every_method_solves_a_fully_observable_task(algorithm, memory):
 MEMORY_CASES = [("dqn", "lstm", 1), ("sarsa", "lstm", 3), ("sarsa", "none", 1), ("dqn", "none", 3)]
 
 
-@pytest.mark.slow  # 8,000 steps of learning per case
+@pytest.mark.slow  # up to 8,000 steps of learning per case
 @pytest.mark.parametrize("algorithm, memory, n_step", MEMORY_CASES)
 def test_only_lstm_methods_solve_a_task_that_needs_memory(algorithm, memory, n_step):
-    # the cue leaves the 4-frame stack 4 steps before the question: memoryless -> 0, perfect -> +1
-    score = fit(lambda: MemoryEnv(8, delay=6), algorithm, memory, 8000, n_step=n_step)
+    # the cue leaves the 4-frame stack 4 steps before the question: memoryless -> 0, perfect -> +1;
+    # each case trains until its last 64 games average 0.85 (which no memoryless policy reaches:
+    # it trains all 8,000 steps), then is scored greedily on games of its own
+    score = fit(
+        lambda: MemoryEnv(8, delay=6),
+        algorithm,
+        memory,
+        8000,
+        n_step=n_step,
+        stop_reward=0.85,
+        stop_window=64,
+    )
     if memory == "lstm":
         assert score >= 0.8
     else:
