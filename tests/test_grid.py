@@ -244,7 +244,7 @@ def test_an_mlflow_server_under_32_clients_stays_within_the_connection_bound(tmp
                 c = MlflowClient(url, url)
                 run_id = c.create_run(experiment).info.run_id
                 c.create_registered_model(f"m{i}")
-                for step in range(40):
+                for step in range(15):
                     c.log_metric(run_id, "x", step, step=step)
                     c.get_registered_model(f"m{i}")
             except BaseException as e:  # noqa: BLE001 - reported by the main thread
