@@ -14,8 +14,9 @@ from pathlib import Path
 import pytest
 
 # two test processes share the cores with the commands they start: a command's OpenMP threads
-# that spin while they wait (the default) take the cores from the rest, and a grid of one
-# worker on 2 torch threads took 5x as long beside a busy core; set before torch loads OpenMP
+# that spin while they wait (the default) take the cores from the rest: a grid of one worker
+# on 2 torch threads took 5x as long beside two other training processes (docs/testing.md);
+# set before torch loads OpenMP
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import torch  # noqa: E402
 

@@ -90,7 +90,7 @@ def _create_sqlite_store(path: Path) -> None:
     killed meanwhile leaves no store behind, only its temporary file, removed by the next
     creation. If another process put a store there first, that one is kept."""
     from pongexp.tracking.cell_lock import process_start
-    from pongexp.tracking.store_template import copy_template, keep_template
+    from pongexp.tracking.store_template import create_store
 
     for stale in path.parent.glob(f".{path.name}{CREATING}*"):
         pid = stale.name.rsplit("-", 1)[1]
@@ -101,9 +101,10 @@ def _create_sqlite_store(path: Path) -> None:
     try:  # a signal waits for the block (raised in the middle of the migration, it could
         # also land in a garbage collector's callback, where Python drops it)
         with stop_signals(), uninterrupted():
-            if not copy_template(tmp):
-                mlflow_client(f"sqlite:///{tmp}").search_experiments(max_results=1)
-                keep_template(tmp)
+            create_store(
+                tmp,
+                migrate=lambda p: mlflow_client(f"sqlite:///{p}").search_experiments(max_results=1),
+            )
             if path.exists() and path.stat().st_size == 0:  # an empty file holds nothing
                 os.replace(tmp, path)
             else:

@@ -16,6 +16,7 @@ import contextlib
 import os
 import shutil
 import sqlite3
+from collections.abc import Callable
 from pathlib import Path
 
 # the tables a freshly migrated store fills: its revision, and MLflow's default workspace;
@@ -66,28 +67,25 @@ def is_template(path: Path, head: str) -> bool:
     return True
 
 
-def copy_template(dest: Path) -> bool:
-    """Write a copy of the template at MLflow's newest revision to ``dest``; False (and
-    nothing written) where there is no usable one."""
-    head = _head()
-    path = template_path(head)
-    if not path.is_file() or not is_template(path, head):
-        return False
-    try:  # a template is replaced whole (os.replace): the copy is of one or the other
-        shutil.copyfile(path, dest)
-    except OSError:
-        dest.unlink(missing_ok=True)
-        return False
-    return True
-
-
-def keep_template(store: Path) -> None:
-    """Keep ``store``, a store just migrated and not yet used, as the template of its
-    revision, unless the cache already has one or cannot be written."""
+def create_store(dest: Path, migrate: Callable[[Path], None]) -> None:
+    """Write a new, empty store to ``dest``: a copy of the template at MLflow's newest
+    revision where the cache holds a usable one, else ``migrate(dest)``, and ``dest`` kept as
+    the template (unless the cache cannot be written)."""
     head = _head()
     path = template_path(head)
     if path.is_file() and is_template(path, head):
-        return
+        try:  # a template is replaced whole (os.replace): the copy is of one or the other
+            shutil.copyfile(path, dest)
+            return
+        except OSError:
+            dest.unlink(missing_ok=True)
+    migrate(dest)
+    _keep(dest, path, head)
+
+
+def _keep(store: Path, path: Path, head: str) -> None:
+    """Keep ``store``, a store just migrated to ``head`` and not yet used, as the template
+    ``path``; nothing where the cache cannot be written."""
     tmp = path.with_name(f".{path.name}.{os.getpid()}")
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
