@@ -29,8 +29,9 @@ pytestmark = pytest.mark.slow  # each test starts the MLflow UI (15-30 s on a qu
 SCREENSHOTS = os.environ.get("PONGEXP_SCREENSHOTS")
 
 
-def _rendered_dom(url: str, profile) -> str:
-    cmd = [*headless_chromium(profile), "--window-size=1400,900", "--virtual-time-budget=20000"]
+def _rendered_dom(url: str, profile, budget_ms: int = 20000) -> str:
+    cmd = [*headless_chromium(profile), "--window-size=1400,900"]
+    cmd.append(f"--virtual-time-budget={budget_ms}")
     out = subprocess.run(
         [*cmd, "--dump-dom", url], capture_output=True, text=True, timeout=180, check=False
     )
@@ -127,11 +128,15 @@ def _descendants(pid: int) -> list[str]:
 
 
 def _rendered(url: str, tmp_path, wanted: str) -> str:
-    """The page's text as headless Chromium renders it, tried again while ``wanted`` is not
-    in it yet (a busy machine may render before the runs arrive)."""
-    for attempt in range(3):
-        dom = _rendered_dom(url, tmp_path / f"chrome-{wanted[:5]}{attempt}")
-        text = re.sub(r"\s+", " ", re.sub(r"<[^>]+>", " ", dom)).replace("&amp;", "&")
+    """The page's text as headless Chromium renders it, tried again with more time while
+    ``wanted`` is not in it yet: on a busy machine the charts page once rendered nothing but
+    its style sheets in three tries of 20 s of page time."""
+    for attempt, budget_ms in enumerate((20_000, 60_000, 120_000, 240_000)):
+        if attempt:
+            time.sleep(5)  # the server, busy answering the last try
+        dom = _rendered_dom(url, tmp_path / f"chrome-{wanted[:5]}{attempt}", budget_ms)
+        body = re.sub(r"<(style|script)\b.*?</\1>", " ", dom, flags=re.S)  # not page text
+        text = re.sub(r"\s+", " ", re.sub(r"<[^>]+>", " ", body)).replace("&amp;", "&")
         if wanted in text:
             break
     return text
@@ -141,7 +146,8 @@ def _screenshot(url: str, png: Path) -> None:
     """A screenshot of the page that is not blank."""
     cmd = [*headless_chromium(png.parent / "chrome-shot"), "--window-size=1600,1000"]
     cmd += ["--virtual-time-budget=20000", "--hide-scrollbars", f"--screenshot={png}", url]
-    subprocess.run(cmd, capture_output=True, timeout=180, check=False)
+    # minutes where the machine is busy: the page's scripts are heavy
+    subprocess.run(cmd, capture_output=True, timeout=420, check=False)
     from PIL import Image
 
     img = np.asarray(Image.open(png).convert("L"), dtype=float)
