@@ -155,6 +155,7 @@ def check_both_arms_on_fresh_seeds(study_file, url, store, out, env) -> None:
     cmd = check_cmd(study_file, url, store, out)
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=900, env=env)
     assert res.returncode == 0, res.stdout + res.stderr
+    assert "knob-check-tuned: all 2 cells are done; nothing to do" in res.stdout  # kept
     client = MlflowClient(store, store)
     lr = {}
     for arm in ("default", "tuned"):
@@ -190,27 +191,29 @@ def check_both_arms_on_fresh_seeds(study_file, url, store, out, env) -> None:
 
 @pytest.mark.slow
 def test_tune_check_against_a_studys_runs_and_on_fresh_seeds(store, tmp_path):
-    """Against a study's runs only the tuned arm trains (and is kept when the study's models
-    are missing); the plain check then trains the default arm beside the same tuned runs."""
+    """Against a study's runs only the tuned arm trains, and the study's models missing from
+    the store are one line before anything trains; the plain check then trains the default arm
+    beside the same tuned runs."""
     study_file, url = tuned_study(tmp_path)
     base = base_study(tmp_path)
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     out = tmp_path / "check"
     cmd = check_cmd(study_file, url, store, out, "--against", base, "--beside", "dqn-lstm")
-    # the base study's runs are not in this store yet: the tuned arm trains, then one line
+    # the base study's runs are not in this store yet: one line, and nothing trained
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=900, env=env)
     assert res.returncode == 2 and res.stderr.strip().splitlines() == [
         "error: study 'base' has no registered dqn-none model of seed 7 in this store: "
         "import its archive first (pongexp import DIR)"
     ]
+    assert MlflowClient(store, store).get_experiment_by_name("knob-check-tuned") is None
     grid = [*pongexp_cmd(), "grid", base, "--storage", url, "--tracking-uri", store]
     res = subprocess.run(grid, capture_output=True, text=True, timeout=900, env=env)
     assert res.returncode == 0, res.stdout + res.stderr
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=900, env=env)
     assert res.returncode == 0, res.stdout + res.stderr
-    assert "all 2 cells are done" in res.stdout  # the tuned arm was kept, not trained again
+    assert "knob-check-tuned: 0 of 2 cells done, 2 queued now" in res.stdout
     client = MlflowClient(store, store)
-    assert client.get_experiment_by_name("knob-check-default") is None  # not trained again
+    assert client.get_experiment_by_name("knob-check-default") is None  # the base's runs
     tuned = client.search_runs([client.get_experiment_by_name("knob-check-tuned").experiment_id])
     assert sorted(r.info.run_name for r in tuned) == ["dqn-none-s7", "dqn-none-s8"]
     base_runs = client.search_runs([client.get_experiment_by_name("base").experiment_id])

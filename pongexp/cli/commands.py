@@ -220,7 +220,14 @@ def tune_check(
 
     from pongexp.campaign import grid as g
     from pongexp.report.files import check_out
-    from pongexp.tune.check import gather, parse_methods, parse_seeds, plan_check, write_check
+    from pongexp.tune.check import (
+        check_against_models,
+        gather,
+        parse_methods,
+        parse_seeds,
+        plan_check,
+        write_check,
+    )
     from pongexp.tune.study import format_params
 
     spec = load_study(study)
@@ -235,6 +242,7 @@ def tune_check(
         against=load_study(against) if against else None,
         beside=parse_methods(beside) if beside else None,
     )
+    check_against_models(plan, tracking_uri)  # before hours of training, not after
     for arm in plan.arms:
         if not arm.trained:
             typer.echo(f"{arm.name}: the runs of study {arm.study}")

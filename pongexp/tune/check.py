@@ -24,6 +24,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -167,44 +168,67 @@ def plan_check(
     return CheckPlan((algorithm, memory), tuned, default, best.number, best.value, studies, arms)
 
 
+def _registered(plan: CheckPlan, client) -> tuple[list[tuple[Arm, Any]], list[tuple[Arm, int]]]:
+    """Every arm's registered models on the check's seeds, as (arm, model), and the
+    (arm, seed) pairs without one."""
+    from pongexp.report.models import find_models
+
+    seeds = sorted({c.seed for s in plan.studies.values() for c in s.cells()})
+    registered = {study: find_models(client, study) for study in {a.study for a in plan.arms}}
+    models, missing = [], []
+    for arm in plan.arms:
+        found = [m for m in registered[arm.study] if m.method == LABELS[arm.method]]
+        for want in seeds:  # an earlier check's other seeds are not this one's
+            mine = [m for m in found if m.seed == want]
+            if not mine:
+                missing.append((arm, want))
+            models += [(arm, m) for m in mine]
+    return models, missing
+
+
+def _missing_against(missing: list[tuple[Arm, int]]) -> None:
+    """A one-line StorageError for the first seed whose ``against`` model is not here."""
+    for arm, want in missing:
+        if not arm.trained:
+            raise StorageError(
+                f"study {arm.study!r} has no registered {'-'.join(arm.method)} model of seed "
+                f"{want} in this store: import its archive first (pongexp import DIR)"
+            )
+
+
+def check_against_models(plan: CheckPlan, tracking_uri: str | None) -> None:
+    """Before anything trains: a one-line StorageError where a seed of an arm the check does
+    not train (``against``'s runs) has no registered model in the store."""
+    from pongexp.tracking.store import mlflow_client
+    from pongexp.tracking.store_setup import init_store
+
+    if all(arm.trained for arm in plan.arms):
+        return
+    _missing_against(_registered(plan, mlflow_client(init_store(tracking_uri)))[1])
+
+
 def gather(plan: CheckPlan, *, games: int, seed: int, tracking_uri: str | None, progress=print):
     """Every registered model of every arm on the check's seeds with its test games (played
     once, then cached); a one-line StorageError for a seed of an arm without one."""
-    from pongexp.report.models import find_models, test_rewards
+    from pongexp.report.models import test_rewards
     from pongexp.tracking.store import mlflow_client
     from pongexp.tracking.store_setup import init_store
 
     uri = init_store(tracking_uri)
     client = mlflow_client(uri)
-    seeds = sorted({c.seed for s in plan.studies.values() for c in s.cells()})
-    registered = {study: find_models(client, study) for study in {a.study for a in plan.arms}}
-    models, missing = [], []
-    for arm in plan.arms:
-        label = LABELS[arm.method]
-        found = [m for m in registered[arm.study] if m.method == label]
-        for want in seeds:  # an earlier check's other seeds are not this one's
-            mine = [m for m in found if m.seed == want]
-            if not mine:
-                missing.append((arm, want))
-            for m in mine:
-                test_rewards(client, m, games=games, seed=seed, uri=uri, replay=False)
-                how = "cached" if m.eval_seconds is None else f"played in {m.eval_seconds:.1f} s"
-                progress(
-                    f"{arm.name} seed {m.seed}: {len(m.rewards)} games {how}, "
-                    f"mean {m.rewards.mean():+.2f}"
-                )
-                m.method = arm.name
-                models.append(m)
+    models, missing = _registered(plan, client)
     trained = [f"{arm.name} seed {want}" for arm, want in missing if arm.trained]
     if trained:
         raise StorageError(f"no registered model for {', '.join(trained)} (run the check again)")
-    if missing:
-        arm, want = missing[0]
-        raise StorageError(
-            f"study {arm.study!r} has no registered {'-'.join(arm.method)} model of seed {want} "
-            f"in this store: import its archive first (pongexp import DIR)"
+    _missing_against(missing)
+    for arm, m in models:
+        test_rewards(client, m, games=games, seed=seed, uri=uri, replay=False)
+        how = "cached" if m.eval_seconds is None else f"played in {m.eval_seconds:.1f} s"
+        progress(
+            f"{arm.name} seed {m.seed}: {len(m.rewards)} games {how}, mean {m.rewards.mean():+.2f}"
         )
-    return models
+        m.method = arm.name
+    return [m for _, m in models]
 
 
 def check_tests(models, alpha: float = 0.05) -> pd.DataFrame:
