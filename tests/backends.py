@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import atexit
 import functools
 import os
 import socket
@@ -60,17 +61,34 @@ def postgres_unreachable() -> str:
 
 
 @contextmanager
-def database():
-    """A PostgreSQL database of its own, dropped afterwards; a test that needs one is marked
-    ``postgres`` (conftest leaves it out where no server runs, outside CI)."""
+def database(template: str | None = None):
+    """A PostgreSQL database of its own (a copy of ``template``'s, else empty), dropped
+    afterwards; a test that needs one is marked ``postgres`` (conftest leaves it out where no
+    server runs, outside CI)."""
     if why := postgres_unreachable():
         pytest.fail(f"needs PostgreSQL at {PG} ($PONGEXP_TEST_PG): {why}", pytrace=False)
     name = f"pongexp_{uuid.uuid4().hex[:10]}"
-    _admin(f'CREATE DATABASE "{name}"')
+    _admin(f'CREATE DATABASE "{name}"' + (f' TEMPLATE "{template}"' if template else ""))
     try:
         yield f"{PG}/{name}"
     finally:
         _admin(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
+
+
+@functools.cache
+def mlflow_schema() -> str:
+    """A database holding MLflow's migrated schema and nothing else, made once per test
+    process (dropped at its exit): an mlflow server on a copy of it starts without running
+    MLflow's migrations again (about 6 s each on 2 busy cores)."""
+    from mlflow.store.tracking.sqlalchemy_store import SqlAlchemyStore
+
+    name = f"pongexp_schema_{uuid.uuid4().hex[:10]}"
+    _admin(f'CREATE DATABASE "{name}"')
+    atexit.register(_admin, f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
+    # the default experiment's artifact root as `mlflow server --artifacts-destination` has it
+    store = SqlAlchemyStore(f"{PG}/{name}", "mlflow-artifacts:/")
+    store.engine.dispose()  # a template must have no connection when it is copied
+    return name
 
 
 def free_port() -> int:
@@ -151,7 +169,7 @@ def stores(kind: str, tmp_path: Path):
         journal, db = tmp_path / "optuna.journal", tmp_path / "mlflow.db"
         yield Stores(f"journal:{journal}", f"sqlite:///{db}")
         return
-    with database() as optuna_db, database() as mlflow_db:
+    with database() as optuna_db, database(mlflow_schema()) as mlflow_db:
         with mlflow_server(mlflow_db, tmp_path / "artifacts") as server:
             yield Stores(optuna_db, server.url, server.pid)
 

@@ -10,7 +10,14 @@ import time
 
 import optuna
 import pytest
-from backends import SERVER_CONNECTIONS, database, held_connections, mlflow_server, stores
+from backends import (
+    SERVER_CONNECTIONS,
+    database,
+    held_connections,
+    mlflow_schema,
+    mlflow_server,
+    stores,
+)
 from conftest import REPO, pongexp_cmd
 from mlflow.tracking import MlflowClient
 from optuna.trial import TrialState
@@ -94,25 +101,16 @@ def backend(request, tmp_path):
         yield s
 
 
-def test_two_workers_run_each_cell_exactly_once(backend, tmp_path):
-    study = write_study(tmp_path)
-    out = subprocess.run(
-        grid_cmd(study, backend),
-        cwd=tmp_path,
-        env=env(),
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
-    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
-    c, rs = runs(backend)
+def each_cell_ran_exactly_once(s, stdout: str, workers: int) -> None:
+    """The grid's 4 cells are 4 FINISHED runs, one registered version each, and 4 COMPLETE
+    trials that name them; each of ``workers`` workers on its share of the cores."""
+    c, rs = runs(s)
     assert len(rs) == 4 and all(r.info.status == "FINISHED" for r in rs)
     assert len({r.data.tags["pongexp.cell"] for r in rs}) == 4
-    # each of the 2 workers on half the cores: one torch thread each on 2 cores
-    threads = str(max(1, usable_cores() // 2))
+    threads = str(max(1, usable_cores() // workers))  # 2 workers on 2 cores: 1 thread each
     assert {r.data.tags["pongexp.torch_threads"] for r in rs} == {threads}
-    assert f"starting 2 worker(s) of {threads} torch thread(s)\n" in out.stdout
-    ts = trials(backend)
+    assert f"starting {workers} worker(s) of {threads} torch thread(s)\n" in stdout
+    ts = trials(s)
     assert len(ts) == 4 and all(t.state == TrialState.COMPLETE for t in ts)
     assert {t.user_attrs["run_id"] for t in ts} == {r.info.run_id for r in rs}
     # the progress `grid --status` shows: each run's agent steps at its end
@@ -121,16 +119,22 @@ def test_two_workers_run_each_cell_exactly_once(backend, tmp_path):
     for r in rs:
         name = f"pong-{r.data.tags['pongexp.algorithm']}-{r.data.tags['pongexp.memory']}"
         assert [v.run_id for v in c.search_model_versions(f"name = '{name}'")] == [r.info.run_id]
-    again = subprocess.run(
-        grid_cmd(study, backend),
-        cwd=tmp_path,
-        env=env(),
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
-    assert again.returncode == 0 and "nothing to do" in again.stdout
-    assert len(runs(backend)[1]) == 4 and len(trials(backend)) == 4
+
+
+def test_two_workers_run_each_cell_exactly_once(tmp_path):
+    # on PostgreSQL: the four workers' test below
+    study = write_study(tmp_path)
+    with stores("local", tmp_path) as s:
+        out = subprocess.run(
+            grid_cmd(study, s), cwd=tmp_path, env=env(), capture_output=True, text=True, timeout=600
+        )
+        assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+        each_cell_ran_exactly_once(s, out.stdout, workers=2)
+        again = subprocess.run(
+            grid_cmd(study, s), cwd=tmp_path, env=env(), capture_output=True, text=True, timeout=300
+        )
+        assert again.returncode == 0 and "nothing to do" in again.stdout
+        assert len(runs(s)[1]) == 4 and len(trials(s)) == 4
 
 
 def test_kill_9_of_a_worker_and_sigterm_to_the_grid_then_grid_again_finishes(backend, tmp_path):
@@ -198,7 +202,7 @@ def test_kill_9_of_a_worker_and_sigterm_to_the_grid_then_grid_again_finishes(bac
 
 
 @pytest.mark.postgres
-def test_a_grid_of_four_workers_stays_within_the_connection_bound(tmp_path):
+def test_four_workers_on_postgresql_run_each_cell_once_within_the_connection_bound(tmp_path):
     # every process of a grid holds at most CONNECTIONS_PER_PROCESS to the Optuna database,
     # and the mlflow server its pools; sampled from /proc while the grid runs
     study = write_study(tmp_path)
@@ -219,7 +223,8 @@ def test_a_grid_of_four_workers_stays_within_the_connection_bound(tmp_path):
             server = max(server, held_connections(s.server_pid))
             time.sleep(0.1)
         out = proc.communicate(timeout=60)[0]
-    assert proc.returncode == 0, out[-3000:]
+        assert proc.returncode == 0, out[-3000:]
+        each_cell_ran_exactly_once(s, out, workers=workers)
     print(
         f"grid of {workers} workers: peak {optuna} Optuna connections "
         f"(bound {(workers + 1) * CONNECTIONS_PER_PROCESS}), {server} MLflow server "
@@ -234,7 +239,10 @@ def test_an_mlflow_server_under_32_clients_stays_within_the_connection_bound(tmp
     # 32 threads log metrics and read registered models at once, more than the server's pools
     # hold; its connections are sampled from /proc until every thread is done
     clients = 32
-    with database() as backend, mlflow_server(backend, tmp_path / "artifacts") as server:
+    with (
+        database(mlflow_schema()) as backend,
+        mlflow_server(backend, tmp_path / "artifacts") as server,
+    ):
         url = server.url
         experiment = MlflowClient(url).create_experiment("load")
         errors: list[BaseException] = []
