@@ -39,11 +39,6 @@ def _postgres_tests_left_out() -> str:
 
 
 def pytest_collection_modifyitems(config, items):
-    # the modules with tests marked slow first, each module kept whole (its fixtures built
-    # once): the two test processes take the tests in this order, so the quick tests come
-    # last and even out their ends instead of one minutes-long test running on alone
-    slow = {item.nodeid.split("::")[0] for item in items if "slow" in item.keywords}
-    items.sort(key=lambda item: item.nodeid.split("::")[0] not in slow)
     if not _postgres_tests_left_out():
         return
     left_out = [item for item in items if "postgres" in item.keywords]
