@@ -30,11 +30,14 @@ SCREENSHOTS = os.environ.get("PONGEXP_SCREENSHOTS")
 
 
 def _rendered_dom(url: str, profile, budget_ms: int = 20000) -> str:
+    """The DOM of ``url`` after ``budget_ms`` of page time; "" where Chromium takes minutes
+    (the caller tries again)."""
     cmd = [*headless_chromium(profile), "--window-size=1400,900"]
-    cmd.append(f"--virtual-time-budget={budget_ms}")
-    out = subprocess.run(
-        [*cmd, "--dump-dom", url], capture_output=True, text=True, timeout=180, check=False
-    )
+    cmd += [f"--virtual-time-budget={budget_ms}", "--dump-dom", url]
+    try:
+        out = subprocess.run(cmd, capture_output=True, text=True, timeout=300, check=False)
+    except subprocess.TimeoutExpired:
+        return ""
     return out.stdout
 
 
