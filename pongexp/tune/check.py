@@ -24,7 +24,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pandas as pd
@@ -34,6 +34,9 @@ from pongexp.campaign.storage import StorageError
 from pongexp.config import FIELDS, LABELS, METHODS, ConfigError, StudyConfig
 from pongexp.tune.config import TuneSpec, parse_tune_table
 from pongexp.tune.study import best_trial, format_params, load_method_study, optuna_study_name
+
+if TYPE_CHECKING:
+    from pongexp.report.models import ModelEntry
 
 
 @dataclass(frozen=True)
@@ -168,7 +171,9 @@ def plan_check(
     return CheckPlan((algorithm, memory), tuned, default, best.number, best.value, studies, arms)
 
 
-def _registered(plan: CheckPlan, client) -> tuple[list[tuple[Arm, Any]], list[tuple[Arm, int]]]:
+def _registered(
+    plan: CheckPlan, client
+) -> tuple[list[tuple[Arm, ModelEntry]], list[tuple[Arm, int]]]:
     """Every arm's registered models on the check's seeds, as (arm, model), and the
     (arm, seed) pairs without one."""
     from pongexp.report.models import find_models
