@@ -22,7 +22,7 @@ STORAGE ?= $(or $(PONGEXP_STORAGE),journal:optuna.journal)
 export MLFLOW_TRACKING_URI := $(TRACKING_URI)
 export PONGEXP_STORAGE := $(STORAGE)
 
-.PHONY: setup grid archive demo tune tune-report report ui dashboard bench test test-fast lint clean
+.PHONY: setup grid archive demo tune tune-report report reproduce ui dashboard bench test test-fast lint clean
 
 setup: $(VENV)/.done
 
@@ -35,7 +35,9 @@ $(VENV)/.done: pyproject.toml
 
 # A study's finished runs travel in ARCHIVE (`make archive`): `make grid` imports them first
 # (runs already in the store are skipped), so it trains only the cells the archive lacks.
-ARCHIVE ?= results/$(basename $(notdir $(STUDY)))/archive
+# RESULTS: the study's published report, beside its archive.
+RESULTS ?= results/$(basename $(notdir $(STUDY)))
+ARCHIVE ?= $(RESULTS)/archive
 
 grid: setup
 	@if [ -f "$(ARCHIVE)/manifest.json" ]; then $(BIN)/pongexp import "$(ARCHIVE)"; fi
@@ -66,6 +68,19 @@ tune-report: setup
 OUT ?=
 report: setup
 	$(BIN)/pongexp report $(STUDY) $(if $(OUT),--out "$(OUT)")
+
+# the published report (RESULTS) rebuilt from ARCHIVE alone: the archive imported into a
+# scratch store, the report written there on its cached GAMES test games (none played; the
+# GIFs where RESULTS has them) and compared with RESULTS file by file, the archive aside:
+# the files that differ are named, and make fails
+GAMES ?= 100
+reproduce: setup
+	@d=$$(mktemp -d) && trap 'rm -rf "$$d"' EXIT && u="sqlite:///$$d/mlflow.db" && \
+	  $(BIN)/pongexp import "$(ARCHIVE)" --tracking-uri "$$u" > "$$d/log" && \
+	  $(BIN)/pongexp report $(STUDY) --games $(GAMES) --no-play --out "$$d/report" \
+	    $(if $(wildcard $(RESULTS)/game_*.gif),,--no-gif) --tracking-uri "$$u" >> "$$d/log" && \
+	  diff -rq -x archive "$$d/report" "$(RESULTS)" && \
+	  echo "$(RESULTS): $$(ls "$$d/report" | wc -l) files rebuilt byte for byte from $(ARCHIVE)"
 
 # the MLflow UI on the study's training runs (the page's address is printed)
 ui: setup

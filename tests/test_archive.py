@@ -253,6 +253,62 @@ def test_grid_train_and_report_use_the_imported_runs(source, tmp_path, monkeypat
     assert len(r.table1) == 2 and (r.table1["steps"] > 0).all()
 
 
+def test_report_no_play_refuses_uncached_games_in_one_line_and_writes_nothing(
+    source, tmp_path, empty_store
+):
+    root, _, archive = source
+    uri = empty_store(tmp_path / "b")
+    import_archive(archive, uri, progress=lambda s: None)
+    out_dir = tmp_path / "rep"
+    study = str(root / "arc.toml")
+    for extra, needle in (
+        (["--games", str(GAMES + 1)], f"no cached {GAMES + 1} test games of seed 0"),
+        (["--games", str(GAMES), "--replay"], "--no-play plays none"),
+    ):
+        out = run_cli(["report", study, "--no-play", "--out", str(out_dir), *extra], uri)
+        lines = out.stderr.strip().splitlines()
+        assert out.exit_code == 2 and len(lines) == 1 and needle in lines[0], out.output
+        assert not out_dir.exists()
+    out = run_cli(["report", study, "--no-play", "--games", str(GAMES), "--out", str(out_dir)], uri)
+    assert out.exit_code == 0 and "2 games cached" in out.stdout, out.output
+
+
+def test_make_reproduce_rebuilds_a_published_report_and_names_what_differs(
+    source, tmp_path, empty_store
+):
+    # results/NAME as a study publishes it: the report, and beside it the archive it came from
+    root, _, archive = source
+    venv = Path(sys.executable).parent.parent
+    if not (venv / ".done").exists():
+        pytest.skip("not run from the Makefile's virtual environment")
+    uri = empty_store(tmp_path / "p")
+    import_archive(archive, uri, progress=lambda s: None)
+    published = tmp_path / "results" / "arc"
+    study = str(root / "arc.toml")
+    out = run_cli(
+        ["report", study, "--games", str(GAMES), "--no-gif", "--out", str(published)], uri
+    )
+    assert out.exit_code == 0, out.output
+    shutil.copytree(archive, published / "archive")
+    files = sorted(p.name for p in published.iterdir() if p.is_file())
+    make = ["make", "-s", "-C", str(REPO), "reproduce", f"VENV={venv}", f"STUDY={study}"]
+    make += [f"RESULTS={published}", f"GAMES={GAMES}"]
+
+    def reproduce():
+        return subprocess.run(make, capture_output=True, text=True, timeout=600, check=False)
+
+    ok = reproduce()
+    assert ok.returncode == 0, ok.stdout + ok.stderr
+    assert f"{published}: {len(files)} files rebuilt byte for byte" in ok.stdout, ok.stdout
+    # a published table edited and a figure gone: each named, and status non-zero
+    table = published / "per_model.csv"
+    table.write_text(table.read_text() + "\n")
+    (published / "fig_runs.png").unlink()
+    bad = reproduce()
+    assert bad.returncode != 0 and "byte for byte" not in bad.stdout
+    assert "per_model.csv differ" in bad.stdout and "fig_runs.png" in bad.stdout, bad.stdout
+
+
 def test_grid_queues_only_the_cells_the_archive_lacks(source, tmp_path, empty_store):
     from pongexp.campaign import grid
 

@@ -309,6 +309,10 @@ def report(
     seed: Annotated[int, typer.Option(help="seed of the test games")] = 0,
     ewma: Annotated[float, typer.Option(min=0.001, max=1.0, help="EWMA factor")] = 0.1,
     replay: Annotated[bool, typer.Option(help="replay test games even if cached")] = False,
+    play: Annotated[
+        bool,
+        typer.Option(help="play the test games a model's run has not cached (--no-play: refuse)"),
+    ] = True,
     gif: Annotated[bool, typer.Option(help="one animated GIF per method")] = True,
     tracking_uri: UriOpt = None,
 ) -> None:
@@ -330,6 +334,7 @@ def report(
         seed=seed,
         ewma_alpha=ewma,
         replay=replay,
+        play=play,
         gifs=gif,
     )
     write(built, folder)

@@ -63,11 +63,15 @@ def build(
     seed: int = 0,
     ewma_alpha: float = 0.1,
     replay: bool = False,
+    play: bool = True,
     gifs: bool = True,
     progress=print,
 ) -> Report:
     """Gather models, play (or reuse) test games, write each model's test score onto its run
-    and model version (``scores``) and compute every table and figure."""
+    and model version (``scores``) and compute every table and figure. ``play=False`` plays no
+    test game: a model whose games are not cached is a ReportError before anything is written."""
+    if replay and not play:
+        raise ReportError("--replay plays every model's test games again; --no-play plays none")
     uri = init_store(tracking_uri)
     check_writable(uri)  # the games' cache and the report's run go there: before any game
     client = mlflow_client(uri)
@@ -76,7 +80,9 @@ def build(
         raise ReportError(f"no registered models are tagged with study {study!r}")
     t1, t1m = training_table(client, models)  # the runs' metrics checked before any game
     curves = run_curves(client, models)
-    _test_games(client, models, games=games, seed=seed, uri=uri, replay=replay, progress=progress)
+    _test_games(
+        client, models, games=games, seed=seed, uri=uri, replay=replay, play=play, progress=progress
+    )
     progress(write_scores(client, models, games=games, seed=seed))
     write_methods_view(client, experiment_id(client, study, uri))  # the UI's page sorts by them
     samples, seeds = method_samples(models)
@@ -144,11 +150,12 @@ def _test_games(
     seed: int,
     uri: str,
     replay: bool,
+    play: bool,
     progress: Callable[[str], object],
 ) -> None:
     """Each model's ``games`` test games, played or read from its run's cache, one line each."""
     for i, m in enumerate(models, 1):
-        test_rewards(client, m, games=games, seed=seed, uri=uri, replay=replay)
+        test_rewards(client, m, games=games, seed=seed, uri=uri, replay=replay, play=play)
         how = "cached" if m.eval_seconds is None else f"played in {m.eval_seconds:.1f} s"
         progress(
             f"[{i}/{len(models)}] {m.method} seed {m.seed} (v{m.version}): "

@@ -93,10 +93,13 @@ def _read_cached(
     return np.array(cached["rewards"], dtype=float), actions
 
 
-def test_rewards(client, m: ModelEntry, *, games: int, seed: int, uri: str, replay: bool) -> None:
+def test_rewards(
+    client, m: ModelEntry, *, games: int, seed: int, uri: str, replay: bool, play: bool = True
+) -> None:
     """Fill ``m.rewards`` and ``m.actions``: from the run's cached artifact, else (or when the
-    cache predates action statistics) by playing ``games`` games. A damaged cache is a one-line
-    ReportError (``--replay`` plays the games again and replaces it)."""
+    cache predates action statistics) by playing ``games`` games; with ``play=False`` a model
+    without them is a one-line ReportError. A damaged cache is a one-line ReportError
+    (``--replay`` plays the games again and replaces it)."""
     from pongexp.report.games import evaluate_model
 
     art = f"eval/test_rewards-G{games}-S{seed}.json"
@@ -112,6 +115,11 @@ def test_rewards(client, m: ModelEntry, *, games: int, seed: int, uri: str, repl
                 if cached is not None:
                     m.rewards, m.actions = cached
                     return
+    if not play:
+        raise ReportError(
+            f"{m.method} seed {m.seed} (model {m.name}/{m.version}): no cached {games} test "
+            f"games of seed {seed} on run {m.run_id}, and --no-play plays none"
+        )
     t0 = time.perf_counter()
     rewards, _, _ = evaluate_model(
         f"models:/{m.name}/{m.version}", games=games, seed=seed, tracking_uri=uri, actions=m.actions
