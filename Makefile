@@ -69,18 +69,11 @@ OUT ?=
 report: setup
 	$(BIN)/pongexp report $(STUDY) $(if $(OUT),--out "$(OUT)")
 
-# the published report (RESULTS) rebuilt from ARCHIVE alone: the archive imported into a
-# scratch store, the report written there on its cached GAMES test games (none played; the
-# GIFs where RESULTS has them) and compared with RESULTS file by file, the archive aside:
-# the files that differ are named, and make fails
+# the published report (RESULTS) rebuilt from ARCHIVE alone in a scratch store, no test game
+# played, and compared with RESULTS file by file: each file that differs named, and make fails
 GAMES ?= 100
 reproduce: setup
-	@d=$$(mktemp -d) && trap 'rm -rf "$$d"' EXIT && u="sqlite:///$$d/mlflow.db" && \
-	  $(BIN)/pongexp import "$(ARCHIVE)" --tracking-uri "$$u" > "$$d/log" && \
-	  $(BIN)/pongexp report $(STUDY) --games $(GAMES) --no-play --out "$$d/report" \
-	    $(if $(wildcard $(RESULTS)/game_*.gif),,--no-gif) --tracking-uri "$$u" >> "$$d/log" && \
-	  diff -rq -x archive "$$d/report" "$(RESULTS)" && \
-	  echo "$(RESULTS): $$(ls "$$d/report" | wc -l) files rebuilt byte for byte from $(ARCHIVE)"
+	$(BIN)/pongexp reproduce $(STUDY) --results "$(RESULTS)" --archive "$(ARCHIVE)" --games $(GAMES)
 
 # the MLflow UI on the study's training runs (the page's address is printed)
 ui: setup

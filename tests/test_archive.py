@@ -273,14 +273,15 @@ def test_report_no_play_refuses_uncached_games_in_one_line_and_writes_nothing(
     assert out.exit_code == 0 and "2 games cached" in out.stdout, out.output
 
 
-def test_make_reproduce_rebuilds_a_published_report_and_names_what_differs(
-    source, tmp_path, empty_store
+def test_reproduce_rebuilds_a_published_report_and_names_each_file_that_differs(
+    source, tmp_path, empty_store, monkeypatch
 ):
     # results/NAME as a study publishes it: the report, and beside it the archive it came from
+    from typer.testing import CliRunner
+
+    from pongexp.cli import app
+
     root, _, archive = source
-    venv = Path(sys.executable).parent.parent
-    if not (venv / ".done").exists():
-        pytest.skip("not run from the Makefile's virtual environment")
     uri = empty_store(tmp_path / "p")
     import_archive(archive, uri, progress=lambda s: None)
     published = tmp_path / "results" / "arc"
@@ -290,23 +291,38 @@ def test_make_reproduce_rebuilds_a_published_report_and_names_what_differs(
     )
     assert out.exit_code == 0, out.output
     shutil.copytree(archive, published / "archive")
-    files = sorted(p.name for p in published.iterdir() if p.is_file())
-    make = ["make", "-s", "-C", str(REPO), "reproduce", f"VENV={venv}", f"STUDY={study}"]
-    make += [f"RESULTS={published}", f"GAMES={GAMES}"]
+    files = [p for p in published.iterdir() if p.is_file()]
+
+    def no_games(*args, **kwargs):
+        raise AssertionError("a test game was played")
+
+    monkeypatch.setattr("pongexp.report.games.evaluate_model", no_games)
+    monkeypatch.chdir(tmp_path)  # results/arc by default, its archive beside it
 
     def reproduce():
-        return subprocess.run(make, capture_output=True, text=True, timeout=600, check=False)
+        return CliRunner().invoke(app, ["reproduce", study, "--games", str(GAMES)])
 
     ok = reproduce()
-    assert ok.returncode == 0, ok.stdout + ok.stderr
-    assert f"{published}: {len(files)} files rebuilt byte for byte" in ok.stdout, ok.stdout
-    # a published table edited and a figure gone: each named, and status non-zero
+    assert ok.exit_code == 0, ok.output
+    assert (
+        ok.stdout
+        == f"results/arc: {len(files)} files rebuilt byte for byte from results/arc/archive\n"
+    )
+    # a published table edited, a figure gone and a stray file: each named, and status 1
     table = published / "per_model.csv"
     table.write_text(table.read_text() + "\n")
     (published / "fig_runs.png").unlink()
+    (published / "old.csv").write_text("x\n")
     bad = reproduce()
-    assert bad.returncode != 0 and "byte for byte" not in bad.stdout
-    assert "per_model.csv differ" in bad.stdout and "fig_runs.png" in bad.stdout, bad.stdout
+    assert bad.exit_code == 1 and not bad.stdout, bad.output
+    assert bad.stderr.splitlines() == [
+        "results/arc/old.csv: published, not rebuilt",
+        "results/arc/fig_runs.png: rebuilt, not published",
+        "results/arc/per_model.csv: differs",
+        "results/arc: 3 file(s) not as rebuilt from results/arc/archive",
+    ]
+    missing = CliRunner().invoke(app, ["reproduce", study, "--results", str(tmp_path / "none")])
+    assert missing.exit_code == 2 and "is not a folder" in missing.stderr, missing.output
 
 
 def test_grid_queues_only_the_cells_the_archive_lacks(source, tmp_path, empty_store):

@@ -1,4 +1,5 @@
-"""The ``pongexp`` commands that move a study between stores and view it: export, import, ui."""
+"""The ``pongexp`` commands that move a study between stores and view it: export, import,
+reproduce, ui."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ import typer
 
 from pongexp.cli.app import app
 from pongexp.cli.errors import one_line_errors
-from pongexp.cli.options import StudyOpt, UriOpt, study_name
+from pongexp.cli.options import MAX_GAMES, StudyOpt, UriOpt, check_game_seed, study_name
 from pongexp.cli.serve import serve_until_stopped
 from pongexp.config import ConfigError
 
@@ -46,6 +47,38 @@ def import_(
 
     imported, skipped = import_archive(archive, tracking_uri, progress=typer.echo)
     typer.echo(f"imported {imported} run(s), skipped {skipped} already in this store")
+
+
+@app.command()
+@one_line_errors
+def reproduce(
+    study: Annotated[str, typer.Argument(help="study TOML file (or a study name)")],
+    results: Annotated[
+        str | None, typer.Option(help="the published report (default results/STUDY)")
+    ] = None,
+    archive: Annotated[str | None, typer.Option(help="its runs (default RESULTS/archive)")] = None,
+    games: Annotated[int, typer.Option(min=1, max=MAX_GAMES, help="test games per model")] = 100,
+    seed: Annotated[int, typer.Option(help="seed of the test games")] = 0,
+) -> None:
+    """Rebuild a published report from its archive in a scratch store, playing no test game,
+    and compare it file by file: each file that differs on one line, and exit status 1."""
+    from pathlib import Path
+
+    from pongexp.report.reproduce import reproduce as rebuild
+
+    check_game_seed(seed)
+    name = study_name(study)
+    folder = Path(results or f"results/{name}")
+    source = Path(archive) if archive else folder / "archive"
+    count, differences = rebuild(
+        name, folder, source, games=games, seed=seed, progress=lambda s: None
+    )
+    for line in differences:
+        typer.echo(f"{folder}/{line}", err=True)
+    if differences:
+        typer.echo(f"{folder}: {len(differences)} file(s) not as rebuilt from {source}", err=True)
+        raise typer.Exit(1)
+    typer.echo(f"{folder}: {count} files rebuilt byte for byte from {source}")
 
 
 @app.command()
