@@ -304,17 +304,16 @@ def test_reproduce_rebuilds_a_published_report_and_names_each_file_that_differs(
 
     ok = reproduce()
     assert ok.exit_code == 0, ok.output
-    assert (
-        ok.stdout
-        == f"results/arc: {len(files)} files rebuilt byte for byte from results/arc/archive\n"
-    )
+    assert "2 games cached" in ok.stdout  # what it does, line by line, then the verdict
+    verdict = f"results/arc: {len(files)} files rebuilt byte for byte from results/arc/archive"
+    assert ok.stdout.splitlines()[-1] == verdict, ok.stdout
     # a published table edited, a figure gone and a stray file: each named, and status 1
     table = published / "per_model.csv"
     table.write_text(table.read_text() + "\n")
     (published / "fig_runs.png").unlink()
     (published / "old.csv").write_text("x\n")
     bad = reproduce()
-    assert bad.exit_code == 1 and not bad.stdout, bad.output
+    assert bad.exit_code == 1 and "byte for byte" not in bad.stdout, bad.output
     assert bad.stderr.splitlines() == [
         "results/arc/old.csv: published, not rebuilt",
         "results/arc/fig_runs.png: rebuilt, not published",

@@ -70,9 +70,7 @@ def reproduce(
     name = study_name(study)
     folder = Path(results or f"results/{name}")
     source = Path(archive) if archive else folder / "archive"
-    count, differences = rebuild(
-        name, folder, source, games=games, seed=seed, progress=lambda s: None
-    )
+    count, differences = rebuild(name, folder, source, games=games, seed=seed, progress=typer.echo)
     for line in differences:
         typer.echo(f"{folder}/{line}", err=True)
     if differences:
