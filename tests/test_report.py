@@ -95,6 +95,12 @@ def test_report_files_tables_and_html(models, tmp_path):
         assert row["each seed's model"] == f"{c.mean:+.2f}"  # one seed: its model's mean
     assert r.glance["paper: mean (1 seed)"].iloc[0] == "-18.18"
     assert r.paper_tests["seed_p"].isna().all()  # one seed each: no test on seeds
+    assert list(r.claims["the paper's claim"]) == [
+        f"{a} < {b}"
+        for a, b in zip(r.paper_tests["method_1"], r.paper_tests["method_2"], strict=True)
+    ]
+    assert (r.claims["seeds' means: p"] == "").all()
+    assert (r.claims["seed pairs for the claim"].isin(["0 of 1", "0.5 of 1", "1 of 1"])).all()
     # between seeds (one each here): 1 where the row's seed mean is higher, 0.5 on a tie
     means = dict(zip(r.per_model["method"], r.per_model["mean"], strict=True))
     for a in means:
@@ -116,6 +122,7 @@ def test_report_files_tables_and_html(models, tmp_path):
         "report.md",
         "report.html",
         "glance.csv",
+        "claims.csv",
         "table1.csv",
         "table4.csv",
         "ci.csv",

@@ -7,7 +7,13 @@ import pandas as pd
 import pytest
 from scipy import stats as sps
 
-from pongexp.report.paper import PAPER_RUNS, PAPER_TESTS, beside_the_paper, paper_tests
+from pongexp.report.paper import (
+    PAPER_RUNS,
+    PAPER_TESTS,
+    beside_the_paper,
+    claims_table,
+    paper_tests,
+)
 from pongexp.report.tables import glance_table
 from pongexp.stats import (
     PAIRWISE_COLUMNS,
@@ -189,6 +195,39 @@ def test_beside_the_paper_puts_each_methods_figures_beside_the_studys():
     assert df.loc["SARSA+LSTM", "hours_at_median_rate"] == 3.0
     assert df.loc["SARSA+LSTM", "mean_seed_ci_low"] == -6
     assert df.loc["SARSA+LSTM", "iqm_seed_ci_high"] == 5
+
+
+def test_the_claims_table_gives_each_claim_its_p_on_games_and_on_seeds():
+    games, _ = _paper_samples()
+    five = {
+        "DQN": np.array([-20.0, -19.5, -19.0, -18.5, -16.0]),  # its best ties one of DQN+LSTM's
+        "DQN+LSTM": np.array([-17.0, -16.0, -15.2, -14.3, -13.4]),
+        "SARSA": np.array([-16.5, -15.6, -14.7, -13.8, -12.9]),
+        "SARSA+LSTM": np.array([-12.0, -11.0, -10.0, -9.0, -8.0]),
+    }
+    df = claims_table(paper_tests(games, five), five)
+    assert list(df["the paper's claim"]) == [f"{a} < {b}" for a, b, _, _ in PAPER_TESTS]
+    rows = df.set_index("the paper's claim")
+    # the paper's own figures, its p below 0.001 in two digits, above it in three decimals
+    assert rows.loc["DQN < DQN+LSTM", "paper: p"] == "1.0e-08 (rejected)"
+    assert rows.loc["SARSA < DQN+LSTM", "paper: p"] == "0.027 (not rejected)"
+    # DQN+LSTM's seeds beat DQN's in 23 pairs and tie in 1 (-16 and -16): 23.5 of 25
+    seed_p = sps.mannwhitneyu(five["DQN"], five["DQN+LSTM"], alternative="less").pvalue
+    assert 0.0083 < seed_p < 0.05
+    games_p = sps.mannwhitneyu(games["DQN"], games["DQN+LSTM"], alternative="less").pvalue
+    assert games_p < 0.001
+    assert rows.loc["DQN < DQN+LSTM", "pooled games: p"] == f"{games_p:.1e} (rejected)"
+    assert rows.loc["DQN < DQN+LSTM", "seeds' means: p"] == f"{seed_p:.3f} (not rejected)"
+    assert rows.loc["DQN < DQN+LSTM", "seed pairs for the claim"] == "23.5 of 25"
+    assert rows.loc["DQN < SARSA+LSTM", "seeds' means: p"] == "0.004 (rejected)"  # 1/252
+    assert rows.loc["DQN < SARSA+LSTM", "seed pairs for the claim"] == "25 of 25"
+    # three seeds of one method: its claims have no test on seeds, and 15 pairs (SARSA's
+    # -16.5 below DQN's -16.0: 14 for the claim)
+    three = {**five, "SARSA": five["SARSA"][:3]}
+    rows = claims_table(paper_tests(games, three), three).set_index("the paper's claim")
+    assert rows.loc["DQN < SARSA", "seeds' means: p"] == ""
+    assert rows.loc["DQN < SARSA", "seed pairs for the claim"] == "14 of 15"
+    assert rows.loc["DQN < DQN+LSTM", "seeds' means: p"] != ""
 
 
 def test_the_glance_table_puts_the_papers_mean_beside_the_seeds():

@@ -14,7 +14,7 @@ from pongexp import stats
 from pongexp.report.figures import plot_actions, plot_histograms, plot_runs, plot_training
 from pongexp.report.games import ShownGame
 from pongexp.report.models import ModelEntry, ReportError, find_models, test_rewards
-from pongexp.report.paper import PAPER_RUNS, beside_the_paper, paper_tests
+from pongexp.report.paper import PAPER_RUNS, beside_the_paper, claims_table, paper_tests
 from pongexp.report.scores import write_scores
 from pongexp.report.tables import (
     action_table,
@@ -39,6 +39,7 @@ class Report:
     games: int
     models: list[ModelEntry]
     glance: pd.DataFrame
+    claims: pd.DataFrame
     table1: pd.DataFrame
     table1_mean: pd.DataFrame
     table4: pd.DataFrame
@@ -108,6 +109,7 @@ def build(
         games=games,
         models=models,
         glance=glance_table(ci, per_model, paper_means),
+        claims=claims_table(retests, seeds) if len(retests) else pd.DataFrame(),
         table1=t1,
         table1_mean=t1m,
         table4=table4,

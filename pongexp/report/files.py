@@ -131,6 +131,7 @@ def _write_data(report: Report, out: Path) -> list[Path]:
     files = []
     for name, df in (
         ("glance.csv", report.glance),
+        ("claims.csv", report.claims),
         ("table1.csv", report.table1),
         ("table1_mean.csv", report.table1_mean),
         ("table4.csv", report.table4),
@@ -236,6 +237,7 @@ def _terminal_tables(report: Report) -> dict[str, tuple[pd.DataFrame, list[str] 
     of them); the CSVs and report.html hold all of them."""
     return {
         "At a glance (glance.csv)": (report.glance, None),
+        "The paper's claims (claims.csv)": (report.claims, None),
         "Table 4: one-sided Mann-Whitney U (all columns: table4.csv)": (
             report.table4,
             [

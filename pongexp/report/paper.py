@@ -111,3 +111,39 @@ def paper_tests(
         "seed_prob_improvement",
     ]
     return pd.DataFrame(out, columns=columns)
+
+
+def claims_table(tests: pd.DataFrame, seeds: dict[str, np.ndarray]) -> pd.DataFrame:
+    """The paper's claims at a glance, one row per ``paper_tests`` row: the claim (method 1
+    scores less than method 2), its p in the paper, on the pooled test games and on the seeds'
+    mean rewards, each with its verdict, and the seed pairs in the claim's favour (pairs of one
+    seed of each method in which method 2's model scored more, ties half). Cells are text; the
+    figures are in paper_tests.csv."""
+
+    def p_text(p: float, rejected: object) -> str:
+        if pd.isna(p):
+            return ""
+        num = f"{p:.1e}" if p < 0.001 else f"{p:.3f}"
+        return f"{num} ({'rejected' if rejected else 'not rejected'})"
+
+    rows = []
+    for t in tests.itertuples():
+        pairs = len(seeds[t.method_1]) * len(seeds[t.method_2])
+        favour = round(t.seed_prob_improvement * pairs * 2) / 2  # ties count half
+        rows.append(
+            {
+                "the paper's claim": f"{t.method_1} < {t.method_2}",
+                "paper: p": p_text(t.paper_p, t.paper_reject),
+                "pooled games: p": p_text(t.p, t.reject),
+                "seeds' means: p": p_text(t.seed_p, t.seed_reject),
+                "seed pairs for the claim": f"{favour:g} of {pairs}",
+            }
+        )
+    columns = [
+        "the paper's claim",
+        "paper: p",
+        "pooled games: p",
+        "seeds' means: p",
+        "seed pairs for the claim",
+    ]
+    return pd.DataFrame(rows, columns=columns)

@@ -32,6 +32,18 @@ def sections(report: Report) -> list[Section]:
             "per_model.csv).",
             report.glance,
         ),
+        Section(
+            "The paper's claims",
+            "Each of the paper's six claims (method 1 scores less than method 2), tested "
+            "one-sided in its direction and rejected at Bonferroni "
+            f"{0.05 / max(len(report.claims), 1):.4f} (rejected: the claim holds): on the "
+            "pooled test games, which hold the trained models fixed, and on the seeds' mean "
+            "rewards, which ask whether other training runs would come out the same way (from "
+            f"{stats.MIN_SEEDS} seeds per method; five against five cannot go below 1/252). "
+            "The seed pairs: in how many pairs of one seed of each method method 2's model "
+            "scored more, ties half (figures: paper_tests.csv).",
+            report.claims,
+        ),
         *_training_sections(report),
         *_test_sections(report),
         *_paper_sections(report),
