@@ -127,18 +127,36 @@ def findings() -> str:
     return (REPO / "README.md").read_text().split("\n## Findings\n", 1)[1].split("\n## ", 1)[0]
 
 
+def findings_table(header: str) -> tuple[list[str], list[list[str]]]:
+    """The columns and rows of the Findings table whose header row starts with ``header``."""
+    lines = findings().splitlines()
+    start = next(i for i, line in enumerate(lines) if line.startswith(f"| {header}"))
+    table = []
+    for line in lines[start:]:
+        if not line.startswith("|"):
+            break
+        table.append([cell.strip() for cell in line.strip().strip("|").split("|")])
+    return table[0], table[2:]
+
+
+def by_label(text: str) -> str:
+    """A report's method names (``SARSA+LSTM < DQN``) as the README writes them."""
+    return " < ".join(FINDINGS_ROWS[m] for m in text.split(" < "))
+
+
 def test_the_readme_findings_table_is_the_published_reports_glance():
     # the table's rows are those of results/fast/glance.csv, cell for cell, methods by label
-    rows = [
-        [cell.strip() for cell in line.strip("|").split("|")]
-        for line in findings().splitlines()
-        if line.startswith("| ") and not line.startswith(("| method", "| ---"))
-    ]
     glance = pd.read_csv(REPO / "results/fast/glance.csv", dtype=str, keep_default_na=False)
+    columns, rows = findings_table("method")
     expected = [[FINDINGS_ROWS[r[0]], *r[1:]] for r in glance.itertuples(index=False)]
-    assert len(expected) == 4 and rows == expected
-    header = next(line for line in findings().splitlines() if line.startswith("| method"))
-    assert [c.strip() for c in header.strip("|").split("|")] == list(glance.columns)
+    assert len(expected) == 4 and rows == expected and columns == list(glance.columns)
+
+
+def test_the_readme_claims_table_is_the_published_reports():
+    claims = pd.read_csv(REPO / "results/fast/claims.csv", dtype=str, keep_default_na=False)
+    columns, rows = findings_table("the paper's claim")
+    expected = [[by_label(r[0]), *r[1:]] for r in claims.itertuples(index=False)]
+    assert len(expected) == 6 and rows == expected and columns == list(claims.columns)
 
 
 def test_every_p_value_the_findings_quote_is_one_of_the_report():
@@ -150,7 +168,7 @@ def test_every_p_value_the_findings_quote_is_one_of_the_report():
     )
     known = [v for c in ("p", "paper_p", "seed_p") if c in tests for v in tests[c].dropna()]
     quoted = re.findall(r"p\s+=\s+([0-9.]+(?:e-\d+)?)", findings())
-    assert len(quoted) >= 8
+    assert quoted  # the claims table holds the rest, checked cell by cell above
     for text in quoted:
         digits = len(text.split("e")[0].replace(".", "").lstrip("0"))
         assert any(float(f"{v:.{digits}g}") == float(text) for v in known), text
