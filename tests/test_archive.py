@@ -269,8 +269,7 @@ def test_report_no_play_refuses_uncached_games_in_one_line_and_writes_nothing(
         lines = out.stderr.strip().splitlines()
         assert out.exit_code == 2 and len(lines) == 1 and needle in lines[0], out.output
         assert not out_dir.exists()
-    out = run_cli(["report", study, "--no-play", "--games", str(GAMES), "--out", str(out_dir)], uri)
-    assert out.exit_code == 0 and "2 games cached" in out.stdout, out.output
+    # (with the games cached it plays none and writes the report: the reproduce test below)
 
 
 def test_reproduce_rebuilds_a_published_report_and_names_each_file_that_differs(
