@@ -20,6 +20,11 @@ class Section(NamedTuple):
     figure: str | None = None
 
 
+def _bonferroni(tests: pd.DataFrame, alpha: float = 0.05) -> str:
+    """The Bonferroni threshold over a table's rows of tests, as the report's texts quote it."""
+    return f"{alpha / max(len(tests), 1):.4f}"
+
+
 def sections(report: Report) -> list[Section]:
     """The sections in report order: at a glance, training, test games, the paper, models and
     seeds."""
@@ -36,7 +41,7 @@ def sections(report: Report) -> list[Section]:
             "The paper's claims",
             "Each of the paper's six claims (method 1 scores less than method 2), tested "
             "one-sided in its direction and rejected at Bonferroni "
-            f"{0.05 / max(len(report.claims), 1):.4f} (rejected: the claim holds): on the "
+            f"{_bonferroni(report.claims)} (rejected: the claim holds): on the "
             "pooled test games, which hold the trained models fixed, and on the seeds' mean "
             "rewards, which ask whether other training runs would come out the same way (from "
             f"{stats.MIN_SEEDS} seeds per method; five against five cannot go below 1/252). "
@@ -88,7 +93,7 @@ def _test_sections(report: Report) -> list[Section]:
         Section(
             "Table 4: one-sided Mann-Whitney U tests",
             "Direction by sample mean (the paper's rule); test games pooled over seeds. Reject at "
-            f"Bonferroni {0.05 / max(len(t4), 1):.4f} and with Holm's step-down.",
+            f"Bonferroni {_bonferroni(t4)} and with Holm's step-down.",
             t4,
         ),
         Section(
@@ -118,7 +123,7 @@ def _paper_sections(report: Report) -> list[Section]:
             "Beside the paper: its Table 4 again",
             "The paper's one-sided tests (method 1 stochastically less than method 2), each run "
             "again on the study's pooled test games in the paper's direction, rejected at "
-            f"Bonferroni {0.05 / max(len(report.paper_tests), 1):.4f}; same_verdict: whether "
+            f"Bonferroni {_bonferroni(report.paper_tests)}; same_verdict: whether "
             "the study agrees. seed_p, seed_reject: the same test on the seeds' mean rewards "
             f"(one value per model; empty with fewer than {stats.MIN_SEEDS} seeds per method). "
             "prob_improvement: P(method 2 > method 1) + 0.5 P(tie) over test games; "
