@@ -174,10 +174,12 @@ def stores(kind: str, tmp_path: Path):
             yield Stores(optuna_db, server.url, server.pid)
 
 
-def held_connections(root_pid: int) -> int:
-    """How many connections to the PostgreSQL server at ``PG`` the process ``root_pid`` and its
-    descendants hold now, read from /proc on their side: a connection they have closed is not
-    counted, though pg_stat_activity lists its backend until that has exited."""
+def held_connections(root_pid: int) -> dict[str, int]:
+    """How many connections to the PostgreSQL server at ``PG`` each process of ``root_pid``'s
+    tree holds now, keyed by its pid and command line (those holding none left out), read from
+    /proc on their side: a connection they have closed is not counted, though pg_stat_activity
+    lists its backend until that has exited. A bound is checked on the sum; the keys say which
+    process went over it."""
     port = urllib.parse.urlsplit(PG).port or 5432
     children: dict[int, list[int]] = {}
     for stat in Path("/proc").glob("[0-9]*/stat"):
@@ -192,20 +194,7 @@ def held_connections(root_pid: int) -> int:
         pid = todo.pop()
         tree.append(pid)
         todo += children.get(pid, [])
-    sockets = set()
-    for pid in tree:
-        try:
-            fds = list(Path(f"/proc/{pid}/fd").iterdir())
-        except OSError:
-            continue
-        for fd in fds:
-            try:
-                target = os.readlink(fd)
-            except OSError:
-                continue
-            if target.startswith("socket:["):
-                sockets.add(target[8:-1])
-    held = 0
+    established = set()
     for table in ("/proc/net/tcp", "/proc/net/tcp6"):
         try:
             rows = Path(table).read_text().splitlines()[1:]
@@ -214,6 +203,25 @@ def held_connections(root_pid: int) -> int:
         for row in rows:
             f = row.split()
             # remote address "HEX:PORT", state 01 = ESTABLISHED, then the socket's inode
-            if int(f[2].rsplit(":", 1)[1], 16) == port and f[3] == "01" and f[9] in sockets:
-                held += 1
+            if int(f[2].rsplit(":", 1)[1], 16) == port and f[3] == "01":
+                established.add(f[9])
+    held: dict[str, int] = {}
+    seen: set[str] = set()  # a socket two processes share (inherited) counts once
+    for pid in tree:
+        try:
+            fds = list(Path(f"/proc/{pid}/fd").iterdir())
+            command = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
+        except OSError:
+            continue
+        sockets = set()
+        for fd in fds:
+            try:
+                target = os.readlink(fd)
+            except OSError:
+                continue
+            if target.startswith("socket:[") and target[8:-1] in established - seen:
+                sockets.add(target[8:-1])
+        seen |= sockets
+        if sockets:
+            held[f"{pid} {command.strip()[:80]}"] = len(sockets)
     return held

@@ -216,22 +216,23 @@ def test_four_workers_on_postgresql_run_each_cell_once_within_the_connection_bou
             stderr=subprocess.STDOUT,
             text=True,
         )
-        optuna, server = 0, 0
+        optuna: dict[str, int] = {}
+        server: dict[str, int] = {}
         t0 = time.time()
         while proc.poll() is None and time.time() - t0 < 600:
-            optuna = max(optuna, held_connections(proc.pid))
-            server = max(server, held_connections(s.server_pid))
+            optuna = max(optuna, held_connections(proc.pid), key=lambda h: sum(h.values()))
+            server = max(server, held_connections(s.server_pid), key=lambda h: sum(h.values()))
             time.sleep(0.1)
         out = proc.communicate(timeout=60)[0]
         assert proc.returncode == 0, out[-3000:]
         each_cell_ran_exactly_once(s, out, workers=workers)
     print(
-        f"grid of {workers} workers: peak {optuna} Optuna connections "
-        f"(bound {(workers + 1) * CONNECTIONS_PER_PROCESS}), {server} MLflow server "
-        f"connections (bound {SERVER_CONNECTIONS})"
+        f"grid of {workers} workers: peak {sum(optuna.values())} Optuna connections "
+        f"(bound {(workers + 1) * CONNECTIONS_PER_PROCESS}), {sum(server.values())} MLflow "
+        f"server connections (bound {SERVER_CONNECTIONS})"
     )
-    assert 1 <= optuna <= (workers + 1) * CONNECTIONS_PER_PROCESS
-    assert 1 <= server <= SERVER_CONNECTIONS
+    assert 1 <= sum(optuna.values()) <= (workers + 1) * CONNECTIONS_PER_PROCESS, optuna
+    assert 1 <= sum(server.values()) <= SERVER_CONNECTIONS, server
 
 
 @pytest.mark.postgres
@@ -261,17 +262,19 @@ def test_an_mlflow_server_under_32_clients_stays_within_the_connection_bound(tmp
         threads = [threading.Thread(target=client, args=(i,)) for i in range(clients)]
         for t in threads:
             t.start()
-        peak = 0
+        peak: dict[str, int] = {}
         while any(t.is_alive() for t in threads):
-            peak = max(peak, held_connections(server.pid))
+            peak = max(peak, held_connections(server.pid), key=lambda h: sum(h.values()))
             time.sleep(0.05)
         for t in threads:
             t.join()
         history = MlflowClient(url).search_runs([experiment], max_results=clients)
     assert not errors, errors[0]
-    print(f"mlflow server, {clients} clients: peak {peak} connections (bound {SERVER_CONNECTIONS})")
+    total = sum(peak.values())
+    print(f"mlflow server, {clients} clients: peak {total} connections, bound {SERVER_CONNECTIONS}")
     assert len(history) == clients
-    assert 1 <= peak <= SERVER_CONNECTIONS
+    # the message says which process held how many at the peak
+    assert 1 <= total <= SERVER_CONNECTIONS, peak
 
 
 def _has_experiment(s):
