@@ -219,9 +219,15 @@ def held_connections(root_pid: int) -> dict[str, int]:
                 target = os.readlink(fd)
             except OSError:
                 continue
-            if target.startswith("socket:[") and target[8:-1] in established - seen:
-                sockets.add(target[8:-1])
+            inode = target[8:-1]
+            if target.startswith("socket:[") and inode in established and inode not in seen:
+                sockets.add(inode)
         seen |= sockets
         if sockets:
             held[f"{pid} {command.strip()[:80]}"] = len(sockets)
     return held
+
+
+def total(held: dict[str, int]) -> int:
+    """The connections of a ``held_connections`` reading, all processes together."""
+    return sum(held.values())

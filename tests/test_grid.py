@@ -17,6 +17,7 @@ from backends import (
     mlflow_schema,
     mlflow_server,
     stores,
+    total,
 )
 from conftest import REPO, pongexp_cmd
 from mlflow.tracking import MlflowClient
@@ -220,19 +221,19 @@ def test_four_workers_on_postgresql_run_each_cell_once_within_the_connection_bou
         server: dict[str, int] = {}
         t0 = time.time()
         while proc.poll() is None and time.time() - t0 < 600:
-            optuna = max(optuna, held_connections(proc.pid), key=lambda h: sum(h.values()))
-            server = max(server, held_connections(s.server_pid), key=lambda h: sum(h.values()))
+            optuna = max(optuna, held_connections(proc.pid), key=total)
+            server = max(server, held_connections(s.server_pid), key=total)
             time.sleep(0.1)
         out = proc.communicate(timeout=60)[0]
         assert proc.returncode == 0, out[-3000:]
         each_cell_ran_exactly_once(s, out, workers=workers)
     print(
-        f"grid of {workers} workers: peak {sum(optuna.values())} Optuna connections "
-        f"(bound {(workers + 1) * CONNECTIONS_PER_PROCESS}), {sum(server.values())} MLflow "
+        f"grid of {workers} workers: peak {total(optuna)} Optuna connections "
+        f"(bound {(workers + 1) * CONNECTIONS_PER_PROCESS}), {total(server)} MLflow "
         f"server connections (bound {SERVER_CONNECTIONS})"
     )
-    assert 1 <= sum(optuna.values()) <= (workers + 1) * CONNECTIONS_PER_PROCESS, optuna
-    assert 1 <= sum(server.values()) <= SERVER_CONNECTIONS, server
+    assert 1 <= total(optuna) <= (workers + 1) * CONNECTIONS_PER_PROCESS, optuna
+    assert 1 <= total(server) <= SERVER_CONNECTIONS, server
 
 
 @pytest.mark.postgres
@@ -264,17 +265,17 @@ def test_an_mlflow_server_under_32_clients_stays_within_the_connection_bound(tmp
             t.start()
         peak: dict[str, int] = {}
         while any(t.is_alive() for t in threads):
-            peak = max(peak, held_connections(server.pid), key=lambda h: sum(h.values()))
+            peak = max(peak, held_connections(server.pid), key=total)
             time.sleep(0.05)
         for t in threads:
             t.join()
         history = MlflowClient(url).search_runs([experiment], max_results=clients)
     assert not errors, errors[0]
-    total = sum(peak.values())
-    print(f"mlflow server, {clients} clients: peak {total} connections, bound {SERVER_CONNECTIONS}")
+    bound = SERVER_CONNECTIONS
+    print(f"mlflow server, {clients} clients: peak {total(peak)} connections (bound {bound})")
     assert len(history) == clients
     # the message says which process held how many at the peak
-    assert 1 <= total <= SERVER_CONNECTIONS, peak
+    assert 1 <= total(peak) <= bound, peak
 
 
 def _has_experiment(s):
